@@ -1,0 +1,1 @@
+"""Ar/Ac angle control of pneumatic musculoskeletal robots."""

@@ -1,0 +1,1 @@
+"""Pure control core: no rclpy import anywhere in this package."""

@@ -1,0 +1,1 @@
+"""Device protocols (CAN regulators, glove stream, tracker); no rclpy."""

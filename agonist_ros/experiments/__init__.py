@@ -1,0 +1,1 @@
+"""Offline protocols, analysis and plots of the paper's experiments; no rclpy."""

@@ -1,0 +1,1 @@
+"""Musculoskeletal simulator of the paper's model; no rclpy."""

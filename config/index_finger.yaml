@@ -1,0 +1,41 @@
+# Index finger of the SQUSE type-G hand (paper sections 3.5 and 6, Fig. 6).
+# DIP, PIP and MP each have a flexor (P1, P2, P3f); ONE extensor (Pe) spans all three,
+# so the joints form one tendon group solved by eq. 13-17 with Ac3 given on MP.
+# 0 = extended, flexion negative. Ranges 0 ... -90 deg are assumed (the paper gives none).
+/**:
+  ros__parameters:
+    joints: [dip, pip, mp]
+    actuators: [p1, p2, p3f, pe]
+    p_max: 0.2
+
+ar_ac_controller:
+  ros__parameters:
+    mode: feedforward               # the paper's section 6 experiment (eq. 8-17 only)
+    rate_hz: 200.0
+    stale_timeout: 0.1
+    joint.dip.flexor: p1
+    joint.dip.extensor: pe
+    joint.dip.theta_min: -1.5707963267948966
+    joint.dip.theta_max: 0.0
+    joint.dip.target: -0.4363323129985824        # -25 deg (section 6.2)
+    joint.pip.flexor: p2
+    joint.pip.extensor: pe
+    joint.pip.theta_min: -1.5707963267948966
+    joint.pip.theta_max: 0.0
+    joint.pip.target: -0.5235987755982988        # -30 deg
+    joint.mp.flexor: p3f
+    joint.mp.extensor: pe
+    joint.mp.theta_min: -1.5707963267948966
+    joint.mp.theta_max: 0.0
+    joint.mp.ac: 0.2                # MPa, Ac3 (section 6.2); DIP/PIP Ac follow by eq. 14-15
+    joint.mp.delay: 0.5             # s: P3f and Pe start 0.5 s late (section 6.2)
+    joint.mp.target: -0.6981317007977318         # -40 deg
+    gains.dip.p: 0.51               # Table 5 gains, used in feedback modes
+    gains.dip.i: 1.85
+    gains.dip.d: 0.03
+    gains.pip.p: 0.51
+    gains.pip.i: 1.85
+    gains.pip.d: 0.03
+    gains.mp.p: 0.51
+    gains.mp.i: 1.85
+    gains.mp.d: 0.03

@@ -34,11 +34,10 @@ from dataclasses import dataclass, replace
 import math
 from typing import Optional, Sequence
 
-import numpy as np
-
 from agonist_ros.core.coordination import AR_FLOOR
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.pid import Pid, PidGains
+import numpy as np
 
 MODES = ('feedforward', 'feedback', 'feedforward_feedback')
 STALE_POLICIES = ('feedforward', 'hold', 'vent')

@@ -204,11 +204,11 @@ class HandModel:
                 f'unknown actuator {name!r} (actuators: {list(self.actuators)})') from None
 
     def spec(self, name: str) -> JointSpec:
-        """The spec of a joint by name."""
+        """Return the spec of a joint by name."""
         return self.specs[self.joint_index(name)]
 
     def group_of(self, joint: int) -> TendonGroup:
-        """The tendon group that holds joint index ``joint``."""
+        """Return the tendon group that holds joint index ``joint``."""
         for g in self.groups:
             if joint in g.joints:
                 return g
@@ -224,7 +224,7 @@ class HandModel:
         _names('actuators', self.actuators)
         if not 0.0 < self.p_max <= RATED_PRESSURE:
             raise TopologyError(f'p_max = {self.p_max!r} MPa must be within (0, '
-                                f'{RATED_PRESSURE}] (the muscles\' rated pressure)')
+                                f'{RATED_PRESSURE}] (the rated pressure of the muscles)')
         if len(self.specs) != len(self.joints):
             raise TopologyError(f'{len(self.specs)} joint specs for {len(self.joints)} joints')
         flexor_of: Dict[str, str] = {}

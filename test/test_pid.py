@@ -437,3 +437,11 @@ def test_reset_keep_integral():
     assert pid.update(1.0, 0.0, 0.0) == 0.0
     assert pid.update(1.0, 0.7, 0.01) == pytest.approx(0.3 + kept + 2.0 * 0.3 * 0.01)
     assert pid.state.d_term == 0.0
+
+
+def test_tiny_ki_with_overflowing_tracking_time_stays_finite():
+    """Kp/Ki overflowing to inf (Ki denormal) must not turn the integral into NaN."""
+    pid = Pid(PidGains(p=1.0, i=5e-324, d=0.0, u_min=0.0, u_max=1.0))
+    for _ in range(3):
+        assert pid.update(5.0, 0.0, 0.01) == 1.0
+    assert math.isfinite(pid.state.i_term)

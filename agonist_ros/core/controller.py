@@ -243,7 +243,7 @@ class ArAcController:
         bad = ~np.isfinite(arr)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise ControllerError(f'{name}[{self._model.joints[k]}] = {arr[k]!r} is not finite')
+            raise ControllerError(f'{name}[{self._model.joints[k]}] = {float(arr[k])!r} is not finite')
         return arr
 
     def _active(self, t: float) -> np.ndarray:
@@ -265,7 +265,9 @@ class ArAcController:
         ar = np.clip(raw, self._floor, 1.0)
         ar_limited = ar != raw
         pe_group = ar[self._master_of] * self._ac_given[self._master_of]
-        ac = np.where(self._is_master, self._ac_given, pe_group / ar)
+        # Non-masters are always in shared groups, so their Ar >= AR_FLOOR > 0.
+        ac = np.where(self._is_master, self._ac_given,
+                      pe_group / np.where(self._is_master, 1.0, ar))
         pf = (1.0 - ar) * ac
         active = self._active(t)
         pressures = np.zeros(len(self._model.actuators))

@@ -167,6 +167,6 @@ def saturate(pressures: np.ndarray, p_max: float) -> Tuple[np.ndarray, np.ndarra
     arr = np.asarray(pressures, dtype=float)
     if not np.all(np.isfinite(arr)):
         bad = int(np.flatnonzero(~np.isfinite(arr))[0])
-        raise CoordinationError(f'pressure[{bad}] = {arr[bad]!r} is not finite')
+        raise CoordinationError(f'pressure[{bad}] = {float(arr[bad])!r} is not finite')
     clipped = np.clip(arr, 0.0, p_max)
     return clipped, clipped != arr

@@ -311,6 +311,8 @@ class Pid:
         else:
             return candidate
         t_t = g.effective_tracking_time()
+        if not math.isfinite(t_t):
+            return candidate      # Ki so small that Kp/Ki overflows: no tracking to do
         # Convex combination of the plain integral and the one that puts u_unsat on the
         # limit (weights Tt and dt), so u_unsat stays on the saturated side and the implicit
         # equation holds exactly; Tt == 0 gives the limit itself.

@@ -150,7 +150,7 @@ def test_targets_outside_range_clamped_and_flagged():
 
 
 def _closed_loop(c, m, target, steps, plant_gain=1.0, dt=0.005, lag=0.05):
-    """A first-order plant whose equilibrium is plant_gain * (ideal angle of Ar)."""
+    """Close the loop on a first-order plant settling at plant_gain * (ideal angle of Ar)."""
     theta = 0.0
     for i in range(steps):
         t = i * dt
@@ -175,7 +175,7 @@ def test_feedback_modes_remove_a_plant_gain_error(mode):
 
 
 def test_feedback_as_written_holds_the_operating_point_in_the_integrator():
-    """Paper eq. 6-7: at zero error u = PID(0) must be the integral, here ~ the target."""
+    """Check eq. 6-7 as written: at zero error u = PID(0) is the integral, ~ the target."""
     m = model('one_dof')
     c = ArAcController(m, ControllerConfig(mode='feedback'))
     _closed_loop(c, m, -30 * DEG, 4000)
@@ -249,10 +249,10 @@ def test_mode_change_is_validated():
 
 
 @pytest.mark.parametrize('kwargs, words', [
-    (dict(stale_timeout=0.0), 'stale_timeout = 0.0 s must be > 0'),
-    (dict(stale_policy='panic'), "stale_policy = 'panic'"),
-    (dict(antiwindup='magic'), "antiwindup = 'magic'"),
-    (dict(d_filter_tau=-1.0), 'd_filter_tau = -1.0'),
+    ({'stale_timeout': 0.0}, 'stale_timeout = 0.0 s must be > 0'),
+    ({'stale_policy': 'panic'}, "stale_policy = 'panic'"),
+    ({'antiwindup': 'magic'}, "antiwindup = 'magic'"),
+    ({'d_filter_tau': -1.0}, 'd_filter_tau = -1.0'),
 ])
 def test_config_refusals(kwargs, words):
     with pytest.raises(ValueError, match=words):

@@ -3,7 +3,7 @@
 import math
 
 from agonist_ros.core.coordination import (
-    AR_FLOOR, ar_ac_from_pressures, ar_to_theta, CoordinationError, pressures_from_ar_ac,
+    ar_ac_from_pressures, AR_FLOOR, ar_to_theta, CoordinationError, pressures_from_ar_ac,
     saturate, solve_tendon_group, theta_to_ar, u_to_ar)
 from hypothesis import given, strategies as st
 import numpy as np

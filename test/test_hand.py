@@ -41,10 +41,9 @@ def base():
     return dict(params('index_finger'))
 
 
-def edit(**changes):
+def edit(changes):
     p = base()
-    for k, v in changes.items():
-        key = k.replace('__', '.')
+    for key, v in changes.items():
         if v is None:
             p.pop(key, None)
         else:
@@ -53,36 +52,36 @@ def edit(**changes):
 
 
 @pytest.mark.parametrize('changes, words', [
-    (dict(joint__dip__flexor='p9'), "joint.dip.flexor = 'p9' is not an actuator"),
-    (dict(joint__pip__flexor='p1'), "'p1' is already the flexor of joint 'dip'"),
-    (dict(joint__dip__flexor='pe'), 'flexor and extensor are the same actuator'),
-    (dict(joint__dip__ac=0.1), 'needs exactly one joint with joint.<j>.ac'),
-    (dict(joint__mp__ac=None), "got none"),
-    (dict(joint__mp__ac=0.0), 'joint.mp.ac = 0.0 MPa must be within (0, p_max = 0.2]'),
-    (dict(joint__mp__ac=0.25), 'joint.mp.ac = 0.25 MPa must be within'),
-    (dict(joint__dip__theta_min=0.0), 'joint.dip: theta_min = 0.0 must be < theta_max = 0.0'),
-    (dict(joint__dip__theta_max=math.nan), 'joint.dip.theta_max = nan must be finite'),
-    (dict(joint__mp__delay=-0.5), 'joint.mp.delay = -0.5 s must be >= 0'),
-    (dict(gains__mp__p=-1.0), 'gains.mp.p = -1.0 must be >= 0'),
-    (dict(gains__mp__q=1.0), "unknown gain 'q'"),
-    (dict(joint__dip__stiffness=1.0), "unknown joint key 'stiffness'"),
-    (dict(joint__thumb__ac=0.1), "unknown joint 'thumb'"),
-    (dict(joint__pip__flexor=None), 'joint.pip.flexor is missing'),
-    (dict(actuators=['p1', 'p2', 'p3f', 'pe', 'spare']), "actuator 'spare' is not used"),
-    (dict(actuators=['p1', 'p1', 'p3f', 'pe']), "'p1' is listed twice"),
-    (dict(joints=[]), 'at least one'),
-    (dict(joints='dip'), 'must be a list'),
-    (dict(joints=['dip', 'pip', 'm p']), "'m p' is not a valid name"),
-    (dict(p_max=0.3), 'p_max = 0.3 MPa must be within (0, 0.2]'),
-    (dict(joint__mp__theta_min='low'), "joint.mp.theta_min = 'low' must be a number"),
+    ({'joint.dip.flexor': 'p9'}, "joint.dip.flexor = 'p9' is not an actuator"),
+    ({'joint.pip.flexor': 'p1'}, "'p1' is already the flexor of joint 'dip'"),
+    ({'joint.dip.flexor': 'pe'}, 'flexor and extensor are the same actuator'),
+    ({'joint.dip.ac': 0.1}, 'needs exactly one joint with joint.<j>.ac'),
+    ({'joint.mp.ac': None}, 'got none'),
+    ({'joint.mp.ac': 0.0}, 'joint.mp.ac = 0.0 MPa must be within (0, p_max = 0.2]'),
+    ({'joint.mp.ac': 0.25}, 'joint.mp.ac = 0.25 MPa must be within'),
+    ({'joint.dip.theta_min': 0.0}, 'joint.dip: theta_min = 0.0 must be < theta_max = 0.0'),
+    ({'joint.dip.theta_max': math.nan}, 'joint.dip.theta_max = nan must be finite'),
+    ({'joint.mp.delay': -0.5}, 'joint.mp.delay = -0.5 s must be >= 0'),
+    ({'gains.mp.p': -1.0}, 'gains.mp.p = -1.0 must be >= 0'),
+    ({'gains.mp.q': 1.0}, "unknown gain 'q'"),
+    ({'joint.dip.stiffness': 1.0}, "unknown joint key 'stiffness'"),
+    ({'joint.thumb.ac': 0.1}, "unknown joint 'thumb'"),
+    ({'joint.pip.flexor': None}, 'joint.pip.flexor is missing'),
+    ({'actuators': ['p1', 'p2', 'p3f', 'pe', 'spare']}, "actuator 'spare' is not used"),
+    ({'actuators': ['p1', 'p1', 'p3f', 'pe']}, "'p1' is listed twice"),
+    ({'joints': []}, 'at least one'),
+    ({'joints': 'dip'}, 'must be a list'),
+    ({'joints': ['dip', 'pip', 'm p']}, "'m p' is not a valid name"),
+    ({'p_max': 0.3}, 'p_max = 0.3 MPa must be within (0, 0.2]'),
+    ({'joint.mp.theta_min': 'low'}, "joint.mp.theta_min = 'low' must be a number"),
 ])
 def test_inconsistent_topologies_are_refused(changes, words):
     with pytest.raises(TopologyError, match=re.escape(words)):
-        HandModel.from_parameters(edit(**changes))
+        HandModel.from_parameters(edit(changes))
 
 
 def test_flexor_of_one_joint_cannot_be_extensor_of_another():
-    p = edit(joint__dip__extensor='p2')
+    p = edit({'joint.dip.extensor': 'p2'})
     p['joint.dip.ac'] = 0.1  # a lone group of its own, so only the cross-role rule is broken
     with pytest.raises(TopologyError, match="'p2' is the flexor of joint 'pip' and the extensor"):
         HandModel.from_parameters(p)

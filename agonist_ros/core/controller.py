@@ -243,7 +243,8 @@ class ArAcController:
         bad = ~np.isfinite(arr)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise ControllerError(f'{name}[{self._model.joints[k]}] = {float(arr[k])!r} is not finite')
+            raise ControllerError(
+                f'{name}[{self._model.joints[k]}] = {float(arr[k])!r} is not finite')
         return arr
 
     def _active(self, t: float) -> np.ndarray:

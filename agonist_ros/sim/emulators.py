@@ -1,0 +1,204 @@
+"""
+Device side of the wire protocols, for simulation and tests (no rclpy).
+
+* :class:`RegulatorEmulator` sits on a python-can bus as the pressure regulators do: it
+  decodes the ``raw`` setpoint frames (docs/can_protocol.md) and can answer with feedback
+  frames.
+* :class:`GloveEmulator` sends the glove stream (docs/sensor_stream.md) the way the glove
+  PC's exporter does.
+
+Both speak the real wire formats through the same codecs the drivers use, so a simulated
+trial exercises the real driver and bridge code.
+"""
+
+import math
+import threading
+import time
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
+
+from agonist_ros.devices.can_valves import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
+from agonist_ros.devices.glove_stream import GloveSender, SEQ_MOD, UNIT_CODES
+import can
+import numpy as np
+
+
+class _RegulatorListener(can.Listener):
+
+    def __init__(self, owner: 'RegulatorEmulator') -> None:
+        self._owner = owner
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._owner._on_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self._owner._on_error(exc)
+
+
+class RegulatorEmulator:
+    """
+    The regulator boards on a CAN bus: latest commanded pressures, optional feedback.
+
+    ``bus_or_config`` is either an open ``can.BusABC`` (not owned: the caller shuts it down)
+    or a mapping of :func:`can.Bus` keyword arguments (``{'interface': 'virtual',
+    'channel': 'x'}``; owned and shut down by :meth:`close`). Before the first frame the
+    commanded pressures are 0.0 (regulators vent at power-up). ``clock`` stamps frames.
+    """
+
+    def __init__(self, bus_or_config: Union[can.BusABC, Mapping[str, Any]],
+                 layout: RawLayout, n_channels: int, *, notifier_timeout: float = 0.1,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.codec = RawCodec(layout, n_channels)
+        self.layout = layout
+        self.n_channels = self.codec.n_channels
+        if isinstance(bus_or_config, can.BusABC):
+            self.bus, self._owns_bus = bus_or_config, False
+        elif isinstance(bus_or_config, Mapping):
+            self.bus, self._owns_bus = can.Bus(**dict(bus_or_config)), True
+        else:
+            raise ValueError('bus_or_config must be a can.BusABC or a mapping of can.Bus '
+                             f'arguments, got {type(bus_or_config).__name__}')
+        self._clock = clock
+        self._cond = threading.Condition()
+        self._commanded = np.zeros(self.n_channels)
+        self._last_frame_time: Optional[float] = None
+        self._frames = 0
+        self._frames_by_index = [0] * self.codec.n_frames
+        self._malformed = 0
+        self._foreign = 0
+        self._errors = 0
+        self._last_error = ''
+        self._wake = threading.Event()
+        self._timeout = notifier_timeout
+        self._notifier = can.Notifier(self.bus, [_RegulatorListener(self)],
+                                      timeout=notifier_timeout)
+
+    # -- receive side ------------------------------------------------------------------------
+    def _on_frame(self, msg: can.Message) -> None:
+        try:
+            frame = self.codec.decode_command(msg)
+        except ProtocolError as exc:
+            with self._cond:
+                if exc.kind == KIND_UNKNOWN_ID:
+                    self._foreign += 1
+                else:
+                    self._malformed += 1
+                    self._last_error = str(exc)
+            return
+        stamp = self._clock()
+        with self._cond:
+            for actuator, value in frame.channels:
+                self._commanded[actuator] = value
+            self._last_frame_time = stamp
+            self._frames += 1
+            self._frames_by_index[frame.frame_index] += 1
+            self._cond.notify_all()
+
+    def _on_error(self, exc: Exception) -> None:
+        with self._cond:
+            self._errors += 1
+            self._last_error = f'receive failed: {type(exc).__name__}: {exc}'
+        self._wake.wait(self._timeout)
+
+    def commanded(self) -> Tuple[np.ndarray, Optional[float]]:
+        """(copy of the latest commanded pressures in MPa, clock time of the last frame)."""
+        with self._cond:
+            return self._commanded.copy(), self._last_frame_time
+
+    def stats(self) -> Dict[str, Any]:
+        """Frame counters: ``frames``, ``frames_by_index``, ``malformed``, ``foreign``, ..."""
+        with self._cond:
+            return {'frames': self._frames, 'frames_by_index': list(self._frames_by_index),
+                    'malformed': self._malformed, 'foreign': self._foreign,
+                    'receive_errors': self._errors, 'last_error': self._last_error,
+                    'last_frame_time': self._last_frame_time}
+
+    def wait_for_frames(self, count: int, timeout: float) -> bool:
+        """Block until at least ``count`` good frames arrived in total, or ``timeout`` s."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._frames >= count, timeout=timeout)
+
+    # -- send side ---------------------------------------------------------------------------
+    def send_feedback(self, actual_pressures: Sequence[float]) -> None:
+        """
+        Report measured pressures (MPa) as feedback frames.
+
+        Values are clamped into the encodable ``[0, full_scale]`` like a saturating sensor;
+        NaN/Inf raise ``ValueError``. ``can.CanError`` from the bus propagates.
+        """
+        p = np.asarray(actual_pressures, dtype=float)
+        if p.shape != (self.n_channels,):
+            raise ValueError(f'expected {self.n_channels} pressures, got shape {p.shape}')
+        if not np.isfinite(p).all():
+            i = int(np.flatnonzero(~np.isfinite(p))[0])
+            raise ValueError(f'actual_pressures[{i}] = {p[i]} is not finite')
+        p = np.clip(p, 0.0, self.layout.full_scale_mpa)
+        for msg in self.codec.encode_feedback(p):
+            self.bus.send(msg, timeout=0.1)
+
+    def close(self) -> None:
+        """Stop listening; shut the bus down if this emulator opened it."""
+        self._wake.set()
+        self._notifier.stop(timeout=self._timeout * 5 + 1.0)
+        if self._owns_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> 'RegulatorEmulator':
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+
+class GloveEmulator:
+    """
+    The glove PC's exporter: sends joint angles (given in rad) with sequence and time.
+
+    With ``unit='deg'`` the angles are converted and sent in degrees (the receiver converts
+    back). ``clock`` gives the device timestamp when :meth:`send_angles` is not given one.
+    """
+
+    def __init__(self, host: str, port: int, n_channels: int, *, unit: str = 'rad',
+                 start_sequence: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
+        if unit not in UNIT_CODES:
+            raise ValueError(f'unit must be one of {sorted(UNIT_CODES)}, got {unit!r}')
+        if isinstance(n_channels, bool) or not isinstance(n_channels, int) or n_channels < 1:
+            raise ValueError(f'n_channels must be an integer >= 1, got {n_channels!r}')
+        self.sender = GloveSender(host, port)
+        self.n_channels = n_channels
+        self.unit = unit
+        self._clock = clock
+        self.restart(start_sequence)
+
+    @property
+    def next_sequence(self) -> int:
+        """Sequence number the next packet will carry."""
+        return self._seq
+
+    def restart(self, sequence: int = 0) -> None:
+        """Simulate a sender restart: continue from ``sequence`` (mod 2**32)."""
+        self._seq = int(sequence) % SEQ_MOD
+
+    def send_angles(self, angles_rad: Sequence[float],
+                    device_time: Optional[float] = None) -> int:
+        """Send one packet; returns the sequence number used."""
+        a = np.asarray(angles_rad, dtype=float)
+        if a.shape != (self.n_channels,):
+            raise ValueError(f'expected {self.n_channels} angles, got shape {a.shape}')
+        values = np.rad2deg(a) if self.unit == 'deg' else a
+        t = self._clock() if device_time is None else float(device_time)
+        if not math.isfinite(t):
+            raise ValueError(f'device_time must be finite, got {t}')
+        seq = self._seq
+        self.sender.send(seq, t, values.tolist(), self.unit)
+        self._seq = (seq + 1) % SEQ_MOD
+        return seq
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.sender.close()
+
+    def __enter__(self) -> 'GloveEmulator':
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()

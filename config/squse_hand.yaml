@@ -69,6 +69,7 @@ ar_ac_controller:
     joint.index_dip.theta_min: -1.5707963267948966
     joint.index_dip.theta_max: 0.0
     joint.index_dip.delay: 0.0
+    joint.index_dip.target: -0.4363323129985824   # -25 deg (example posture)
     gains.index_dip.p: 0.51
     gains.index_dip.i: 1.85
     gains.index_dip.d: 0.03
@@ -78,6 +79,7 @@ ar_ac_controller:
     joint.index_pip.theta_min: -1.5707963267948966
     joint.index_pip.theta_max: 0.0
     joint.index_pip.delay: 0.0
+    joint.index_pip.target: -0.5235987755982988   # -30 deg (example posture)
     gains.index_pip.p: 0.51
     gains.index_pip.i: 1.85
     gains.index_pip.d: 0.03
@@ -88,6 +90,7 @@ ar_ac_controller:
     joint.index_mp.theta_max: 0.0
     joint.index_mp.ac: 0.2
     joint.index_mp.delay: 0.5
+    joint.index_mp.target: -0.6981317007977318   # -40 deg (example posture)
     gains.index_mp.p: 0.51
     gains.index_mp.i: 1.85
     gains.index_mp.d: 0.03
@@ -97,6 +100,7 @@ ar_ac_controller:
     joint.middle_dip.theta_min: -1.5707963267948966
     joint.middle_dip.theta_max: 0.0
     joint.middle_dip.delay: 0.0
+    joint.middle_dip.target: -0.4363323129985824   # -25 deg (example posture)
     gains.middle_dip.p: 0.51
     gains.middle_dip.i: 1.85
     gains.middle_dip.d: 0.03
@@ -106,6 +110,7 @@ ar_ac_controller:
     joint.middle_pip.theta_min: -1.5707963267948966
     joint.middle_pip.theta_max: 0.0
     joint.middle_pip.delay: 0.0
+    joint.middle_pip.target: -0.5235987755982988   # -30 deg (example posture)
     gains.middle_pip.p: 0.51
     gains.middle_pip.i: 1.85
     gains.middle_pip.d: 0.03
@@ -116,6 +121,7 @@ ar_ac_controller:
     joint.middle_mp.theta_max: 0.0
     joint.middle_mp.ac: 0.2
     joint.middle_mp.delay: 0.5
+    joint.middle_mp.target: -0.6981317007977318   # -40 deg (example posture)
     gains.middle_mp.p: 0.51
     gains.middle_mp.i: 1.85
     gains.middle_mp.d: 0.03
@@ -125,6 +131,7 @@ ar_ac_controller:
     joint.ring_dip.theta_min: -1.5707963267948966
     joint.ring_dip.theta_max: 0.0
     joint.ring_dip.delay: 0.0
+    joint.ring_dip.target: -0.4363323129985824   # -25 deg (example posture)
     gains.ring_dip.p: 0.51
     gains.ring_dip.i: 1.85
     gains.ring_dip.d: 0.03
@@ -134,6 +141,7 @@ ar_ac_controller:
     joint.ring_pip.theta_min: -1.5707963267948966
     joint.ring_pip.theta_max: 0.0
     joint.ring_pip.delay: 0.0
+    joint.ring_pip.target: -0.5235987755982988   # -30 deg (example posture)
     gains.ring_pip.p: 0.51
     gains.ring_pip.i: 1.85
     gains.ring_pip.d: 0.03
@@ -144,6 +152,7 @@ ar_ac_controller:
     joint.ring_mp.theta_max: 0.0
     joint.ring_mp.ac: 0.2
     joint.ring_mp.delay: 0.5
+    joint.ring_mp.target: -0.6981317007977318   # -40 deg (example posture)
     gains.ring_mp.p: 0.51
     gains.ring_mp.i: 1.85
     gains.ring_mp.d: 0.03
@@ -153,6 +162,7 @@ ar_ac_controller:
     joint.little_pip.theta_min: -1.5707963267948966
     joint.little_pip.theta_max: 0.0
     joint.little_pip.delay: 0.0
+    joint.little_pip.target: -0.5235987755982988   # -30 deg (example posture)
     gains.little_pip.p: 0.51
     gains.little_pip.i: 1.85
     gains.little_pip.d: 0.03
@@ -163,6 +173,7 @@ ar_ac_controller:
     joint.little_mp.theta_max: 0.0
     joint.little_mp.ac: 0.2
     joint.little_mp.delay: 0.5
+    joint.little_mp.target: -0.6981317007977318   # -40 deg (example posture)
     gains.little_mp.p: 0.51
     gains.little_mp.i: 1.85
     gains.little_mp.d: 0.03
@@ -172,6 +183,7 @@ ar_ac_controller:
     joint.thumb_ip.theta_min: -1.5707963267948966
     joint.thumb_ip.theta_max: 0.0
     joint.thumb_ip.delay: 0.0
+    joint.thumb_ip.target: -0.3490658503988659   # -20 deg (example posture)
     gains.thumb_ip.p: 0.51
     gains.thumb_ip.i: 1.85
     gains.thumb_ip.d: 0.03
@@ -181,6 +193,7 @@ ar_ac_controller:
     joint.thumb_mp.theta_min: -1.5707963267948966
     joint.thumb_mp.theta_max: 0.0
     joint.thumb_mp.delay: 0.0
+    joint.thumb_mp.target: -0.3490658503988659   # -20 deg (example posture)
     gains.thumb_mp.p: 0.51
     gains.thumb_mp.i: 1.85
     gains.thumb_mp.d: 0.03
@@ -191,6 +204,7 @@ ar_ac_controller:
     joint.thumb_cmc.theta_max: 0.0
     joint.thumb_cmc.ac: 0.2
     joint.thumb_cmc.delay: 0.0
+    joint.thumb_cmc.target: -0.3490658503988659   # -20 deg (example posture)
     gains.thumb_cmc.p: 0.51
     gains.thumb_cmc.i: 1.85
     gains.thumb_cmc.d: 0.03
@@ -201,6 +215,7 @@ ar_ac_controller:
     joint.thumb_cmc_rot.theta_max: 0.7853981633974483
     joint.thumb_cmc_rot.ac: 0.15
     joint.thumb_cmc_rot.delay: 0.0
+    joint.thumb_cmc_rot.target: 0.17453292519943295   # 10 deg (example posture)
     gains.thumb_cmc_rot.p: 0.51
     gains.thumb_cmc_rot.i: 1.85
     gains.thumb_cmc_rot.d: 0.03
@@ -211,6 +226,7 @@ ar_ac_controller:
     joint.wrist_flex.theta_max: 1.0471975511965976
     joint.wrist_flex.ac: 0.15
     joint.wrist_flex.delay: 0.0
+    joint.wrist_flex.target: 0.0   # 0 deg (example posture)
     gains.wrist_flex.p: 0.51
     gains.wrist_flex.i: 1.85
     gains.wrist_flex.d: 0.03
@@ -221,6 +237,7 @@ ar_ac_controller:
     joint.wrist_dev.theta_max: 0.5235987755982988
     joint.wrist_dev.ac: 0.15
     joint.wrist_dev.delay: 0.0
+    joint.wrist_dev.target: 0.0   # 0 deg (example posture)
     gains.wrist_dev.p: 0.51
     gains.wrist_dev.i: 1.85
     gains.wrist_dev.d: 0.03

@@ -1,8 +1,56 @@
-"""Test-session setup: an isolated ROS graph per run (own ROS_DOMAIN_ID, localhost only)."""
+"""Test-session setup: an isolated ROS graph per run, and the colcon-built package."""
 
+import ast
 import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import pytest
 
 # Set before anything initialises rclpy, so no run ever sees another run's nodes.
 os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('MPLBACKEND', 'Agg')
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def executables():
+    """Return the console scripts declared in setup.py (name -> module:function)."""
+    tree = ast.parse((REPO / 'setup.py').read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and node.targets[0].id == 'EXECUTABLES':
+            return ast.literal_eval(node.value)
+    raise AssertionError('setup.py has no EXECUTABLES dict')
+
+
+@pytest.fixture(scope='session')
+def colcon_install(tmp_path_factory):
+    """Build the package with colcon into a temporary workspace, as the lab PC does.
+
+    Returns the install prefix of the package (``<ws>/install/agonist_ros``).
+    """
+    ws = tmp_path_factory.mktemp('colcon_ws')
+    colcon = shutil.which('colcon', path=str(pathlib.Path(sys.executable).parent))
+    assert colcon, 'colcon is not installed in the venv (see requirements.txt)'
+    proc = subprocess.run(
+        [colcon, 'build', '--paths', str(REPO), '--build-base', str(ws / 'build'),
+         '--install-base', str(ws / 'install'), '--event-handlers', 'console_direct-'],
+        cwd=ws, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f'colcon build failed:\n{proc.stdout}\n{proc.stderr}'
+    return ws / 'install' / 'agonist_ros'
+
+
+@pytest.fixture(scope='session')
+def installed_env(colcon_install):
+    """Environment of a shell that sourced install/setup.bash (what `ros2 run` sees)."""
+    env = dict(os.environ)
+    site = next((colcon_install / 'lib').glob('python3*/site-packages'))
+    env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(site), env.get('PYTHONPATH')]))
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(
+        filter(None, [str(colcon_install), env.get('AMENT_PREFIX_PATH')]))
+    env['PATH'] = os.pathsep.join([str(pathlib.Path(sys.executable).parent), env['PATH']])
+    env['PYTHONUNBUFFERED'] = '1'
+    return env

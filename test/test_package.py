@@ -1,0 +1,59 @@
+"""The package as the lab PC builds it: colcon install layout and runnable executables."""
+
+import os
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+from conftest import executables, REPO
+import pytest
+
+SHIPPED_CONFIGS = {'one_dof.yaml', 'index_finger.yaml', 'squse_hand.yaml'}
+
+
+def test_package_xml_declares_runtime_and_test_dependencies():
+    root = ET.parse(REPO / 'package.xml').getroot()
+    assert root.get('format') == '3'
+    assert root.findtext('name') == 'agonist_ros'
+    exec_deps = {e.text for e in root.findall('exec_depend')}
+    assert {'rclpy', 'sensor_msgs', 'std_msgs', 'diagnostic_msgs', 'std_srvs',
+            'python3-numpy', 'python3-can'} <= exec_deps
+    test_deps = {e.text for e in root.findall('test_depend')}
+    assert {'ament_flake8', 'ament_pep257', 'python3-pytest'} <= test_deps
+    assert root.find('export/build_type').text == 'ament_python'
+
+
+def test_installed_layout(colcon_install):
+    share = colcon_install / 'share'
+    assert (share / 'ament_index/resource_index/packages/agonist_ros').is_file()
+    assert (share / 'agonist_ros/package.xml').is_file()
+    configs = {p.name for p in (share / 'agonist_ros/config').glob('*.yaml')}
+    assert SHIPPED_CONFIGS <= configs
+    launches = {p.name for p in (REPO / 'launch').glob('*.launch.py')}
+    installed = {p.name for p in (share / 'agonist_ros/launch').glob('*.launch.py')}
+    assert launches == installed
+    lib = colcon_install / 'lib/agonist_ros'
+    for name in executables():
+        exe = lib / name
+        assert exe.is_file() and os.access(exe, os.X_OK), f'{exe} missing or not executable'
+
+
+@pytest.mark.parametrize('name', sorted(executables()))
+def test_installed_executable_runs(colcon_install, installed_env, name):
+    """Start each installed executable directly, as `ros2 run agonist_ros <name>` does."""
+    exe = colcon_install / 'lib/agonist_ros' / name
+    proc = subprocess.run([str(exe), '--help'], env=installed_env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert 'usage' in proc.stdout.lower()
+
+
+def test_installed_configs_are_found_without_the_source_tree(colcon_install, installed_env):
+    """The installed core resolves config names to share/agonist_ros/config (not the repo)."""
+    code = ('from agonist_ros.core.params import config_path; '
+            'print(config_path("index_finger"))')
+    proc = subprocess.run([sys.executable, '-c', code], env=installed_env,
+                          capture_output=True, text=True, cwd=colcon_install, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == str(colcon_install / 'share/agonist_ros/config'
+                                      / 'index_finger.yaml')

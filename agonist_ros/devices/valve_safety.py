@@ -1,0 +1,214 @@
+"""
+Safety gate between pressure commands and the valves (pure; the valve_driver node wraps it).
+
+The gate is the only path from a command to the regulators. It refuses malformed commands
+whole (wrong length, NaN/Inf), clamps the rest into ``[0, p_max]``, falls back to the safe
+pressure when commands stop (watchdog) and latches a stop until ``reset()``. Time is always
+passed in (``now``, seconds of the caller's clock), so tests need no sleeps and
+``use_sim_time`` works. Whatever happens, :meth:`SafetyGate.output` returns finite values in
+``[0, p_max]``.
+"""
+
+from dataclasses import dataclass
+import enum
+import math
+from typing import Any, Sequence, Tuple
+
+from agonist_ros.devices.can_valves import DEFAULT_FULL_SCALE_MPA
+import numpy as np
+
+
+class GateState(enum.Enum):
+    """What :meth:`SafetyGate.output` is currently applying."""
+
+    WAITING = 'waiting'    # no valid command yet (or since reset): safe pressure
+    ACTIVE = 'active'      # the latest valid (clamped) command
+    WATCHDOG = 'watchdog'  # no valid command for command_timeout: safe pressure, latched
+    STOPPED = 'stopped'    # stop() called: safe pressure, latched until reset()
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Result of :meth:`SafetyGate.submit`."""
+
+    accepted: bool
+    reason: str
+    #: indices of channels that were clamped into [0, p_max] (empty if none, or refused)
+    clamped: Tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class GateCounters:
+    """Counters for diagnostics."""
+
+    accepted: int
+    refused: int
+    clamped_commands: int
+    clamped_channels: int
+    watchdog_trips: int
+    stops: int
+
+
+def _finite_number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f'{name} must be a number, got {value!r}')
+    if not math.isfinite(value):
+        raise ValueError(f'{name} must be finite, got {value!r}')
+    return float(value)
+
+
+class SafetyGate:
+    """
+    Validate, clamp and watchdog pressure commands for ``n_channels`` valves.
+
+    ``p_max`` (MPa) must satisfy ``0 < p_max <= full_scale`` (the encodable range),
+    ``safe_pressure`` must lie in ``[0, p_max]`` (0.0 = vent), ``command_timeout`` > 0 s.
+    The watchdog trips when ``now - t_last_valid >= command_timeout``.
+    """
+
+    def __init__(self, n_channels: int, p_max: float, safe_pressure: float = 0.0,
+                 command_timeout: float = 0.5,
+                 full_scale: float = DEFAULT_FULL_SCALE_MPA) -> None:
+        if isinstance(n_channels, bool) or not isinstance(n_channels, (int, np.integer)) \
+                or n_channels < 1:
+            raise ValueError(f'n_channels must be an integer >= 1, got {n_channels!r}')
+        full_scale = _finite_number('full_scale', full_scale)
+        if full_scale <= 0.0:
+            raise ValueError(f'full_scale must be > 0 MPa, got {full_scale}')
+        p_max = _finite_number('p_max', p_max)
+        if not 0.0 < p_max <= full_scale:
+            raise ValueError(f'p_max = {p_max} MPa is outside (0, {full_scale}] MPa '
+                             '(0 < p_max <= full scale)')
+        safe_pressure = _finite_number('safe_pressure', safe_pressure)
+        if not 0.0 <= safe_pressure <= p_max:
+            raise ValueError(f'safe_pressure = {safe_pressure} MPa is outside [0, {p_max}] MPa '
+                             '(0 <= safe_pressure <= p_max)')
+        command_timeout = _finite_number('command_timeout', command_timeout)
+        if command_timeout <= 0.0:
+            raise ValueError(f'command_timeout must be > 0 s, got {command_timeout}')
+        self.n_channels = int(n_channels)
+        self.p_max = p_max
+        self.safe_pressure = safe_pressure
+        self.command_timeout = command_timeout
+        self.full_scale = full_scale
+        self._safe = np.full(self.n_channels, safe_pressure)
+        self._command = self._safe.copy()
+        self._state = GateState.WAITING
+        self._reason = 'no command received yet'
+        self._t_last: float = math.nan
+        self._stop_reason = ''
+        self._accepted = 0
+        self._refused = 0
+        self._clamped_commands = 0
+        self._clamped_channels = 0
+        self._trips = 0
+        self._stops = 0
+
+    # -- inputs ------------------------------------------------------------------------------
+    def submit(self, now: float, values: Sequence[float]) -> Verdict:
+        """Offer a command at time ``now``; refused whole if malformed, else clamped and used."""
+        now = _finite_number('now', now)
+        self._update(now)
+        if self._state is GateState.STOPPED:
+            return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
+        try:
+            v = np.asarray(values, dtype=float)
+        except (TypeError, ValueError) as exc:
+            return self._refuse(f'command is not a list of numbers: {exc}')
+        if v.ndim != 1 or v.shape[0] != self.n_channels:
+            got = v.shape[0] if v.ndim == 1 else f'shape {v.shape}'
+            return self._refuse(f'expected {self.n_channels} values, got {got}')
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            i = int(bad[0])
+            more = f' (and {bad.size - 1} more)' if bad.size > 1 else ''
+            return self._refuse(f'value[{i}] = {v[i]} is not finite{more}')
+        clamped_v = np.clip(v, 0.0, self.p_max)
+        clamped = tuple(int(i) for i in np.flatnonzero(clamped_v != v))
+        self._command = clamped_v
+        self._t_last = now
+        self._accepted += 1
+        if self._state is not GateState.ACTIVE:
+            self._reason = 'commands flowing'
+        self._state = GateState.ACTIVE
+        if clamped:
+            self._clamped_commands += 1
+            self._clamped_channels += len(clamped)
+            detail = ', '.join(f'[{i}]={v[i]:g}' for i in clamped)
+            return Verdict(True, f'clamped {detail} into [0, {self.p_max}] MPa', clamped)
+        return Verdict(True, 'ok')
+
+    def stop(self, reason: str = 'stop requested') -> None:
+        """Command the safe pressure and latch until :meth:`reset`."""
+        if self._state is not GateState.STOPPED:
+            self._stops += 1
+        self._state = GateState.STOPPED
+        self._stop_reason = str(reason) or 'stop requested'
+        self._reason = f'stopped: {self._stop_reason}'
+        self._command = self._safe.copy()
+
+    def reset(self) -> None:
+        """Release a stop (or a watchdog latch): back to WAITING until a new valid command."""
+        self._state = GateState.WAITING
+        self._reason = 'reset; waiting for a command'
+        self._stop_reason = ''
+        self._command = self._safe.copy()
+        self._t_last = math.nan
+
+    # -- output ------------------------------------------------------------------------------
+    def output(self, now: float) -> Tuple[np.ndarray, GateState]:
+        """Pressures to apply at time ``now`` (a fresh array, finite, in [0, p_max])."""
+        now = _finite_number('now', now)
+        self._update(now)
+        if self._state is GateState.ACTIVE:
+            out = self._command.copy()
+        else:
+            out = self._safe.copy()
+        # Belt and braces: never let anything outside [0, p_max] through.
+        np.clip(np.nan_to_num(out, nan=self.safe_pressure, posinf=self.safe_pressure,
+                              neginf=self.safe_pressure), 0.0, self.p_max, out=out)
+        return out, self._state
+
+    @property
+    def state(self) -> GateState:
+        """State as of the last submit/output call."""
+        return self._state
+
+    @property
+    def reason(self) -> str:
+        """Human-readable reason for the current state (for diagnostics)."""
+        return self._reason
+
+    @property
+    def last_valid_time(self) -> float:
+        """Time of the last accepted command (NaN if none since construction/reset)."""
+        return self._t_last
+
+    @property
+    def counters(self) -> GateCounters:
+        """Counters since construction."""
+        return GateCounters(accepted=self._accepted, refused=self._refused,
+                            clamped_commands=self._clamped_commands,
+                            clamped_channels=self._clamped_channels,
+                            watchdog_trips=self._trips, stops=self._stops)
+
+    # -- internals ---------------------------------------------------------------------------
+    def _refuse(self, reason: str) -> Verdict:
+        self._refused += 1
+        return Verdict(False, reason)
+
+    def _update(self, now: float) -> None:
+        if self._state is not GateState.ACTIVE:
+            return
+        if now < self._t_last:
+            # The clock jumped back (e.g. sim time restarted): restart the timeout window from
+            # here rather than waiting for the old stamp to come round again.
+            self._t_last = now
+            return
+        elapsed = now - self._t_last
+        if elapsed >= self.command_timeout:
+            self._state = GateState.WATCHDOG
+            self._trips += 1
+            self._reason = (f'watchdog: no valid command for {elapsed:.3f} s '
+                            f'(timeout {self.command_timeout} s)')
+            self._command = self._safe.copy()

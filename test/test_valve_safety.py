@@ -1,0 +1,230 @@
+"""SafetyGate: refusal, clamping, watchdog, stop/reset latch; output bounds as a property."""
+
+import math
+
+from agonist_ros.devices.valve_safety import GateState, SafetyGate
+from hypothesis import given, settings
+from hypothesis import strategies as st
+import numpy as np
+import pytest
+
+P_MAX = 0.2
+TIMEOUT = 0.5
+
+
+@pytest.fixture
+def gate():
+    return SafetyGate(4, P_MAX, safe_pressure=0.0, command_timeout=TIMEOUT)
+
+
+@pytest.mark.parametrize('kwargs, words', [
+    ({'n_channels': 0}, ['n_channels', '0']),
+    ({'p_max': 0.0}, ['p_max', '0.0', '(0, 0.2]']),
+    ({'p_max': 0.25}, ['p_max', '0.25', '(0, 0.2]']),
+    ({'p_max': math.nan}, ['p_max', 'nan']),
+    ({'safe_pressure': -0.01}, ['safe_pressure', '-0.01', '[0, 0.2]']),
+    ({'safe_pressure': 0.21}, ['safe_pressure', '0.21']),
+    ({'command_timeout': 0.0}, ['command_timeout', '0.0', '> 0']),
+    ({'command_timeout': math.inf}, ['command_timeout', 'inf']),
+    ({'p_max': 0.3, 'full_scale': 0.25}, ['p_max', '0.3', '(0, 0.25]']),
+])
+def test_validation_names_value_and_rule(kwargs, words):
+    args = {'n_channels': 4, 'p_max': P_MAX, 'safe_pressure': 0.0, 'command_timeout': 0.5}
+    args.update(kwargs)
+    with pytest.raises(ValueError) as err:
+        SafetyGate(**args)
+    for word in words:
+        assert word in str(err.value)
+
+
+def test_p_max_may_equal_full_scale_and_safe_may_equal_p_max():
+    gate = SafetyGate(2, 0.5, safe_pressure=0.5, command_timeout=1.0, full_scale=0.5)
+    out, state = gate.output(0.0)
+    assert state is GateState.WAITING and out.tolist() == [0.5, 0.5]
+
+
+def test_waiting_outputs_safe_pressure():
+    gate = SafetyGate(3, P_MAX, safe_pressure=0.01, command_timeout=TIMEOUT)
+    out, state = gate.output(100.0)
+    assert state is GateState.WAITING
+    assert out.tolist() == [0.01] * 3
+
+
+def test_valid_command_passes(gate):
+    verdict = gate.submit(1.0, [0.0, 0.05, 0.1, 0.2])
+    assert verdict.accepted and verdict.reason == 'ok' and verdict.clamped == ()
+    out, state = gate.output(1.1)
+    assert state is GateState.ACTIVE
+    assert out.tolist() == [0.0, 0.05, 0.1, 0.2]
+
+
+@pytest.mark.parametrize('bad, words', [
+    ([0.1, math.nan, 0.1, 0.1], ['value[1]', 'nan', 'not finite']),
+    ([0.1, 0.1, math.inf, 0.1], ['value[2]', 'inf']),
+    ([-math.inf, 0.1, 0.1, 0.1], ['value[0]', '-inf']),
+    ([math.nan, math.nan, 0.1, 0.1], ['value[0]', '1 more']),
+    ([0.1, 0.1, 0.1], ['expected 4', 'got 3']),
+    ([0.1] * 5, ['expected 4', 'got 5']),
+    ([], ['expected 4', 'got 0']),
+    ([[0.1, 0.1], [0.1, 0.1]], ['expected 4', 'shape (2, 2)']),
+    (['a', 'b', 'c', 'd'], ['not a list of numbers']),
+])
+def test_malformed_command_refused_whole_previous_output_stays(gate, bad, words):
+    assert gate.submit(0.0, [0.1, 0.1, 0.1, 0.1]).accepted
+    verdict = gate.submit(0.1, bad)
+    assert not verdict.accepted
+    for word in words:
+        assert word in verdict.reason
+    out, state = gate.output(0.2)
+    assert state is GateState.ACTIVE
+    assert out.tolist() == [0.1] * 4
+    assert gate.counters.refused == 1 and gate.counters.accepted == 1
+
+
+def test_refused_command_does_not_feed_the_watchdog(gate):
+    gate.submit(0.0, [0.1] * 4)
+    gate.submit(0.4, [math.nan] * 4)
+    _, state = gate.output(TIMEOUT)
+    assert state is GateState.WATCHDOG
+
+
+def test_refused_before_any_command_keeps_waiting(gate):
+    assert not gate.submit(0.0, [math.nan] * 4).accepted
+    out, state = gate.output(0.0)
+    assert state is GateState.WAITING and out.tolist() == [0.0] * 4
+
+
+def test_clamping_reports_channels(gate):
+    verdict = gate.submit(0.0, [-0.1, 0.1, 0.3, 1e9])
+    assert verdict.accepted
+    assert verdict.clamped == (0, 2, 3)
+    assert '[0]=-0.1' in verdict.reason and '[0, 0.2]' in verdict.reason
+    out, _ = gate.output(0.0)
+    assert out.tolist() == [0.0, 0.1, P_MAX, P_MAX]
+    counters = gate.counters
+    assert counters.clamped_commands == 1 and counters.clamped_channels == 3
+
+
+def test_watchdog_trips_exactly_at_the_timeout_and_clears_on_valid_command():
+    gate = SafetyGate(2, P_MAX, safe_pressure=0.02, command_timeout=0.25)
+    gate.submit(10.0, [0.1, 0.15])
+    out, state = gate.output(10.0 + 0.25 - 1e-9)
+    assert state is GateState.ACTIVE and out.tolist() == [0.1, 0.15]
+    out, state = gate.output(10.25)
+    assert state is GateState.WATCHDOG and out.tolist() == [0.02, 0.02]
+    assert 'watchdog' in gate.reason and '0.25' in gate.reason
+    assert gate.counters.watchdog_trips == 1
+    # latched: still safe, counted once
+    out, state = gate.output(11.0)
+    assert state is GateState.WATCHDOG and out.tolist() == [0.02, 0.02]
+    assert gate.counters.watchdog_trips == 1
+    # a refused command does not clear it
+    assert not gate.submit(11.1, [math.nan, 0.1]).accepted
+    assert gate.output(11.1)[1] is GateState.WATCHDOG
+    # a valid one does
+    assert gate.submit(11.2, [0.05, 0.06]).accepted
+    out, state = gate.output(11.2)
+    assert state is GateState.ACTIVE and out.tolist() == [0.05, 0.06]
+    # and the watchdog is re-armed from the new command
+    assert gate.output(11.2 + 0.25)[1] is GateState.WATCHDOG
+    assert gate.counters.watchdog_trips == 2
+
+
+def test_steady_commands_keep_the_watchdog_quiet(gate):
+    for k in range(100):
+        t = k * 0.1
+        assert gate.submit(t, [0.1] * 4).accepted
+        assert gate.output(t + 0.05)[1] is GateState.ACTIVE
+    assert gate.counters.watchdog_trips == 0
+
+
+def test_watchdog_trip_counted_when_a_late_command_arrives(gate):
+    gate.submit(0.0, [0.1] * 4)
+    assert gate.submit(5.0, [0.1] * 4).accepted  # the gap is recorded as a trip
+    assert gate.counters.watchdog_trips == 1
+    assert gate.output(5.0)[1] is GateState.ACTIVE
+
+
+def test_clock_jumping_back_restarts_the_timeout_window(gate):
+    gate.submit(1000.0, [0.1] * 4)
+    assert gate.output(5.0)[1] is GateState.ACTIVE       # sim time restarted
+    assert gate.output(5.0 + TIMEOUT)[1] is GateState.WATCHDOG
+
+
+def test_stop_latches_until_reset(gate):
+    gate.submit(0.0, [0.1] * 4)
+    gate.stop('operator pressed stop')
+    out, state = gate.output(0.1)
+    assert state is GateState.STOPPED and out.tolist() == [0.0] * 4
+    verdict = gate.submit(0.2, [0.1] * 4)
+    assert not verdict.accepted and 'operator pressed stop' in verdict.reason
+    assert 'reset' in verdict.reason
+    # latched: time passing does not release it, nor does the watchdog override it
+    assert gate.output(100.0)[1] is GateState.STOPPED
+    gate.reset()
+    out, state = gate.output(100.1)
+    assert state is GateState.WAITING and out.tolist() == [0.0] * 4  # old command gone
+    assert gate.submit(100.2, [0.15] * 4).accepted
+    out, state = gate.output(100.3)
+    assert state is GateState.ACTIVE and out.tolist() == [0.15] * 4
+    assert gate.counters.stops == 1
+
+
+def test_stop_from_waiting_and_double_stop(gate):
+    gate.stop('bus error')
+    gate.stop('again')
+    assert gate.counters.stops == 1
+    assert gate.output(0.0)[1] is GateState.STOPPED
+    assert 'again' in gate.reason
+
+
+def test_output_is_a_fresh_array(gate):
+    gate.submit(0.0, [0.1] * 4)
+    out, _ = gate.output(0.0)
+    out[:] = 99.0
+    assert gate.output(0.0)[0].tolist() == [0.1] * 4
+
+
+def test_non_finite_time_is_a_caller_bug(gate):
+    with pytest.raises(ValueError, match='now'):
+        gate.output(math.nan)
+    with pytest.raises(ValueError, match='now'):
+        gate.submit(math.inf, [0.0] * 4)
+
+
+_values = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, -0.0, P_MAX, P_MAX + 1e-12, -1e-300, 1e308, -1e308]))
+_ops = st.one_of(
+    st.tuples(st.just('submit'), st.floats(0.0, 0.6),
+              st.lists(_values, min_size=3, max_size=5)),
+    st.tuples(st.just('output'), st.floats(0.0, 0.6), st.none()),
+    st.tuples(st.just('stop'), st.just(0.0), st.none()),
+    st.tuples(st.just('reset'), st.just(0.0), st.none()),
+    st.tuples(st.just('jump_back'), st.floats(0.0, 50.0), st.none()),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(0.001, P_MAX), st.floats(0.0, 1.0), st.floats(0.01, 1.0),
+       st.lists(_ops, max_size=40))
+def test_output_always_finite_and_within_bounds(p_max, safe_frac, timeout, ops):
+    gate = SafetyGate(4, p_max, safe_pressure=safe_frac * p_max, command_timeout=timeout)
+    now = 0.0
+    for op, dt, values in ops:
+        if op == 'jump_back':
+            now = max(0.0, now - dt)
+        else:
+            now += dt
+        if op == 'submit':
+            gate.submit(now, values)
+        elif op == 'stop':
+            gate.stop('property test')
+        elif op == 'reset':
+            gate.reset()
+        out, state = gate.output(now)
+        assert out.shape == (4,)
+        assert np.isfinite(out).all()
+        assert (out >= 0.0).all() and (out <= p_max).all()
+        if state is not GateState.ACTIVE:
+            assert (out == gate.safe_pressure).all()

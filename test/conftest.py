@@ -28,7 +28,8 @@ def executables():
 
 @pytest.fixture(scope='session')
 def colcon_install(tmp_path_factory):
-    """Build the package with colcon into a temporary workspace, as the lab PC does.
+    """
+    Build the package with colcon into a temporary workspace, as the lab PC does.
 
     Returns the install prefix of the package (``<ws>/install/agonist_ros``).
     """

@@ -69,7 +69,8 @@ def test_ar_undefined_when_both_vented():
 
 
 def test_section_6_index_finger_by_hand():
-    """DIP -25, PIP -30, MP -40 deg in [-90, 0], Ac3 = 0.2 MPa, solved by hand (eq. 8-17).
+    """
+    DIP -25, PIP -30, MP -40 deg in [-90, 0], Ac3 = 0.2 MPa, solved by hand (eq. 8-17).
 
     Ar1 = 65/90, Ar2 = 60/90, Ar3 = 50/90; Pe = Ar3 Ac3 = 1/9; P3f = 0.2 - 1/9 = 0.8/9;
     Ac2 = Ar3/Ar2 Ac3 = 1/6; P2 = (1 - Ar2) Ac2 = 1/18; Ac1 = Ar3/Ar1 Ac3 = 2/13;

@@ -1,4 +1,5 @@
-"""ArAcController: targets + measurements -> pressures per actuator (paper sections 3.3-3.5).
+"""
+ArAcController: targets + measurements -> pressures per actuator (paper sections 3.3-3.5).
 
 One call of :meth:`ArAcController.step` is one control cycle:
 
@@ -110,12 +111,12 @@ class ArAcController:
     # -- configuration (atomic: validated first, then swapped) ---------------------------
     @property
     def model(self) -> HandModel:
-        """The hand model in use."""
+        """Return the hand model in use."""
         return self._model
 
     @property
     def config(self) -> ControllerConfig:
-        """The mode and policies in use."""
+        """Return the mode and policies in use."""
         return self._config
 
     def set_model(self, model: HandModel) -> None:

@@ -1,4 +1,5 @@
-"""Coordination of an antagonistic muscle pair by ratio (Ar) and activity (Ac).
+"""
+Coordination of an antagonistic muscle pair by ratio (Ar) and activity (Ac).
 
 The equations of the paper (section 3), each with its defined behaviour at the edges:
 
@@ -109,7 +110,8 @@ def ar_ac_from_pressures(pe: float, pf: float) -> Tuple[float, float]:
 
 @dataclass(frozen=True)
 class GroupSolution:
-    """Pressures of one tendon group (eq. 11-17) before saturation.
+    """
+    Pressures of one tendon group (eq. 11-17) before saturation.
 
     ``flexor`` and ``ac`` and ``ar`` and ``floored`` are per joint, in the group's order.
     """
@@ -122,7 +124,8 @@ class GroupSolution:
 
 
 def solve_tendon_group(ars: Sequence[float], master: int, ac_master: float) -> GroupSolution:
-    """Solve a tendon group: n flexor joints sharing one extensor (eq. 8-17).
+    """
+    Solve a tendon group: n flexor joints sharing one extensor (eq. 8-17).
 
     ``ars`` are the joints' Ar (eq. 8-10, already in [0, 1]); ``master`` indexes the joint
     whose Ac is given (the paper's MP, Ac3). Then ``Pe = Ar_m Ac_m`` (eq. 11),
@@ -156,7 +159,8 @@ def solve_tendon_group(ars: Sequence[float], master: int, ac_master: float) -> G
 
 
 def saturate(pressures: np.ndarray, p_max: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Clip pressures into ``[0, p_max]``; return ``(clipped, flags)`` per actuator.
+    """
+    Clip pressures into ``[0, p_max]``; return ``(clipped, flags)`` per actuator.
 
     Non-finite pressures are refused: they can only come from a bug upstream, and a valve
     must never see them.

@@ -1,4 +1,5 @@
-"""HandModel: joints, actuators, tendon groups and limits, built from the parameter layout.
+"""
+HandModel: joints, actuators, tendon groups and limits, built from the parameter layout.
 
 The parameter layout is ARCHITECTURE section 5 (flat ROS parameter names)::
 
@@ -61,7 +62,8 @@ class JointSpec:
 
 @dataclass(frozen=True)
 class TendonGroup:
-    """Joints that share one extensor (eq. 13); a lone antagonistic pair is a group of one.
+    """
+    Joints that share one extensor (eq. 13); a lone antagonistic pair is a group of one.
 
     ``joints`` and ``flexors`` are indices into the model's joints and actuators;
     ``master`` indexes ``joints`` (the joint whose Ac is given).

@@ -1,4 +1,5 @@
-"""Read a ROS 2 parameters YAML (``--params-file`` format) without ROS.
+"""
+Read a ROS 2 parameters YAML (``--params-file`` format) without ROS.
 
 The offline tools (simulator, experiments, calibration, demo) read the same ``config/*.yaml``
 the nodes get, so there is one source of truth. The ``/**`` block is shared by every node;

@@ -1,4 +1,5 @@
-"""Print, for each shipped config, targets, Ar, Ac and the resulting pressures per actuator.
+"""
+Print, for each shipped config, targets, Ar, Ac and the resulting pressures per actuator.
 
 ``python -m agonist_ros.experiments.config_table [config ...]`` — what ``make demo`` shows
 first: the feedforward solve of the paper (eq. 5, eq. 3-4 and eq. 8-17) for the example

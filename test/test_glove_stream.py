@@ -352,8 +352,8 @@ def test_receiver_bind_error_names_the_address():
         port = first.address[1]
         with pytest.raises(OSError, match=f'127.0.0.1:{port}'):
             GloveReceiver('127.0.0.1', port)
-    with pytest.raises(ValueError, match='on_sample'):
-        GloveReceiver('127.0.0.1', 0).start()
+    with GloveReceiver('127.0.0.1', 0) as rx, pytest.raises(ValueError, match='on_sample'):
+        rx.start()
 
 
 def test_glove_emulator_sequences_units_and_wraparound():

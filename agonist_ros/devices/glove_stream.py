@@ -414,7 +414,8 @@ class JumpGuard:
 
 
 # -- backends -------------------------------------------------------------------------------
-OnSample = Callable[[GloveSample, float], None]
+#: ``on_sample(sample, receive_time)``; the sample type is the backend's (GloveSample here)
+OnSample = Callable[[Any, float], None]
 
 
 @dataclass(frozen=True)

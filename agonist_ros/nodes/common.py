@@ -1,0 +1,158 @@
+"""
+Shared plumbing of the nodes: QoS, parameter descriptors, diagnostics, ``main()``.
+
+Nothing here knows about muscles or protocols; it only keeps the nodes short and alike.
+"""
+
+import argparse
+import math
+import signal
+import sys
+import threading
+from typing import Callable, Iterable, List, Optional, Sequence
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+#: Sensor data: best effort, shallow (a best-effort subscriber accepts either publisher).
+SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
+                        history=HistoryPolicy.KEEP_LAST)
+#: Commands: reliable, depth 10.
+COMMAND_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+
+OK = DiagnosticStatus.OK
+WARN = DiagnosticStatus.WARN
+ERROR = DiagnosticStatus.ERROR
+STALE = DiagnosticStatus.STALE
+
+
+def float_range(lo: float, hi: float) -> List[FloatingPointRange]:
+    """Return a descriptor range ``[lo, hi]`` with step 0 (continuous)."""
+    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+
+
+def describe(description: str, lo: Optional[float] = None, hi: Optional[float] = None,
+             read_only: bool = False, integer: bool = False,
+             constraints: str = '') -> ParameterDescriptor:
+    """Build a ParameterDescriptor (what `ros2 param describe` shows)."""
+    d = ParameterDescriptor(description=description, read_only=read_only,
+                            additional_constraints=constraints)
+    if lo is not None and hi is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        else:
+            d.floating_point_range = float_range(lo, hi)
+    return d
+
+
+def declare(node, name: str, default, description: str, lo=None, hi=None,
+            read_only: bool = False, constraints: str = ''):
+    """Declare one parameter with a descriptor and return its value."""
+    integer = isinstance(default, int) and not isinstance(default, bool)
+    desc = describe(description, lo, hi, read_only, integer, constraints)
+    return node.declare_parameter(name, default, desc).value
+
+
+def multiarray(values: Sequence[float], label: str) -> Float64MultiArray:
+    """Return a 1-D Float64MultiArray whose dim[0] carries ``label`` and the size."""
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=len(values))]
+    msg.data = [float(v) for v in values]
+    return msg
+
+
+def key_values(pairs: Iterable) -> List[KeyValue]:
+    """Format ``(key, value)`` pairs for a DiagnosticStatus."""
+    out = []
+    for k, v in pairs:
+        if isinstance(v, float):
+            v = f'{v:.6g}' if math.isfinite(v) else str(v)
+        out.append(KeyValue(key=str(k), value=str(v)))
+    return out
+
+
+def diagnostic_array(node, statuses: Sequence[DiagnosticStatus]) -> DiagnosticArray:
+    """Wrap statuses into a stamped DiagnosticArray."""
+    msg = DiagnosticArray()
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.status = list(statuses)
+    return msg
+
+
+def status(node, level: int, message: str, pairs: Iterable = (),
+           hardware_id: str = '') -> DiagnosticStatus:
+    """Build one DiagnosticStatus named after the node."""
+    return DiagnosticStatus(level=level, name=node.get_fully_qualified_name(),
+                            message=message, hardware_id=hardware_id,
+                            values=key_values(pairs))
+
+
+def parse_cli(argv: Optional[Sequence[str]], description: str,
+              add_arguments: Optional[Callable[[argparse.ArgumentParser], None]] = None,
+              epilog: str = '') -> argparse.Namespace:
+    """Parse our own options (``--help`` and friends); ROS arguments are left to rclpy."""
+    argv = list(sys.argv if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog=argv[0].rsplit('/', 1)[-1] if argv else None, description=description,
+        epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
+    if add_arguments is not None:
+        add_arguments(parser)
+    return parser.parse_args(remove_ros_args(argv)[1:])
+
+
+PARAMS_EPILOG = (
+    'ROS arguments follow --ros-args, e.g.\n'
+    '  --ros-args --params-file $(ros2 pkg prefix agonist_ros)/share/agonist_ros/config/'
+    'one_dof.yaml\n'
+    '  --ros-args -p rate_hz:=500.0\n'
+    'Parameters are listed with `ros2 param list` / `ros2 param describe <node> <name>`.')
+
+
+def init(args: Optional[Sequence[str]] = None) -> None:
+    """
+    Initialise rclpy with our own SIGINT/SIGTERM handling.
+
+    rclpy's handlers shut the context down inside the signal, after which no node can
+    publish its safe output any more. :func:`spin_nodes` instead stops spinning, runs the
+    nodes' shutdown actions (vent, publish zero pressures) while the context is alive, and
+    only then shuts down.
+    """
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+
+
+def spin_nodes(nodes: Sequence, executor=None,
+               on_shutdown: Optional[Callable[[], None]] = None) -> int:
+    """Spin until SIGINT/SIGTERM or external shutdown, then shut down safely (Jazzy pattern)."""
+    executor = executor or SingleThreadedExecutor()
+    for n in nodes:
+        executor.add_node(n)
+    stop = threading.Event()
+
+    def _stop(signum, frame):
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        try:
+            if on_shutdown is not None and rclpy.ok():
+                on_shutdown()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            for n in nodes:
+                n.destroy_node()
+            executor.shutdown()
+            rclpy.try_shutdown()
+    return 0

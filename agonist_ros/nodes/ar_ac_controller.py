@@ -66,9 +66,9 @@ class ArAcControllerNode(Node):
         self._have_target = any(s.target is not None for s in model.specs)
         self._measured = np.full(n, np.nan)
         self._measured_stamp = np.full(n, -math.inf)
-        self._counts: Dict[str, int] = {k: 0 for k in (
+        self._counts: Dict[str, int] = dict.fromkeys((
             'cycles', 'measurements', 'targets', 'refused_measurements', 'refused_targets',
-            'stale_cycles', 'saturated_cycles', 'core_errors')}
+            'stale_cycles', 'saturated_cycles', 'core_errors'), 0)
         self._last_warn: Dict[str, float] = {}
         self._last_result = None
         self._last_cycle = -math.inf

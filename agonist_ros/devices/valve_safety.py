@@ -12,6 +12,7 @@ passed in (``now``, seconds of the caller's clock), so tests need no sleeps and
 from dataclasses import dataclass
 import enum
 import math
+import threading
 from typing import Any, Sequence, Tuple
 
 from agonist_ros.devices.can_valves import DEFAULT_FULL_SCALE_MPA
@@ -63,7 +64,8 @@ class SafetyGate:
 
     ``p_max`` (MPa) must satisfy ``0 < p_max <= full_scale`` (the encodable range),
     ``safe_pressure`` must lie in ``[0, p_max]`` (0.0 = vent), ``command_timeout`` > 0 s.
-    The watchdog trips when ``now - t_last_valid >= command_timeout``.
+    The watchdog trips when ``now - t_last_valid >= command_timeout``. Thread-safe: the
+    command subscription and the output timer may run in different threads.
     """
 
     def __init__(self, n_channels: int, p_max: float, safe_pressure: float = 0.0,
@@ -91,6 +93,7 @@ class SafetyGate:
         self.safe_pressure = safe_pressure
         self.command_timeout = command_timeout
         self.full_scale = full_scale
+        self._lock = threading.Lock()
         self._safe = np.full(self.n_channels, safe_pressure)
         self._command = self._safe.copy()
         self._state = GateState.WAITING
@@ -108,6 +111,10 @@ class SafetyGate:
     def submit(self, now: float, values: Sequence[float]) -> Verdict:
         """Offer a command at time ``now``; refused whole if malformed, else clamped and used."""
         now = _finite_number('now', now)
+        with self._lock:
+            return self._submit(now, values)
+
+    def _submit(self, now: float, values: Sequence[float]) -> Verdict:
         self._update(now)
         if self._state is GateState.STOPPED:
             return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
@@ -140,6 +147,10 @@ class SafetyGate:
 
     def stop(self, reason: str = 'stop requested') -> None:
         """Command the safe pressure and latch until :meth:`reset`."""
+        with self._lock:
+            self._stop(reason)
+
+    def _stop(self, reason: str) -> None:
         if self._state is not GateState.STOPPED:
             self._stops += 1
         self._state = GateState.STOPPED
@@ -149,6 +160,10 @@ class SafetyGate:
 
     def reset(self) -> None:
         """Release a stop (or a watchdog latch): back to WAITING until a new valid command."""
+        with self._lock:
+            self._reset()
+
+    def _reset(self) -> None:
         self._state = GateState.WAITING
         self._reason = 'reset; waiting for a command'
         self._stop_reason = ''
@@ -159,15 +174,14 @@ class SafetyGate:
     def output(self, now: float) -> Tuple[np.ndarray, GateState]:
         """Pressures to apply at time ``now`` (a fresh array, finite, in [0, p_max])."""
         now = _finite_number('now', now)
-        self._update(now)
-        if self._state is GateState.ACTIVE:
-            out = self._command.copy()
-        else:
-            out = self._safe.copy()
+        with self._lock:
+            self._update(now)
+            state = self._state
+            out = (self._command if state is GateState.ACTIVE else self._safe).copy()
         # Belt and braces: never let anything outside [0, p_max] through.
         np.clip(np.nan_to_num(out, nan=self.safe_pressure, posinf=self.safe_pressure,
                               neginf=self.safe_pressure), 0.0, self.p_max, out=out)
-        return out, self._state
+        return out, state
 
     @property
     def state(self) -> GateState:
@@ -187,6 +201,10 @@ class SafetyGate:
     @property
     def counters(self) -> GateCounters:
         """Counters since construction."""
+        with self._lock:
+            return self._counters()
+
+    def _counters(self) -> GateCounters:
         return GateCounters(accepted=self._accepted, refused=self._refused,
                             clamped_commands=self._clamped_commands,
                             clamped_channels=self._clamped_channels,

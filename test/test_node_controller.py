@@ -1,0 +1,257 @@
+"""ar_ac_controller as a live rclpy node: parameters (what `ros2 param` does), topics, safety."""
+
+import math
+import threading
+import time
+
+from agonist_ros.core.params import config_path
+from agonist_ros.nodes.ar_ac_controller import ArAcControllerNode, STATE_FIELDS
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+DEG = math.pi / 180.0
+
+
+class Graph:
+    """A controller node plus a test-side node, spun in a background thread."""
+
+    def __init__(self, config, extra_args=()):
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, args=['--ros-args', '--params-file', config_path(config),
+                                           *extra_args])
+        self.node = ArAcControllerNode(context=self.ctx)
+        self.peer = Node('peer', context=self.ctx)
+        self.commands = []
+        self.states = []
+        self.diags = []
+        self.peer.create_subscription(Float64MultiArray, '/pressure_commands',
+                                      lambda m: self.commands.append(list(m.data)), 50)
+        self.peer.create_subscription(Float64MultiArray, '/ar_ac_controller/state',
+                                      lambda m: self.states.append(m), 50)
+        self.peer.create_subscription(
+            DiagnosticArray, '/diagnostics',
+            lambda m: self.diags.extend(s for s in m.status if 'ar_ac_controller' in s.name), 10)
+        self.meas_pub = self.peer.create_publisher(
+            JointState, '/joint_states', QoSProfile(depth=5,
+                                                    reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.target_pub = self.peer.create_publisher(JointState, '/joint_targets', 10)
+        self.params = AsyncParameterClient(self.peer, 'ar_ac_controller')
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.peer)
+        self._run = True
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+        assert self.params.wait_for_services(timeout_sec=5.0)
+
+    def _spin(self):
+        while self._run and self.ctx.ok():
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def wait(self, predicate, timeout=3.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            time.sleep(0.005)
+        return False
+
+    def call(self, future, timeout=3.0):
+        assert self.wait(future.done, timeout), 'parameter service call timed out'
+        return future.result()
+
+    def set_params(self, **values):
+        params = [Parameter(k.replace('__', '.'), value=v) for k, v in values.items()]
+        return self.call(self.params.set_parameters(params)).results
+
+    def set_atomically(self, **values):
+        params = [Parameter(k.replace('__', '.'), value=v) for k, v in values.items()]
+        return self.call(self.params.set_parameters_atomically(params)).result
+
+    def get_params(self, *names):
+        return [p.double_value if p.type == 3 else p
+                for p in self.call(self.params.get_parameters(list(names))).values]
+
+    def measure(self, **angles):
+        msg = JointState(name=list(angles), position=[float(v) for v in angles.values()])
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        self.meas_pub.publish(msg)
+
+    def target(self, **angles):
+        self.target_pub.publish(JointState(name=list(angles),
+                                           position=[float(v) for v in angles.values()]))
+
+    def next_command(self, timeout=2.0):
+        n = len(self.commands)
+        assert self.wait(lambda: len(self.commands) > n, timeout), 'no new /pressure_commands'
+        return self.commands[-1]
+
+    def close(self):
+        self._run = False
+        self.thread.join(timeout=2.0)
+        self.ex.shutdown()
+        self.node.destroy_node()
+        self.peer.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+@pytest.fixture
+def one_dof():
+    g = Graph('one_dof')
+    yield g
+    g.close()
+
+
+@pytest.fixture
+def finger():
+    g = Graph('index_finger')
+    yield g
+    g.close()
+
+
+def test_feedforward_runs_without_any_sensor(finger):
+    """No /joint_states at all: the rate_hz timer still drives the configured targets."""
+    assert finger.wait(lambda: len(finger.commands) >= 40, timeout=3.0)
+    # eq. 8-17 for the section 6 targets once the MP delay (0.5 s) has passed
+    assert finger.wait(lambda: finger.commands[-1][3] > 0.0)
+    assert finger.commands[-1] == pytest.approx([5 / 117, 1 / 18, 0.8 / 9, 1 / 9])
+
+
+def test_command_layout_is_labelled(finger):
+    finger.next_command()
+    assert finger.wait(lambda: finger.states)
+    st = finger.states[-1]
+    assert [d.label for d in st.layout.dim] == ['joints', ','.join(STATE_FIELDS)]
+    assert len(st.data) == 3 * len(STATE_FIELDS)
+
+
+def test_gain_change_alters_the_next_cycle(one_dof):
+    assert one_dof.set_params(mode='feedback')[0].successful
+    one_dof.set_params(gains__hinge__i=0.0, gains__hinge__d=0.0)
+    for _ in range(3):
+        one_dof.measure(hinge=-10 * DEG)
+        before = one_dof.next_command()
+    assert all(r.successful for r in one_dof.set_params(gains__hinge__p=2.0))
+    one_dof.measure(hinge=-10 * DEG)
+    after = one_dof.next_command()
+    # feedback (eq. 6-7), Kp only: u = Kp e, e = -30 - (-10) deg; Pe = Ar Ac
+    for cmd, kp in ((before, 0.51), (after, 2.0)):
+        u = kp * (-20 * DEG)
+        ar = (u + math.pi / 2) / math.pi
+        assert cmd == pytest.approx([(1 - ar) * 0.15, ar * 0.15], abs=1e-9)
+
+
+@pytest.mark.parametrize('values, reason', [
+    ({'joint__hinge__theta_min': 2.0}, 'theta_min = 2.0 must be < theta_max'),
+    ({'joint__hinge__ac': 0.3}, 'out of range'),
+    ({'joint__hinge__ac': 0.0}, 'joint.hinge.ac = 0.0 MPa must be within (0, p_max = 0.2]'),
+    ({'gains__hinge__p': -1.0}, 'out of range'),
+    ({'gains__hinge__p': 'fast'}, 'Wrong parameter type'),
+    ({'joint__hinge__flexor': 'extensor'}, 'read-only'),
+    ({'joints': ['a']}, 'read-only'),
+    ({'p_max': 0.1}, 'read-only'),
+    ({'mode': 'pid'}, "mode = 'pid' must be one of"),
+    ({'stale_policy': 'panic'}, "stale_policy = 'panic' must be one of"),
+])
+def test_invalid_sets_are_refused_with_a_reason_and_change_nothing(one_dof, values, reason):
+    names = ['joint.hinge.theta_min', 'joint.hinge.theta_max', 'joint.hinge.ac',
+             'gains.hinge.p', 'mode']
+    before = one_dof.get_params(*names)
+    cmd_before = one_dof.next_command()
+    (res,) = one_dof.set_params(**values)
+    assert not res.successful
+    assert reason in res.reason
+    assert one_dof.get_params(*names) == before
+    assert one_dof.next_command() == pytest.approx(cmd_before)
+
+
+def test_atomic_set_is_all_or_nothing(one_dof):
+    res = one_dof.set_atomically(joint__hinge__ac=0.2, joint__hinge__theta_max=-2.0)
+    assert not res.successful and 'theta_max' in res.reason
+    assert one_dof.get_params('joint.hinge.ac') == [0.15]
+    assert one_dof.set_atomically(joint__hinge__ac=0.2, gains__hinge__p=0.6).successful
+    assert one_dof.get_params('joint.hinge.ac', 'gains.hinge.p') == [0.2, 0.6]
+
+
+def test_live_ac_limits_and_mode(one_dof):
+    one_dof.next_command()
+    assert one_dof.set_params(joint__hinge__ac=0.2)[0].successful
+    # -30 deg in [-90, 90]: Ar = 1/3; Pf = (2/3) 0.2, Pe = (1/3) 0.2
+    assert one_dof.next_command() == pytest.approx([0.4 / 3, 0.2 / 3])
+    assert all(r.successful for r in one_dof.set_params(joint__hinge__theta_min=-1.0))
+    cmd = one_dof.next_command()
+    ar = (-30 * DEG + 1.0) / (math.pi / 2 + 1.0)
+    assert cmd == pytest.approx([(1 - ar) * 0.2, ar * 0.2])
+
+
+def test_describe_shows_ranges_and_read_only(one_dof):
+    descs = one_dof.call(one_dof.params.describe_parameters(
+        ['joint.hinge.ac', 'gains.hinge.p', 'joint.hinge.flexor', 'mode']))
+    ac, kp, flexor, mode = descs.descriptors
+    assert ac.floating_point_range[0].to_value == pytest.approx(0.2)
+    assert 'MPa' in ac.description
+    assert kp.floating_point_range[0].from_value == 0.0
+    assert flexor.read_only and not ac.read_only
+    assert 'feedforward_feedback' in mode.additional_constraints
+
+
+@pytest.mark.parametrize('msg', [
+    JointState(name=['elbow'], position=[0.1]),
+    JointState(name=['hinge'], position=[math.nan]),
+    JointState(name=['hinge'], position=[math.inf]),
+    JointState(name=['hinge'], position=[0.1, 0.2]),
+    JointState(name=[], position=[]),
+])
+def test_bad_targets_are_refused_counted_and_the_last_valid_target_stays(one_dof, msg):
+    one_dof.target(hinge=-60 * DEG)
+    # -60 deg: Ar = 30/180, Pf = (5/6) 0.15, Pe = (1/6) 0.15 (feedforward: no sensor here)
+    sixty = [0.125, 0.025]
+    assert one_dof.wait(lambda: one_dof.commands and
+                        one_dof.commands[-1] == pytest.approx(sixty))
+    one_dof.target_pub.publish(msg)
+    assert one_dof.wait(lambda: one_dof.node._counts['refused_targets'] == 1)
+    assert one_dof.next_command() == pytest.approx(sixty)   # still -60 deg
+
+
+def test_bad_measurements_counted_in_diagnostics(one_dof):
+    one_dof.meas_pub.publish(JointState(name=['hinge'], position=[math.nan]))
+    one_dof.meas_pub.publish(JointState(name=['x'], position=[0.0]))
+    assert one_dof.wait(lambda: any(
+        kv.key == 'refused_measurements' and kv.value == '2'
+        for s in one_dof.diags for kv in s.values), timeout=3.0)
+
+
+def test_stale_measurements_fall_back_to_feedforward_and_warn(one_dof):
+    assert one_dof.set_params(mode='feedback')[0].successful
+    one_dof.measure(hinge=-20 * DEG)
+    fresh = one_dof.next_command()
+    # no more measurements: after stale_timeout (0.1 s) the timer runs feedforward (eq. 5)
+    assert one_dof.wait(lambda: one_dof.commands[-1] == pytest.approx([0.1, 0.05]))
+    assert fresh != pytest.approx([0.1, 0.05])
+    assert one_dof.wait(lambda: any(s.level == DiagnosticStatus.WARN and 'stale' in s.message
+                                    for s in one_dof.diags), timeout=3.0)
+
+
+def test_safe_output_on_shutdown(one_dof):
+    one_dof.next_command()
+    n = len(one_dof.commands)
+    one_dof.node.publish_safe_output()
+    assert one_dof.wait(lambda: [0.0, 0.0] in one_dof.commands[n:])
+
+
+def test_starting_without_a_config_explains_itself():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=[])
+    try:
+        with pytest.raises(ValueError, match='--params-file'):
+            ArAcControllerNode(context=ctx)
+    finally:
+        rclpy.shutdown(context=ctx)

@@ -1,0 +1,340 @@
+"""The pneumatically driven musculoskeletal plant: 1-DOF joint, index finger, whole hand.
+
+Model (every number in :mod:`agonist_ros.sim.parameters`):
+
+* Regulator + tube per actuator: the setpoint passes a transport delay, then a first-order
+  lag (exact discretisation), giving the actual muscle pressure.
+* Muscles: Tondu force (eq. 25) with the passive rubber term and Kelvin-Voigt viscosity
+  (eq. 18), see :mod:`agonist_ros.sim.muscle`.
+* Kinematics: muscle lengths are affine in the joint angles, ``x = x_bar + G (theta -
+  theta_mid)`` (eq. 21-22 generalised), with ``G[m, j]`` the signed moment arm of muscle m at
+  joint j (flexor +r, it lengthens as the joint extends; extensor -r). A 1-DOF pair has one
+  flexor and one extensor on a pulley; a finger has one flexor per joint and ONE extensor
+  spanning all its joints (paper Fig. 6); the hand is the composition of the tendon groups of
+  its config. Torques are ``tau = -G^T T`` (virtual work).
+* Joints: ``I theta'' = tau - b theta' - tau_c sign(theta')`` (eq. 19 plus friction), each
+  link its own inertia (links are light: inertial coupling between phalanges is neglected;
+  the joints are coupled through the shared extensor). Flat table, no gravity (paper 4.2).
+* Integration: fixed step, semi-implicit Euler; joint viscosity implicit, Coulomb friction as
+  an implicit stick/slip projection (no chattering), hard stops as inelastic constraints
+  (angle clamped, inward velocity removed), so the step is stable at the stops.
+
+A :class:`BatchPlant` integrates B independent trials at once (batch dimension first), which
+is how the experiments reach hundreds of plant-seconds per wall second; :class:`Plant` is a
+single trial with the interface the ``plant_sim`` node uses.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Mapping, Optional, Sequence, Union
+
+from agonist_ros.core.hand import HandModel
+from agonist_ros.core.params import config_path, load_parameters
+from agonist_ros.sim import muscle
+from agonist_ros.sim.parameters import (EXTENSOR_1DOF, FLEXOR_1DOF, P_RATED, sim_parameters,
+                                        SimParameters)
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Geometry and per-muscle / per-joint constants of a plant (before trial variation)."""
+
+    arms: np.ndarray          # G, (M, N) signed moment arms, m
+    length: np.ndarray        # (M,) natural length x0, m
+    max_force: np.ndarray     # (M,) N at P_RATED, eps = 0
+    contraction: np.ndarray   # (M,) max contraction at P_RATED
+    threshold: np.ndarray     # (M,) pressure at which the passive rubber term is overcome
+    pre_contraction: np.ndarray  # (M,) contraction at theta_mid
+    inertia: np.ndarray       # (N,) kg m^2
+    viscous: np.ndarray       # (N,) N m s/rad
+    coulomb: np.ndarray       # (N,) N m
+    lower: np.ndarray         # (N,) hard stop, rad
+    upper: np.ndarray         # (N,) hard stop, rad
+    mid: np.ndarray           # (N,) angle at which every muscle is at its pre-contraction
+
+
+def model_from_config(config: Union[str, Mapping]) -> HandModel:
+    """Return the HandModel of a config name, a YAML path or a flat parameter mapping."""
+    if isinstance(config, Mapping):
+        return HandModel.from_parameters(config)
+    if not isinstance(config, str):
+        raise TypeError(f'config must be a name, a path or a mapping, not {type(config)}')
+    return HandModel.from_parameters(load_parameters(config_path(config)))
+
+
+def build_layout(model: HandModel, p: SimParameters) -> Layout:
+    """Compose the plant geometry from the tendon groups of ``model``."""
+    n, m = len(model.joints), len(model.actuators)
+    arms = np.zeros((m, n))
+    length = np.zeros(m)
+    max_force = np.zeros(m)
+    contraction = np.zeros(m)
+    threshold = np.full(m, p.p_threshold)
+    inertia = np.zeros(n)
+    viscous = np.zeros(n)
+    coulomb = np.zeros(n)
+    lower = np.array([s.theta_min for s in model.specs]) - p.stop_margin
+    upper = np.array([s.theta_max for s in model.specs]) + p.stop_margin
+    mid = 0.5 * (lower + upper)
+    ext_data, flex_data = EXTENSOR_1DOF, FLEXOR_1DOF
+    if p.identical_muscles:
+        ext_data = flex_data = type(EXTENSOR_1DOF)(
+            *(0.5 * (a + b) for a, b in zip(
+                (EXTENSOR_1DOF.length, EXTENSOR_1DOF.contraction, EXTENSOR_1DOF.max_force),
+                (FLEXOR_1DOF.length, FLEXOR_1DOF.contraction, FLEXOR_1DOF.max_force))))
+    # strain swing of the 1-DOF muscles between mid-range and a stop
+    pair_stroke = p.pulley_radius * (math.pi / 2.0) / FLEXOR_1DOF.length
+    for g in model.groups:
+        if len(g.joints) == 1:
+            k, e, f = g.joints[0], g.extensor, g.flexors[0]
+            half = 0.5 * (upper[k] - lower[k])
+            r_e = pair_stroke * flex_data.length / half
+            arms[e, k] = -r_e
+            arms[f, k] = r_e * p.flexor_arm_ratio
+            for a, d in ((e, ext_data), (f, flex_data)):
+                length[a], max_force[a], contraction[a] = d.length, d.max_force, d.contraction
+            inertia[k] = p.inertia if n == 1 else p.wrist_inertia
+            viscous[k] = p.joint_viscous if n == 1 else p.joint_viscous * 10.0
+            coulomb[k] = p.coulomb if n == 1 else p.coulomb * 10.0
+            continue
+        e = g.extensor
+        threshold[[e, *g.flexors]] = p.finger_p_threshold
+        length[e] = p.finger_extensor_length
+        max_force[e], contraction[e] = p.finger_max_force, p.finger_contraction
+        distal = [k for i, k in enumerate(g.joints) if i != g.master]
+        distal_inertia = list(p.finger_inertia[:2])[-len(distal):] if distal else []
+        while len(distal_inertia) < len(distal):       # groups longer than a finger
+            distal_inertia.insert(0, p.finger_inertia[0])
+        for i, (k, f) in enumerate(zip(g.joints, g.flexors)):
+            half = 0.5 * (upper[k] - lower[k])
+            max_force[f], contraction[f] = p.finger_max_force, p.finger_contraction
+            if i == g.master:
+                length[f] = p.finger_mp_flexor_length
+                r_e = p.finger_stroke * length[f] / half
+                r_f = r_e * p.mp_flexor_arm_ratio
+                inertia[k] = p.finger_inertia[2]
+            else:
+                length[f] = p.finger_flexor_length
+                r_f = p.finger_stroke * length[f] / half
+                r_e = r_f * p.finger_extensor_arm_ratio
+                inertia[k] = distal_inertia[distal.index(k)]
+            arms[f, k] = r_f
+            arms[e, k] = -r_e
+            viscous[k] = p.finger_viscous
+            coulomb[k] = p.finger_coulomb
+    return Layout(arms=arms, length=length, max_force=max_force, contraction=contraction,
+                  threshold=threshold, pre_contraction=np.full(m, p.pre_contraction),
+                  inertia=inertia,
+                  viscous=viscous, coulomb=coulomb, lower=lower, upper=upper, mid=mid)
+
+
+class BatchPlant:
+    """B independent trials of one plant, integrated together (arrays are (B, ...))."""
+
+    def __init__(self, model: HandModel, params: Optional[SimParameters] = None,
+                 seeds: Sequence[int] = (0,)):
+        """Build the plant of ``model``; trial b's actuator spread is drawn from ``seeds[b]``."""
+        self.model = model
+        self.params = (params or SimParameters()).validate()
+        self.layout = build_layout(model, self.params)
+        self.joints = tuple(model.joints)
+        self.actuators = tuple(model.actuators)
+        seeds = [int(s) for s in seeds]
+        if not seeds:
+            raise ValueError('a BatchPlant needs at least one trial (one seed)')
+        self.seeds = tuple(seeds)
+        p, lay = self.params, self.layout
+        batch, m = len(seeds), len(self.actuators)
+        base = muscle.coefficients(lay.max_force, lay.contraction, lay.threshold, p.force_law)
+        spread = np.stack([np.random.default_rng(s).standard_normal((3, m)) for s in seeds])
+        scale = np.maximum(1.0 + p.variation * spread, 0.5)              # (B, 3, M)
+        self.coef = muscle.MuscleCoefficients(
+            gain=base.gain * scale[:, 0], beta=base.beta * scale[:, 1],
+            rubber=base.rubber * scale[:, 2])
+        self._g_t = lay.arms.T.copy()                  # (N, M): x_dev = dtheta @ G^T
+        self._g = lay.arms.copy()                      # (M, N): tau = -T @ G
+        self._inv_x0 = 1.0 / lay.length
+        self._lag = 1.0 - math.exp(-p.dt / p.pressure_tau)
+        self._ndelay = int(round(p.transport_delay / p.dt))
+        self._visc = p.viscosity
+        self._dt = p.dt
+        self._dt_over_i = p.dt / lay.inertia
+        self._damp = 1.0 / (1.0 + p.dt * lay.viscous / lay.inertia)
+        self._stick = p.dt * lay.coulomb / lay.inertia
+        # (M, N): braid dry friction, per MPa, as a joint velocity change per step
+        self._fric_arms = np.abs(lay.arms) * (p.muscle_friction * p.dt / lay.inertia)
+        self._stiction = max(p.stiction, 1.0)
+        self.batch = batch
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        """Return the fixed internal step, s."""
+        return self._dt
+
+    @property
+    def t(self) -> float:
+        """Return the simulated time, s."""
+        return self._steps * self._dt
+
+    def reset(self, angles=None) -> None:
+        """Vent everything, stop the joints and put them at ``angles`` (default: 0 clipped)."""
+        lay = self.layout
+        n, m, b = len(self.joints), len(self.actuators), self.batch
+        if angles is None:
+            theta = np.clip(np.zeros(n), lay.lower, lay.upper)
+        else:
+            theta = np.asarray(angles, dtype=float)
+            if theta.shape not in ((n,), (b, n)) or not np.all(np.isfinite(theta)):
+                raise ValueError(f'angles: expected {n} finite values (joints {self.joints})')
+            theta = np.clip(theta, lay.lower, lay.upper)
+        self.theta = np.broadcast_to(theta, (b, n)).copy()
+        self.omega = np.zeros((b, n))
+        self.pressure = np.zeros((b, m))
+        self.command = np.zeros((b, m))
+        self._line = np.zeros((max(self._ndelay, 1), b, m))
+        self._head = 0
+        self._steps = 0
+        self._target_steps = 0.0
+
+    def set_commands(self, pressures) -> None:
+        """Set regulator setpoints in MPa, (M,) for all trials or (B, M); clipped to [0, 0.2]."""
+        arr = np.asarray(pressures, dtype=float)
+        m = len(self.actuators)
+        if arr.shape not in ((m,), (self.batch, m)):
+            raise ValueError(f'set_commands: expected {m} pressures (actuators '
+                             f'{list(self.actuators)}) or shape ({self.batch}, {m}), '
+                             f'got shape {arr.shape}')
+        if not np.all(np.isfinite(arr)):
+            raise ValueError('set_commands: pressures must be finite')
+        self.command[...] = np.clip(arr, 0.0, P_RATED)
+
+    def advance(self, duration: float) -> None:
+        """Integrate ``duration`` seconds in fixed steps (a remainder carries to the next call)."""
+        duration = float(duration)
+        if not (math.isfinite(duration) and duration >= 0.0):
+            raise ValueError(f'advance: duration = {duration!r} s must be finite and >= 0')
+        self._target_steps += duration / self._dt
+        n = int(math.floor(self._target_steps + 1e-9)) - self._steps
+        for _ in range(n):
+            self._step()
+        self._steps += n
+
+    # -- internals --------------------------------------------------------------------------
+    def _step(self) -> None:
+        lay, coef = self.layout, self.coef
+        if self._ndelay:
+            setpoint = self._line[self._head].copy()
+            self._line[self._head] = self.command
+            self._head = (self._head + 1) % self._ndelay
+        else:
+            setpoint = self.command
+        p = self.pressure
+        p += (setpoint - p) * self._lag
+        dx = (self.theta - lay.mid) @ self._g_t
+        eps = lay.pre_contraction - dx * self._inv_x0
+        xdot = self.omega @ self._g_t
+        tension = muscle.tension(p, eps, xdot, coef, self._visc, self.params.force_law)
+        tau = -(tension @ self._g)
+        v = (self.omega + self._dt_over_i * tau) * self._damp
+        stick = self._stick + p @ self._fric_arms
+        stick = np.where(self.omega == 0.0, stick * self._stiction, stick)
+        v = np.sign(v) * np.maximum(np.abs(v) - stick, 0.0)
+        th = self.theta + self._dt * v
+        low = th < lay.lower
+        high = th > lay.upper
+        if low.any() or high.any():
+            th = np.clip(th, lay.lower, lay.upper)
+            v = np.where(low, np.maximum(v, 0.0), v)
+            v = np.where(high, np.minimum(v, 0.0), v)
+        self.theta = th
+        self.omega = v
+
+    def muscle_tensions(self) -> np.ndarray:
+        """Return the current tendon tensions, N, (B, M) (for analysis and plots)."""
+        lay = self.layout
+        eps = lay.pre_contraction - ((self.theta - lay.mid) @ self._g_t) * self._inv_x0
+        return muscle.tension(self.pressure, eps, self.omega @ self._g_t, self.coef,
+                              self._visc, self.params.force_law)
+
+    @classmethod
+    def from_config(cls, config: Union[str, Mapping], seeds: Sequence[int] = (0,),
+                    **overrides) -> 'BatchPlant':
+        """Build from a config name / path / flat parameters with simulator ``overrides``."""
+        return cls(model_from_config(config), sim_parameters(**overrides), seeds)
+
+
+class Plant:
+    """One simulated robot: the interface of the ``plant_sim`` node (1-D arrays)."""
+
+    def __init__(self, model: HandModel, params: Optional[SimParameters] = None,
+                 seed: int = 0):
+        """Build the plant of ``model`` with the actuator spread drawn from ``seed``."""
+        self._b = BatchPlant(model, params, (seed,))
+        self.joints = self._b.joints
+        self.actuators = self._b.actuators
+        self.model = model
+        self.params = self._b.params
+        self.seed = int(seed)
+
+    @classmethod
+    def from_config(cls, config: Union[str, Mapping], seed: int = 0, **overrides) -> 'Plant':
+        """Build from 'one_dof' | 'index_finger' | 'squse_hand' | a YAML path | flat params."""
+        return cls(model_from_config(config), sim_parameters(**overrides), seed)
+
+    @property
+    def batch_plant(self) -> BatchPlant:
+        """Return the underlying one-trial BatchPlant."""
+        return self._b
+
+    @property
+    def dt(self) -> float:
+        """Return the fixed internal step, s."""
+        return self._b.dt
+
+    @property
+    def t(self) -> float:
+        """Return the simulated time, s."""
+        return self._b.t
+
+    @property
+    def angles(self) -> np.ndarray:
+        """Joint angles, rad."""
+        return self._b.theta[0].copy()
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """Joint velocities, rad/s."""
+        return self._b.omega[0].copy()
+
+    @property
+    def pressures(self) -> np.ndarray:
+        """Actual muscle pressures after the regulator and tube, MPa."""
+        return self._b.pressure[0].copy()
+
+    @property
+    def commands(self) -> np.ndarray:
+        """Regulator setpoints in force, MPa (after clipping)."""
+        return self._b.command[0].copy()
+
+    def tensions(self) -> np.ndarray:
+        """Tendon tensions, N."""
+        return self._b.muscle_tensions()[0]
+
+    def reset(self, angles=None) -> None:
+        """Vent everything, stop the joints and put them at ``angles`` (default: 0 clipped)."""
+        self._b.reset(angles)
+
+    def set_commands(self, pressures) -> None:
+        """Set regulator setpoints, MPa per actuator; validated, clipped to [0, 0.2]."""
+        arr = np.asarray(pressures, dtype=float)
+        if arr.shape != (len(self.actuators),):
+            raise ValueError(f'set_commands: expected {len(self.actuators)} pressures '
+                             f'(actuators {list(self.actuators)}), got shape {arr.shape}')
+        self._b.set_commands(arr)
+
+    def advance(self, duration: float) -> None:
+        """Integrate ``duration`` seconds with the fixed internal step."""
+        self._b.advance(duration)

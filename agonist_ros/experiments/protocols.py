@@ -1,4 +1,5 @@
-"""The paper's experiments, run offline: the real ArAcController against the simulated plant.
+"""
+The paper's experiments, run offline: the real ArAcController against the simulated plant.
 
 Each protocol builds one controller per trial (``core.controller.ArAcController`` with the
 config's model, changed only where the protocol says: Ac, mode, delay), steps it at the
@@ -40,7 +41,8 @@ def load_config(config: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
 def controller_for(params: Mapping[str, Any], mode: Optional[str] = None,
                    ac: Optional[float] = None, delay: Optional[float] = None,
                    changes: Optional[Mapping[str, Any]] = None) -> ArAcController:
-    """Build the controller of ``params`` with the protocol's changes applied.
+    """
+    Build the controller of ``params`` with the protocol's changes applied.
 
     ``ac`` replaces Ac on every master joint, ``delay`` the delay of every master joint that
     has one (the paper's MP delay), ``changes`` any other flat parameters.
@@ -236,7 +238,8 @@ def finger_step(config: Union[str, Mapping] = 'index_finger', delays=(0.0, 0.5),
 def p_bar(config: Union[str, Mapping] = 'one_dof', acs=None, tolerance_deg: float = 1.0,
           duration: float = 5.0, seed: int = 0,
           sim_overrides: Optional[Mapping[str, Any]] = None) -> float:
-    """Estimate P-bar (eq. 2): the least Ac that drives the joint to both stops (Ar = 0, 1).
+    """
+    Estimate P-bar (eq. 2): the least Ac that drives the joint to both stops (Ar = 0, 1).
 
     Runs the plant with the pressures of eq. 3-4 at Ar = 0 and Ar = 1 directly (the controller
     would command exactly these); returns NaN if no Ac in ``acs`` reaches both stops.

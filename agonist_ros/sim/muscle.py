@@ -1,4 +1,5 @@
-"""McKibben muscle: Tondu's contraction force (paper eq. 25) with Kelvin-Voigt viscosity.
+"""
+McKibben muscle: Tondu's contraction force (paper eq. 25) with Kelvin-Voigt viscosity.
 
 Force law, per muscle (vectorised over any leading shape)::
 
@@ -64,7 +65,8 @@ def static_force(pressure, eps, coef: MuscleCoefficients, force_law: str = 'tond
 
 def tension(pressure, eps, eps_rate_length, coef: MuscleCoefficients, viscosity: float,
             force_law: str = 'tondu'):
-    """Return the tendon tension in N: elastic force plus Kelvin-Voigt viscosity.
+    """
+    Return the tendon tension in N: elastic force plus Kelvin-Voigt viscosity.
 
     ``eps_rate_length`` is dx/dt (m/s, positive when the muscle lengthens).
     """

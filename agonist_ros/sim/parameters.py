@@ -1,4 +1,5 @@
-"""Every assumed number of the simulator, in one place, each with its reason.
+"""
+Every assumed number of the simulator, in one place, each with its reason.
 
 What the paper gives is marked *paper*; everything else is an assumption chosen to be
 physically plausible for the SQUSE low-pressure muscles and to reproduce the behaviour the

@@ -1,4 +1,5 @@
-"""The pneumatically driven musculoskeletal plant: 1-DOF joint, index finger, whole hand.
+"""
+The pneumatically driven musculoskeletal plant: 1-DOF joint, index finger, whole hand.
 
 Model (every number in :mod:`agonist_ros.sim.parameters`):
 

@@ -1,4 +1,5 @@
-"""Joint-angle sensor model: sample rate, noise, latency and quantisation, seeded.
+"""
+Joint-angle sensor model: sample rate, noise, latency and quantisation, seeded.
 
 The tracker (3D Guidance, 1-DOF experiments) and the data glove (ShapeHand, hand
 experiments) both sample the joints at a fixed rate and deliver each sample some time later.

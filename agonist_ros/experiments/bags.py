@@ -28,7 +28,7 @@ _TYPESTORE = None
 
 
 def typestore():
-    """Return the ROS 2 Jazzy type store (message definitions for (de)serialization)."""
+    """Return the ROS 2 Jazzy type store: the message definitions used to (de)serialize."""
     global _TYPESTORE
     if _TYPESTORE is None:
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

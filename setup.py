@@ -9,6 +9,7 @@ package_name = 'agonist_ros'
 # One console script per executable (docs/architecture.md, section 2).
 EXECUTABLES = {
     'ar_ac_controller': 'agonist_ros.nodes.ar_ac_controller:main',
+    'plant_sim': 'agonist_ros.nodes.plant_sim:main',
 }
 
 setup(

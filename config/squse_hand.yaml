@@ -241,3 +241,11 @@ ar_ac_controller:
     gains.wrist_dev.p: 0.51
     gains.wrist_dev.i: 1.85
     gains.wrist_dev.d: 0.03
+
+plant_sim:
+  ros__parameters:
+    config: squse_hand              # which simulated plant (must match the topology above)
+    seed: 0                         # actuator spread and sensor noise
+    real_time_factor: 1.0           # simulated s per wall s
+    step: 0.002                     # s of simulated time between clock checks
+    feedback_rate_hz: 100.0         # regulator pressure-feedback frames

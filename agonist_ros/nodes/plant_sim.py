@@ -1,0 +1,378 @@
+"""
+plant_sim: the simulated robot standing where the hardware stands.
+
+It speaks the real wire protocols, so the real valve_driver and sensor_bridge run unchanged:
+
+* the pressure regulators: a :class:`~agonist_ros.sim.emulators.RegulatorEmulator` on the
+  CAN bus (``can.interface`` / ``can.channel`` / ``can.port``, raw layout ``layout.*``)
+  decodes the setpoint frames; the setpoints drive the plant; feedback frames with the
+  actual muscle pressures go back at ``feedback_rate_hz``;
+* the musculoskeletal plant (:class:`~agonist_ros.sim.plant.Plant`) integrated in a
+  dedicated thread, locked to the wall clock times ``real_time_factor`` in chunks of
+  ``step`` seconds;
+* the joint sensor: the :class:`~agonist_ros.sim.sensor.SensorModel` (rate ``glove.rate_hz``,
+  noise, latency, quantisation) read out and sent as the UDP glove stream
+  (docs/sensor_stream.md) to ``glove.host:glove.port``, channel k = joint k, in rad.
+
+Which hand: the ``config`` parameter (one_dof | index_finger | squse_hand | a YAML path),
+set by the ``plant_sim:`` block of each shipped config, so ``--params-file
+config/<name>.yaml`` picks the matching plant. The plant's joints and actuators must equal
+the shared ``joints`` / ``actuators`` parameters when those are given.
+
+Publishes ``~/ground_truth`` (sensor_msgs/JointState: true angles and velocities, stamp =
+node clock) and ``/diagnostics``. The integration thread never falls behind silently:
+a chunk started more than two steps late is an overrun, and a lag beyond ``max_lag`` is
+dropped (the simulation slows down) and reported; both are counted in diagnostics (WARN).
+"""
+
+from dataclasses import fields
+import math
+import sys
+import threading
+import time
+from typing import Dict, List
+
+from agonist_ros.devices.can_valves import RawLayout
+from agonist_ros.nodes import common
+from agonist_ros.sim.emulators import GloveEmulator, RegulatorEmulator
+from agonist_ros.sim.parameters import GLOVE, SimParameters, TRACKER
+from agonist_ros.sim.plant import Plant
+from agonist_ros.sim.sensor import SensorModel
+import can
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from rcl_interfaces.msg import SetParametersResult
+import rclpy
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+#: Live parameters (everything else is read-only: it shapes the plant or the devices).
+LIVE = ('real_time_factor',)
+RTF_RANGE = (0.01, 1000.0)
+#: A chunk that starts later than this (wall s, or two steps if longer) is an overrun.
+OVERRUN_LAG = 0.005
+#: Longest stretch of integration (wall s) between clock checks when catching up.
+SLICE = 0.01
+#: Numeric simulator fields that may be overridden as ``sim.<field>`` parameters.
+SIM_FIELDS = tuple(f.name for f in fields(SimParameters)
+                   if f.type in (float, 'float'))
+
+
+def bus_kwargs(interface: str, channel: str, port: int) -> Dict:
+    """
+    Return :func:`can.Bus` arguments for a bus parameter set.
+
+    ``udp_multicast`` always gets ``hop_limit=0`` (frames never leave this host) and the
+    given ``port``; other interfaces ignore the port.
+    """
+    kwargs = {'interface': interface, 'channel': channel}
+    if interface == 'udp_multicast':
+        kwargs.update(port=int(port), hop_limit=0)
+    return kwargs
+
+
+class PlantSimNode(Node):
+    """The simulated robot (see the module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__('plant_sim', **kwargs)
+        self._declare_parameters()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._counts: Dict[str, float] = dict.fromkeys((
+            'steps', 'overruns', 'resyncs', 'glove_packets', 'glove_errors',
+            'feedback_frames', 'feedback_errors', 'command_errors'), 0)
+        self._dropped = 0.0          # simulated seconds skipped to catch up with the clock
+        self._max_lag = 0.0          # largest lag at the start of a chunk since last report
+        self._cost = 0.0             # wall seconds spent integrating since last report
+        self._window_start = time.monotonic()
+        self._window_sim = 0.0
+        self._sim_time = 0.0
+        self._last_error = ''
+        self._reported_overruns = 0
+        self._pub_truth = self.create_publisher(JointState, '~/ground_truth',
+                                                common.COMMAND_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._open_devices()
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._thread = threading.Thread(target=self._run, name='plant_sim', daemon=True)
+        self._thread.start()
+        self.get_logger().info(
+            f'{self._config}: {len(self.plant.joints)} joints, {len(self.plant.actuators)} '
+            f'actuators; regulators on {self._bus_args["interface"]}:'
+            f'{self._bus_args["channel"]}; glove stream to {self._glove_target} at '
+            f'{self.sensor.rate_hz:g} Hz; x{self._rtf:g} real time, step {self._step * 1e3:g} ms')
+
+    # -- parameters ------------------------------------------------------------------------
+    def _declare_parameters(self) -> None:
+        d = common.declare
+        overrides = getattr(self, '_parameter_overrides', {})
+        config = d(self, 'config', '', 'Which plant: one_dof | index_finger | squse_hand | '
+                   'path to a parameters YAML (the shipped configs set it)', read_only=True)
+        if not config:
+            raise ValueError('parameter "config" is not set: start with --ros-args '
+                             '--params-file <share>/agonist_ros/config/'
+                             '<one_dof|index_finger|squse_hand>.yaml (or -p config:=one_dof)')
+        joints = self.declare_parameter('joints', Parameter.Type.STRING_ARRAY, common.describe(
+            'Joint names (shared topology; must match the plant)', read_only=True)).value
+        actuators = self.declare_parameter(
+            'actuators', Parameter.Type.STRING_ARRAY, common.describe(
+                'Actuator names (shared topology; must match the plant)',
+                read_only=True)).value
+        seed = d(self, 'seed', 0, 'Seed of the actuator spread and the sensor noise',
+                 0, 2 ** 31 - 1, read_only=True)
+        sim = {}
+        for name in SIM_FIELDS:
+            key = f'sim.{name}'
+            if key in overrides:
+                sim[name] = d(self, key, float(getattr(SimParameters(), name)),
+                              f'Simulator parameter {name} (agonist_ros.sim.parameters)',
+                              read_only=True)
+        self._config = config
+        self.plant = Plant.from_config(config, seed, **sim)   # a name or a YAML path
+        for what, given, mine in (('joints', joints, self.plant.joints),
+                                  ('actuators', actuators, self.plant.actuators)):
+            if given and tuple(given) != tuple(mine):
+                raise ValueError(f'parameter {what} = {list(given)} differs from the plant of '
+                                 f'config {config!r}: {list(mine)}')
+        n = len(self.plant.joints)
+        self._rtf = d(self, 'real_time_factor', 1.0, 'Simulated seconds per wall second '
+                      '(1 = real time, > 1 faster)', *RTF_RANGE)
+        self._step = d(self, 'step', 0.002, 'Integration chunk between clock checks, s '
+                       '(the plant steps internally at its own dt)', 1e-4, 0.05, read_only=True)
+        self._max_lag_allowed = d(self, 'max_lag', 0.05, 'Lag behind the clock (wall s) '
+                                  'beyond which simulated time is dropped', 0.005, 10.0,
+                                  read_only=True)
+        self._gt_period = 1.0 / d(self, 'ground_truth_rate_hz', 100.0, 'Rate of '
+                                  '~/ground_truth, Hz (simulated time)', 1.0, 5000.0,
+                                  read_only=True)
+        initial = self.declare_parameter('initial_angles', Parameter.Type.DOUBLE_ARRAY,
+                                         common.describe('Initial joint angles, rad (empty: 0 '
+                                                         'clipped to the range)',
+                                                         read_only=True)).value
+        if initial is not None and len(initial):
+            self.plant.reset(list(initial))     # raises ValueError naming the joints
+        self._bus_args = bus_kwargs(
+            d(self, 'can.interface', 'virtual', 'python-can interface of the regulator bus',
+              read_only=True),
+            d(self, 'can.channel', 'agonist_ros', 'python-can channel (udp_multicast: the '
+              'multicast group)', read_only=True),
+            d(self, 'can.port', 43113, 'UDP port of a udp_multicast bus', 1, 65535,
+              read_only=True))
+        self._feedback_period = d(self, 'feedback_rate_hz', 100.0, 'Rate of the pressure '
+                                  'feedback frames, Hz (0: none)', 0.0, 2000.0, read_only=True)
+        layout = {}
+        defaults = RawLayout()
+        for key in ('command_base_id', 'feedback_base_id', 'channels_per_frame',
+                    'full_scale_mpa', 'byte_order', 'is_extended_id'):
+            default = getattr(defaults, key)
+            layout[key] = d(self, f'layout.{key}', default if default is not None else -1,
+                            f'Raw CAN layout: {key} (docs/can_protocol.md)', read_only=True)
+        cmap = self.declare_parameter('layout.channel_map', Parameter.Type.INTEGER_ARRAY,
+                                      common.describe('Raw CAN layout: wire slot of every '
+                                                      'actuator (empty: identity)',
+                                                      read_only=True)).value
+        layout['channel_map'] = list(cmap) if cmap is not None else []
+        self._layout = RawLayout.from_dict(layout)
+        data = TRACKER if n == 1 else GLOVE
+        self._glove_target = (d(self, 'glove.host', '127.0.0.1', 'Where sensor_bridge listens '
+                                'for the glove stream', read_only=True),
+                              d(self, 'glove.port', 49500, 'UDP port of the sensor_bridge glove '
+                                'stream', 1, 65535, read_only=True))
+        self.sensor = SensorModel(
+            n, d(self, 'glove.rate_hz', data.rate_hz, 'Sample rate of the simulated sensor, '
+                 'Hz', 1.0, 5000.0, read_only=True),
+            d(self, 'sensor.noise_std', data.noise_std, 'Sensor noise, rad RMS', 0.0, 0.5,
+              read_only=True),
+            d(self, 'sensor.latency', data.latency, 'Sensor latency, s', 0.0, 1.0,
+              read_only=True),
+            d(self, 'sensor.quantisation', data.quantisation, 'Sensor resolution, rad',
+              0.0, 0.1, read_only=True),
+            seed=seed + 1)
+        fb = self._feedback_period
+        self._feedback_period = 1.0 / fb if fb > 0.0 else math.inf
+
+    def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
+        """Check live sets; answer success for names this node does not own."""
+        for p in parameters:
+            if p.name == 'real_time_factor':
+                v = p.value
+                if not isinstance(v, float) or not RTF_RANGE[0] <= v <= RTF_RANGE[1]:
+                    return SetParametersResult(
+                        successful=False, reason=f'real_time_factor = {v!r} must be a float '
+                        f'in [{RTF_RANGE[0]}, {RTF_RANGE[1]}]')
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: List[Parameter]) -> None:
+        for p in parameters:
+            if p.name == 'real_time_factor':
+                self._rtf = float(p.value)     # the thread re-bases its clock on change
+
+    # -- devices ---------------------------------------------------------------------------
+    def _open_devices(self) -> None:
+        try:
+            self.regulators = RegulatorEmulator(self._bus_args, self._layout,
+                                                len(self.plant.actuators))
+        except (can.CanError, OSError, ValueError) as exc:
+            raise ValueError(f'cannot open the CAN bus {self._bus_args}: {exc}') from exc
+        try:
+            self.glove = GloveEmulator(*self._glove_target, len(self.plant.joints))
+        except (OSError, ValueError):
+            self.regulators.close()
+            raise
+
+    def close(self) -> None:
+        """Stop the integration thread and close the bus and the glove socket (idempotent)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self.regulators.close()
+        self.glove.close()
+
+    def destroy_node(self):
+        """Close the devices, then destroy the node."""
+        self.close()
+        return super().destroy_node()
+
+    # -- the integration thread ------------------------------------------------------------
+    def _run(self) -> None:
+        plant, sensor = self.plant, self.sensor
+        step = self._step
+        rtf = self._rtf
+        sim = plant.t                                   # the timeline, in whole steps
+        wall0, sim0 = time.monotonic(), sim
+        next_feedback = next_truth = sim
+        last_stamp = None
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self._rtf != rtf:                        # live change: re-base the clock
+                rtf, wall0, sim0 = self._rtf, now, sim
+            target = sim0 + (now - wall0) * rtf
+            lag = (target - sim - step) / rtf           # wall s behind the due time
+            if lag > max(2.0 * step / rtf, OVERRUN_LAG):
+                self._counts['overruns'] += 1
+            if lag > self._max_lag_allowed:             # cannot catch up: drop, and say so
+                with self._lock:
+                    self._dropped += target - sim - step
+                    self._counts['resyncs'] += 1
+                wall0, sim0 = now, sim + step
+                target = sim0
+            self._max_lag = max(self._max_lag, lag)
+            commanded, _ = self.regulators.commanded()
+            try:
+                plant.set_commands(commanded)
+            except ValueError as exc:
+                self._error('command_errors', f'setpoints refused: {exc}')
+            t0 = time.perf_counter()
+            while sim + step <= target + 1e-9 and not self._stop.is_set():
+                if time.perf_counter() - t0 > SLICE:    # bounded slices: publish, check
+                    break
+                plant.advance(step)
+                sim += step
+                self._counts['steps'] += 1
+                if sensor.due(sim):
+                    sensor.sample(sim, plant.angles)
+                angles, stamp = sensor.reading(sim)
+                if stamp is not None and stamp != last_stamp:
+                    last_stamp = stamp
+                    self._send_glove(angles, stamp)
+            self._cost += time.perf_counter() - t0
+            self._sim_time = sim
+            if sim >= next_truth:
+                next_truth = sim + self._gt_period
+                self._publish_truth()
+            if sim >= next_feedback:
+                next_feedback = sim + self._feedback_period * rtf
+                self._send_feedback()
+            wake = wall0 + (sim + step - sim0) / rtf
+            self._stop.wait(max(0.0, wake - time.monotonic()))
+
+    def _error(self, counter: str, text: str) -> None:
+        with self._lock:
+            self._counts[counter] += 1
+            self._last_error = text
+
+    def _send_glove(self, angles: np.ndarray, stamp: float) -> None:
+        try:
+            self.glove.send_angles(angles, device_time=stamp)
+            self._counts['glove_packets'] += 1
+        except (OSError, ValueError) as exc:
+            self._error('glove_errors', f'glove send failed: {exc}')
+
+    def _send_feedback(self) -> None:
+        if self._layout.feedback_base_id is None:
+            return
+        try:
+            self.regulators.send_feedback(self.plant.pressures)
+            self._counts['feedback_frames'] += self.regulators.codec.n_frames
+        except (can.CanError, OSError, ValueError) as exc:
+            self._error('feedback_errors', f'feedback send failed: {exc}')
+
+    def _publish_truth(self) -> None:
+        msg = JointState()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.name = list(self.plant.joints)
+        msg.position = self.plant.angles.tolist()
+        msg.velocity = self.plant.velocities.tolist()
+        try:
+            self._pub_truth.publish(msg)
+        except Exception as exc:    # context shutting down under the thread
+            if not self._stop.is_set():
+                self._error('command_errors', f'ground truth publish failed: {exc}')
+
+    # -- diagnostics -----------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            c = dict(self._counts)
+            dropped, last_error = self._dropped, self._last_error
+        wall = max(now - self._window_start, 1e-9)
+        sim_t = self._sim_time
+        achieved = (sim_t - self._window_sim) / wall
+        load = self._cost / wall
+        max_lag = self._max_lag
+        self._window_start, self._window_sim, self._cost, self._max_lag = now, sim_t, 0.0, 0.0
+        new_overruns = c['overruns'] - self._reported_overruns
+        self._reported_overruns = c['overruns']
+        level, message = common.OK, f'running at x{achieved:.3g} real time'
+        if c['glove_errors'] or c['feedback_errors'] or c['command_errors']:
+            level, message = common.WARN, last_error
+        if new_overruns:
+            level, message = common.WARN, (
+                f'behind the clock: {new_overruns} overruns in the last {wall:.2g} s, '
+                f'x{achieved:.3g} of x{self._rtf:g} real time, {dropped:.3g} s dropped so far')
+        reg = self.regulators.stats()
+        pairs = [('config', self._config), ('sim_time', sim_t),
+                 ('real_time_factor', self._rtf), ('achieved_real_time_factor', achieved),
+                 ('load', load), ('max_lag_ms', max_lag * 1e3), ('dropped_sim_time', dropped),
+                 ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
+                 ('foreign_frames', reg['foreign'])] + list(c.items())
+        self._pub_diag.publish(common.diagnostic_array(
+            self, [common.status(self, level, message, pairs)]))
+
+
+def main(args=None) -> int:
+    """Run the node (``ros2 run agonist_ros plant_sim``)."""
+    common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
+        'Parameters: config (one_dof | index_finger | squse_hand | YAML path; set by the '
+        'shipped configs), seed, real_time_factor, step, max_lag, ground_truth_rate_hz, '
+        'initial_angles, can.{interface, channel, port}, layout.*, feedback_rate_hz, '
+        'glove.{host, port, rate_hz}, sensor.{noise_std, latency, quantisation}, sim.<field>.'),
+        epilog=common.PARAMS_EPILOG)
+    common.init(args)
+    try:
+        node = PlantSimNode()
+    except (ValueError, TypeError, OSError, FileNotFoundError) as exc:
+        print(f'plant_sim: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    return common.spin_nodes([node])
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,197 @@
+"""plant_sim as a live node: raw CAN setpoints in, glove stream and ground truth out."""
+
+import threading
+import time
+import uuid
+
+from agonist_ros.core.params import config_path
+from agonist_ros.devices.can_valves import RawCodec, RawLayout
+from agonist_ros.devices.glove_stream import GloveReceiver
+from agonist_ros.nodes.plant_sim import bus_kwargs, PlantSimNode
+import can
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+
+def wait_for(predicate, timeout):
+    """Poll ``predicate`` until it holds or ``timeout`` s pass; return its last value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return bool(predicate())
+
+
+class Rig:
+    """plant_sim on its own virtual bus, a raw CAN sender, a UDP glove receiver, a peer."""
+
+    def __init__(self, config, **overrides):
+        self.channel = f'plant_sim_test_{uuid.uuid4().hex}'
+        self.samples = []
+        self._samples_lock = threading.Lock()
+        self.glove = GloveReceiver('127.0.0.1', 0, self._on_sample)
+        self.glove.start()
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx,
+                   args=['--ros-args', '--params-file', config_path(config)])
+        params = {'can.channel': self.channel, 'glove.port': self.glove.address[1]}
+        params.update(overrides)
+        self.node = PlantSimNode(context=self.ctx, parameter_overrides=[
+            Parameter(k, value=v) for k, v in params.items()])
+        self.peer = Node('plant_sim_peer', context=self.ctx)
+        self.truth = []
+        self.diags = []
+        self.peer.create_subscription(JointState, '/plant_sim/ground_truth',
+                                      self.truth.append, 50)
+        self.peer.create_subscription(
+            DiagnosticArray, '/diagnostics',
+            lambda m: self.diags.extend(s for s in m.status if 'plant_sim' in s.name), 10)
+        self.bus = can.Bus(interface='virtual', channel=self.channel)
+        self.codec = RawCodec(RawLayout(), len(self.node.plant.actuators))
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.peer)
+        self._run = True
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _on_sample(self, sample, receive_time):
+        with self._samples_lock:
+            self.samples.append(sample)
+
+    def last_sample(self):
+        with self._samples_lock:
+            return self.samples[-1] if self.samples else None
+
+    def _spin(self):
+        while self._run and self.ctx.ok():
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def command(self, pressures):
+        """Send one raw setpoint cycle, as the valve driver does."""
+        for msg in self.codec.encode_commands(pressures):
+            self.bus.send(msg)
+
+    def close(self):
+        self._run = False
+        self.thread.join(timeout=5.0)
+        self.node.destroy_node()
+        self.peer.destroy_node()
+        self.ex.shutdown()
+        rclpy.try_shutdown(context=self.ctx)
+        self.bus.shutdown()
+        self.glove.close()
+
+
+@pytest.fixture
+def one_dof():
+    rig = Rig('one_dof')
+    yield rig
+    rig.close()
+
+
+def feedback_pressures(rig, timeout=1.0):
+    """Drop queued frames, then return the pressures of the next feedback frame (0x280)."""
+    while rig.bus.recv(0.0) is not None:
+        pass
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = rig.bus.recv(0.05)
+        if msg is not None and msg.arbitration_id == 0x280:
+            return np.array(rig.codec.decode_feedback(msg).slot_values[:2])
+    return None
+
+
+def test_setpoints_move_the_joint_both_ways_in_glove_stream_and_ground_truth(one_dof):
+    rig = one_dof
+    assert wait_for(lambda: rig.last_sample() is not None and rig.truth, 2.0)
+    start = rig.last_sample().values[0]
+    # flexor up, extensor vented -> flexion (negative angle, REP 103 / paper convention)
+    rig.command([0.2, 0.0])
+    assert wait_for(lambda: rig.last_sample().values[0] < start - 0.5, 3.0), \
+        f'glove stream did not flex: {rig.last_sample().values}'
+    assert wait_for(lambda: rig.truth[-1].position[0] < -0.5, 1.0)
+    fb = feedback_pressures(rig)
+    assert fb is not None and fb[0] > 0.1 and fb[1] < 0.01, fb
+    # extensor up, flexor vented -> extension (positive)
+    rig.command([0.0, 0.2])
+    assert wait_for(lambda: rig.last_sample().values[0] > 0.5, 3.0), \
+        f'glove stream did not extend: {rig.last_sample().values}'
+    truth = rig.truth[-1]
+    assert list(truth.name) == ['hinge'] and truth.position[0] > 0.5
+    assert len(truth.velocity) == 1
+    assert truth.header.stamp.sec > 0          # stamped with the node clock
+    assert rig.node.regulators.stats()['frames'] >= 2
+
+
+def test_ground_truth_runs_in_real_time(one_dof):
+    rig = one_dof
+    assert wait_for(lambda: len(rig.truth) >= 2, 2.0)
+    n0, sim0, wall0 = len(rig.truth), rig.node._sim_time, time.monotonic()
+    assert wait_for(lambda: len(rig.truth) >= n0 + 50, 2.0)     # 100 Hz
+    rate = (rig.node._sim_time - sim0) / (time.monotonic() - wall0)
+    assert 0.8 < rate < 1.2, f'simulated s per wall s = {rate}'
+
+
+def test_diagnostics_report_overruns_when_the_clock_cannot_be_kept():
+    rig = Rig('squse_hand')
+    try:
+        assert wait_for(lambda: rig.diags, 2.5)
+        assert rig.diags[-1].level == DiagnosticStatus.OK, rig.diags[-1].message
+        assert rig.node.set_parameters(
+            [Parameter('real_time_factor', value=1000.0)])[0].successful
+        assert wait_for(lambda: rig.diags[-1].level == DiagnosticStatus.WARN, 3.0)
+        status = rig.diags[-1]
+        values = {kv.key: kv.value for kv in status.values}
+        assert 'behind the clock' in status.message
+        assert int(values['overruns']) > 0
+        assert float(values['dropped_sim_time']) > 0.0
+        assert float(values['achieved_real_time_factor']) < 1000.0
+    finally:
+        rig.close()
+
+
+def test_real_time_factor_out_of_range_is_refused(one_dof):
+    result = one_dof.node.set_parameters([Parameter('real_time_factor', value=0.0)])[0]
+    assert not result.successful
+    assert 'real_time_factor' in result.reason
+    assert one_dof.node.get_parameter('real_time_factor').value == 1.0
+
+
+def test_initial_angles_and_read_only_topology():
+    rig = Rig('index_finger', initial_angles=[-0.2, -0.3, -0.4])
+    try:
+        assert wait_for(lambda: rig.truth, 2.0)
+        assert np.allclose(rig.truth[0].position, [-0.2, -0.3, -0.4], atol=0.05)
+        assert not rig.node.set_parameters([Parameter('seed', value=3)])[0].successful
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize('overrides, match', [
+    ({'config': ''}, 'config'),
+    ({'actuators': ['a', 'b', 'c']}, 'differs'),
+    ({'initial_angles': [0.1, 0.2]}, 'angles'),
+])
+def test_bad_configuration_is_refused_with_a_reason(overrides, match):
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file', config_path('one_dof')])
+    try:
+        with pytest.raises(ValueError, match=match):
+            PlantSimNode(context=ctx, parameter_overrides=[
+                Parameter(k, value=v) for k, v in overrides.items()])
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_udp_multicast_never_leaves_the_host():
+    kw = bus_kwargs('udp_multicast', '239.74.163.2', 40000)
+    assert kw['hop_limit'] == 0 and kw['port'] == 40000
+    assert bus_kwargs('virtual', 'x', 40000) == {'interface': 'virtual', 'channel': 'x'}

@@ -87,7 +87,8 @@ class BatchResult:
 def run_batch(params: Mapping[str, Any], controllers: Sequence[ArAcController],
               targets, seeds: Sequence[int], duration: float,
               sim_overrides: Optional[Mapping[str, Any]] = None, record_every: int = 1,
-              initial=None, info: Optional[List[Dict[str, Any]]] = None) -> BatchResult:
+              initial=None, info: Optional[List[Dict[str, Any]]] = None,
+              plant_config: Union[str, Mapping[str, Any], None] = None) -> BatchResult:
     """Run trials closed-loop: sensor -> controller (config rate) -> regulators -> plant."""
     model = HandModel.from_parameters(params)
     n, m = len(model.joints), len(model.actuators)
@@ -95,7 +96,11 @@ def run_batch(params: Mapping[str, Any], controllers: Sequence[ArAcController],
     targets = np.broadcast_to(np.asarray(targets, dtype=float), (b, n)).copy()
     if len(seeds) != b:
         raise ValueError(f'{len(seeds)} seeds for {b} trials')
-    plant = BatchPlant.from_config(dict(params), seeds=seeds, **dict(sim_overrides or {}))
+    # the plant's geometry (stops, moment arms) comes from the robot's config, never from a
+    # calibrated controller range
+    plant_params = params if plant_config is None else load_config(plant_config)
+    plant = BatchPlant.from_config(dict(plant_params), seeds=seeds,
+                                   **dict(sim_overrides or {}))
     plant.reset(initial)
     sensor = SensorModel.for_joints(n, seeds=[s + 7919 for s in seeds])
     rate = float(params.get('rate_hz', 200.0))
@@ -195,7 +200,8 @@ def step_response(config: Union[str, Mapping] = 'one_dof', targets_deg=(-30.0, -
                   acs=(0.15, 0.2), modes=('feedforward', 'feedback'), trials: int = 5,
                   duration: float = 10.0, seed: int = 0,
                   sim_overrides: Optional[Mapping[str, Any]] = None,
-                  changes: Optional[Mapping[str, Any]] = None) -> StepSet:
+                  changes: Optional[Mapping[str, Any]] = None,
+                  plant_config=None) -> StepSet:
     """Step responses of section 5.2 on a one-joint config, from 0 deg."""
     params = load_config(config)
     ctrls, targets, seeds, labels = [], [], [], []
@@ -208,7 +214,8 @@ def step_response(config: Union[str, Mapping] = 'one_dof', targets_deg=(-30.0, -
                     seeds.append(seed * 1000 + trial)
                     labels.append({'target_deg': float(target), 'ac': float(ac),
                                    'mode': mode, 'trial': trial})
-    res = run_batch(params, ctrls, targets, seeds, duration, sim_overrides)
+    res = run_batch(params, ctrls, targets, seeds, duration, sim_overrides,
+                    plant_config=plant_config)
     return StepSet(res, labels)
 
 
@@ -220,7 +227,7 @@ def finger_step(config: Union[str, Mapping] = 'index_finger', delays=(0.0, 0.5),
                 modes=('feedforward',), trials: int = 1, duration: float = 10.0,
                 seed: int = 0, targets_deg=FINGER_TARGETS_DEG, ac: float = 0.2,
                 sim_overrides: Optional[Mapping[str, Any]] = None,
-                changes: Optional[Mapping[str, Any]] = None) -> StepSet:
+                changes: Optional[Mapping[str, Any]] = None, plant_config=None) -> StepSet:
     """Index-finger step of section 6.2 from full extension, Ac3 = ``ac``."""
     params = load_config(config)
     ctrls, seeds, labels = [], [], []
@@ -231,7 +238,8 @@ def finger_step(config: Union[str, Mapping] = 'index_finger', delays=(0.0, 0.5),
                                             changes=changes))
                 seeds.append(seed * 1000 + trial)
                 labels.append({'mode': mode, 'delay': float(delay), 'trial': trial})
-    res = run_batch(params, ctrls, np.radians(targets_deg), seeds, duration, sim_overrides)
+    res = run_batch(params, ctrls, np.radians(targets_deg), seeds, duration, sim_overrides,
+                    plant_config=plant_config)
     return StepSet(res, labels)
 
 

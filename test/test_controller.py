@@ -179,21 +179,21 @@ def test_feedback_as_written_holds_the_operating_point_in_the_integrator():
     m = model('one_dof')
     c = ArAcController(m, ControllerConfig(mode='feedback'))
     _closed_loop(c, m, -30 * DEG, 4000)
-    assert c._pids[0].state.i_term == pytest.approx(-30 * DEG, abs=0.3 * DEG)
+    assert c.pid_states[0].i_term == pytest.approx(-30 * DEG, abs=0.3 * DEG)
 
 
 def test_stale_measurement_falls_back_to_feedforward_and_holds_integrator():
     m = model('one_dof')
     c = ArAcController(m, ControllerConfig(mode='feedback', stale_timeout=0.1))
     _closed_loop(c, m, -30 * DEG, 1000, plant_gain=0.8)
-    i_held = c._pids[0].state.i_term
+    i_held = c.pid_states[0].i_term
     r = c.step(10.0, [-30 * DEG], [0.0], measured_stamp=9.8)   # 0.2 s old
     assert r.stale and not r.feedback
     ff = ArAcController(m).step(0.0, [-30 * DEG])
     assert r.pressures == pytest.approx(ff.pressures)
     r = c.step(10.1, [-30 * DEG], None)                         # no measurement at all
     assert r.stale
-    assert c._pids[0].state.i_term == i_held
+    assert c.pid_states[0].i_term == i_held
     r = c.step(10.105, [-30 * DEG], [-0.5], measured_stamp=10.105)
     assert r.feedback and not r.stale
     assert r.u[0] != pytest.approx(ff.u[0])

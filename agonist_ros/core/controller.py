@@ -33,11 +33,11 @@ pressurised until somebody asks for an angle).
 
 from dataclasses import dataclass, replace
 import math
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Tuple
 
 from agonist_ros.core.coordination import AR_FLOOR
 from agonist_ros.core.hand import HandModel
-from agonist_ros.core.pid import Pid, PidGains
+from agonist_ros.core.pid import PidBank, PidGains, PidState
 import numpy as np
 
 MODES = ('feedforward', 'feedback', 'feedforward_feedback')
@@ -104,7 +104,7 @@ class ArAcController:
 
     def __init__(self, model: HandModel, config: ControllerConfig = ControllerConfig()):
         self._config = config.validate()
-        self._pids = []
+        self._pid_bank: Optional[PidBank] = None
         self._install(model, keep_pids=False)
         self.reset()
 
@@ -144,6 +144,11 @@ class ArAcController:
         gains = [self._config._gains(s.gains.p, s.gains.i, s.gains.d, s.theta_min, s.theta_max)
                  for s in specs]
         n = len(specs)
+        # PIDs first: a refused gain swap (validated, then atomic) leaves everything as it was.
+        if keep_pids and self._pid_bank is not None and len(self._pid_bank) == n:
+            self._pid_bank.set_gains(gains)
+        else:
+            self._pid_bank = PidBank(gains)
         tmin = np.array([s.theta_min for s in specs])
         tmax = np.array([s.theta_max for s in specs])
         master_of = np.zeros(n, dtype=int)
@@ -165,11 +170,11 @@ class ArAcController:
         self._masters = np.flatnonzero(is_master)
         self._extensor = np.array([model.actuator_index(specs[k].extensor)
                                    for k in self._masters])
-        if keep_pids and len(self._pids) == n:
-            for pid, g in zip(self._pids, gains):
-                pid.set_gains(g)
-        else:
-            self._pids = [Pid(g) for g in gains]
+
+    @property
+    def pid_states(self) -> Tuple[PidState, ...]:
+        """PID state per joint (model order) after the last feedback cycle, or the reset one."""
+        return self._pid_bank.states
 
     # -- run -----------------------------------------------------------------------------
     def reset(self) -> None:
@@ -178,8 +183,7 @@ class ArAcController:
         self._t_prev: Optional[float] = None
         self._was_fresh = False
         self._last_pressures = np.zeros(len(self._model.actuators))
-        for pid in self._pids:
-            pid.reset()
+        self._pid_bank.reset()
 
     def step(self, t: float, targets: Optional[Sequence[float]],
              measured: Optional[Sequence[float]] = None,
@@ -218,11 +222,9 @@ class ArAcController:
                               target_clamped, false_j, self._active(t), False, True, False)
         if feedback_mode and fresh:
             if not self._was_fresh:
-                for pid in self._pids:
-                    pid.reset(keep_integral=True)   # re-seed the derivative, keep I
-            u_ff = clamped_t if cfg.mode == 'feedforward_feedback' else np.zeros(n)
-            u = np.array([pid.update(sp, m, dt, ff) for pid, sp, m, ff in
-                          zip(self._pids, clamped_t, meas, u_ff)])
+                self._pid_bank.reset(keep_integral=True)   # re-seed the derivative, keep I
+            u_ff = clamped_t if cfg.mode == 'feedforward_feedback' else None
+            u = self._pid_bank.update(clamped_t, meas, dt, u_ff)
             measured_out, error = meas, clamped_t - meas
         else:
             u = clamped_t

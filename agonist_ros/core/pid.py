@@ -60,6 +60,9 @@ from dataclasses import dataclass
 import math
 import numbers
 import threading
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
 
 ANTIWINDUP_MODES = ('back_calculation', 'conditional_integration', 'none')
 
@@ -317,3 +320,301 @@ class Pid:
         # limit (weights Tt and dt), so u_unsat stays on the saturated side and the implicit
         # equation holds exactly; Tt == 0 gives the limit itself.
         return (t_t * candidate + dt * (limit - base)) / (t_t + dt)
+
+
+class PidBank:
+    """
+    N independent :class:`Pid` laws evaluated together with numpy, one :class:`PidGains` each.
+
+    Channel ``k`` of ``update(setpoints, measurements, dt, u_ff)`` computes exactly what
+    ``Pid(gains[k]).update(setpoints[k], measurements[k], dt, u_ff[k])`` would, with the same
+    IEEE operations in the same order (the module docstring's discrete law, anti-windup
+    modes, clamps, ``dt == 0`` rule and bumpless :meth:`set_gains`); ``test_pid_bank.py``
+    checks it against ``Pid``, which stays the reference implementation.  What differs:
+
+    * one ``dt`` for all channels, and every update advances every channel (so they share
+      "has a previous measurement");
+    * refusals name the channel: ``'PidBank.update: channel 3: setpoint = nan must be a
+      finite number'`` is ``Pid``'s message for that channel behind the prefix (a bad
+      ``dt``, shared by all channels, names none).  Input refusals are reported before
+      overflows, each for the lowest channel concerned, and the state is unchanged;
+    * the state is kept as arrays; :attr:`states` builds the per-channel :class:`PidState`
+      records, :attr:`i_terms`, :attr:`outputs` and :attr:`errors` give single arrays;
+    * :meth:`set_gains` refuses one transfer that ``Pid`` accepts (see there), so no
+      non-finite value ever comes out of a bank;
+    * numpy's overflow / invalid warnings are silenced inside (Python floats overflow
+      silently too, and some lanes compute values their mode then discards); results are
+      checked for finiteness instead.
+
+    Safe to call from several threads (one lock around its state).
+    """
+
+    def __init__(self, gains: Sequence[PidGains]):
+        """Create N channels; raise ValueError (naming the channel) if any gains are invalid."""
+        self._lock = threading.Lock()
+        gains = self._validated(gains, 'PidBank')
+        if not gains:
+            raise ValueError('PidBank: needs at least one channel')
+        self._n = len(gains)
+        self._shape = (self._n,)
+        self._all_true = np.ones(self._n, dtype=bool)     # never written to
+        self._zeros = np.zeros(self._n)                     # never written to
+        self._arrays = self._gain_arrays(gains)
+        self._gains = gains
+        self._i_term = np.zeros(self._n)
+        self._reset_locked(keep_integral=False)
+
+    def __len__(self) -> int:
+        """Return the number of channels."""
+        return self._n
+
+    @property
+    def gains(self) -> Tuple[PidGains, ...]:
+        """Gains in use, one per channel."""
+        return self._gains
+
+    @property
+    def states(self) -> Tuple[PidState, ...]:
+        """State of the last update per channel, as :attr:`Pid.state` would report it."""
+        with self._lock:
+            columns = (self._error, self._p_term, self._i_term, self._d_term, self._u_unsat,
+                       self._u)
+            rows = zip(*(c.tolist() for c in columns), self._integrating.tolist())
+            return tuple(PidState(error=e, p_term=p, i_term=i, d_term=d, u_unsat=uu, u=u,
+                                  saturated=u != uu, integrating=g)
+                         for e, p, i, d, uu, u, g in rows)
+
+    @property
+    def i_terms(self) -> np.ndarray:
+        """Integral terms (output units) per channel, a copy."""
+        return self._i_term.copy()
+
+    @property
+    def outputs(self) -> np.ndarray:
+        """Last outputs ``u`` per channel (as returned by the last update), a copy."""
+        return self._u.copy()
+
+    @property
+    def errors(self) -> np.ndarray:
+        """Errors ``setpoint - measurement`` of the last update per channel, a copy."""
+        return self._error.copy()
+
+    # -- gains -----------------------------------------------------------------------------
+    def _validated(self, gains, who):
+        gains = tuple(gains)
+        for k, g in enumerate(gains):
+            if not isinstance(g, PidGains):
+                raise ValueError(f'{who}: channel {k}: {g!r} is not a PidGains')
+            try:
+                g.validate()
+            except ValueError as exc:
+                raise ValueError(f'{who}: channel {k}: {exc}') from None
+        return gains
+
+    @staticmethod
+    def _gain_arrays(gains):
+        def column(name):
+            return np.array([float(getattr(g, name)) for g in gains])
+
+        a = {name: column(name) for name in
+             ('p', 'i', 'd', 'i_min', 'i_max', 'u_min', 'u_max', 'd_filter_tau')}
+        a['neg_d'] = -a['d']
+        t_t = np.array([g.effective_tracking_time() for g in gains])
+        mode = np.array([g.antiwindup for g in gains])
+        # Channels where back-calculation tracks (Pid._back_calculate does more than return
+        # the candidate): the mode, Ki > 0 and a finite Tt.
+        tracking = (mode == 'back_calculation') & (a['i'] > 0.0) & np.isfinite(t_t)
+        a['tracking'] = tracking
+        a['all_tracking'] = bool(tracking.all())
+        a['any_tracking'] = bool(tracking.any())
+        a['t_t'] = np.where(tracking, t_t, 1.0)     # finite placeholder where unused
+        conditional = mode == 'conditional_integration'
+        a['conditional'] = conditional
+        a['any_conditional'] = bool(conditional.any())
+        a['i_clamped'] = bool(np.isfinite(a['i_min']).any() or np.isfinite(a['i_max']).any())
+        a['dt'] = None                                  # cache of update's denominators
+        return a
+
+    def set_gains(self, gains: Sequence[PidGains]) -> None:
+        """
+        Validate all new gains, then swap them in at once, bumplessly (as :meth:`Pid.set_gains`).
+
+        Raise ValueError naming the channel if any gains are invalid, the count differs, or a
+        bumpless transfer would give a non-finite integral term; then nothing changes.  One
+        refusal more than :meth:`Pid.set_gains`: a non-finite ``u_unsat`` (Ki == 0 and a Kp so
+        large that ``Kp e`` overflows), which ``Pid`` accepts and would then report, and
+        return from a ``dt == 0`` update, as an infinite output when ``u_max`` is infinite.
+        """
+        gains = self._validated(gains, 'PidBank.set_gains')
+        if len(gains) != self._n:
+            raise ValueError(
+                f'PidBank.set_gains: expected {self._n} PidGains, got {len(gains)}')
+        new = self._gain_arrays(gains)
+        with self._lock, np.errstate(over='ignore', invalid='ignore'):
+            old = self._arrays
+            i_term = self._i_term
+            if self._has_previous:
+                moved = i_term + (old['p'] - new['p']) * self._error
+                moved = moved + (new['d'] - old['d']) * self._d_meas
+                i_term = np.where(new['i'] > 0.0, moved, i_term)
+            i_term = np.minimum(np.maximum(i_term, new['i_min']), new['i_max'])
+            if self._has_previous:
+                p_term = new['p'] * self._error
+                d_term = new['neg_d'] * self._d_meas
+                rest = self._u_unsat - self._p_term - self._i_term - self._d_term
+                u_unsat = rest + p_term + i_term + d_term
+            else:
+                p_term = d_term = u_unsat = np.zeros(self._n)
+            bad = np.flatnonzero(~(np.isfinite(i_term) & np.isfinite(u_unsat)))
+            if bad.size:
+                k = int(bad[0])
+                what = 'integral term' if not math.isfinite(i_term[k]) else 'u_unsat'
+                value = i_term[k] if what == 'integral term' else u_unsat[k]
+                raise ValueError(
+                    f'PidBank.set_gains: channel {k}: bumpless transfer gives a non-finite '
+                    f'{what} {float(value)!r}')
+            self._u = np.minimum(np.maximum(u_unsat, new['u_min']), new['u_max'])
+            self._p_term, self._d_term, self._u_unsat = p_term, d_term, u_unsat
+            self._i_term = i_term
+            self._arrays = new
+            self._gains = gains
+
+    # -- run -------------------------------------------------------------------------------
+    def reset(self, keep_integral: bool = False) -> None:
+        """Forget derivative/filter state and the previous outputs; keep I if asked."""
+        with self._lock:
+            self._reset_locked(keep_integral)
+
+    def _reset_locked(self, keep_integral):
+        a, n = self._arrays, self._n
+        i_term = self._i_term if keep_integral else np.zeros(n)
+        self._i_term = np.minimum(np.maximum(i_term, a['i_min']), a['i_max'])
+        self._prev_measurement = np.zeros(n)
+        self._d_meas = np.zeros(n)          # filtered d(measurement)/dt
+        self._has_previous = False
+        self._error = np.zeros(n)
+        self._p_term = np.zeros(n)
+        self._d_term = np.zeros(n)
+        self._u_unsat = np.zeros(n)
+        self._u = np.minimum(np.maximum(self._u_unsat, a['u_min']), a['u_max'])
+        self._integrating = np.zeros(n, dtype=bool)
+
+    def _vector(self, name, values):
+        arr = np.asarray(values, dtype=float)
+        if arr.shape != self._shape:
+            raise ValueError(
+                f'PidBank.update: {name} must have shape {self._shape}, got {arr.shape}')
+        return arr
+
+    def update(self, setpoints: Sequence[float], measurements: Sequence[float], dt: float,
+               u_ff: Optional[Sequence[float]] = None) -> np.ndarray:
+        """
+        Advance every channel one sample of ``dt`` seconds; return the clamped outputs ``u``.
+
+        ``u_ff`` None means 0 on every channel.  ``dt == 0`` returns the previous outputs
+        without changing anything.  Negative or non-finite ``dt``, non-finite inputs and an
+        overflow to a non-finite result raise ValueError naming the channel (see the class
+        docstring) and leave the state unchanged.  The returned array is the caller's.
+        """
+        sp = self._vector('setpoints', setpoints)
+        meas = self._vector('measurements', measurements)
+        ff = None if u_ff is None else self._vector('u_ff', u_ff)
+        if not (type(dt) is float or _is_real(dt)) or not math.isfinite(dt) or dt < 0.0:
+            self._refuse_inputs(sp, meas, dt, ff)
+        dt = float(dt)
+        with self._lock:
+            if dt == 0.0:
+                self._refuse_inputs(sp, meas, dt, ff)
+                return self._u.copy()
+            with np.errstate(over='ignore', invalid='ignore'):
+                return self._update_locked(sp, meas, dt, ff)
+
+    def _update_locked(self, sp, meas, dt, ff):
+        a = self._arrays
+        if a['dt'] != dt:                   # per-dt denominators, reused while dt repeats
+            a['dt'], a['tau_dt'], a['t_t_dt'] = dt, a['d_filter_tau'] + dt, a['t_t'] + dt
+        error = sp - meas
+        p_term = a['p'] * error
+        if self._has_previous:
+            d_meas = (a['d_filter_tau'] * self._d_meas + (meas - self._prev_measurement)) \
+                / a['tau_dt']
+        else:
+            d_meas = self._zeros
+        d_term = a['neg_d'] * d_meas
+        base = p_term + d_term if ff is None else ff + p_term + d_term
+        i_prev = self._i_term
+        increment = a['i'] * error * dt
+        candidate = i_prev + increment
+        u_min, u_max = a['u_min'], a['u_max']
+        # The plain integral's output; it is the result wherever no rule below moves I.
+        unsat = base + candidate
+        limit = np.minimum(np.maximum(unsat, u_min), u_max)
+        i_term = candidate
+        moved = False
+        integrating = self._all_true
+        if a['any_tracking']:
+            # Pid._back_calculate: where a tracking channel saturates, the convex combination
+            # of the plain integral and the one that puts u_unsat on the limit.
+            use = limit != unsat
+            if not a['all_tracking']:
+                use &= a['tracking']
+            if np.logical_or.reduce(use):
+                tracked = (a['t_t'] * candidate + dt * (limit - base)) / a['t_t_dt']
+                i_term = np.where(use, tracked, candidate)
+                moved = True
+        if a['any_conditional']:
+            cond = a['conditional']
+            up = cond & (increment > 0.0) & (unsat > u_max)
+            down = cond & (increment < 0.0) & (unsat < u_min)
+            i_up = np.minimum(candidate, np.maximum(i_prev, u_max - base))
+            i_down = np.maximum(candidate, np.minimum(i_prev, u_min - base))
+            i_term = np.where(up, i_up, np.where(down, i_down, i_term))
+            integrating = np.where(up, i_up > i_prev, np.where(down, i_down < i_prev, True))
+            moved = True
+        if a['i_clamped']:
+            i_term = np.minimum(np.maximum(i_term, a['i_min']), a['i_max'])
+            moved = True
+        if moved:
+            u_unsat = base + i_term
+            u = np.minimum(np.maximum(u_unsat, u_min), u_max)
+        else:
+            u_unsat, u = unsat, limit
+        # Any non-finite input, d_term or i_term makes u_unsat, so its sum, non-finite; the
+        # sum can also overflow with finite terms, hence the full diagnosis before refusing.
+        if not math.isfinite(np.add.reduce(u_unsat)):
+            self._refuse_inputs(sp, meas, dt, ff)
+            bad = np.flatnonzero(~np.isfinite(u_unsat))
+            if bad.size:            # the lowest such channel, checked in Pid's order
+                k = int(bad[0])
+                for name, value in (('d_term', d_term[k]), ('i_term', i_term[k]),
+                                    ('u_unsat', u_unsat[k])):
+                    if not math.isfinite(value):
+                        raise ValueError(
+                            f'PidBank.update: channel {k}: non-finite {name} = '
+                            f'{float(value)!r} (inputs too large for gains)')
+        self._i_term = i_term
+        self._d_meas = d_meas
+        self._prev_measurement = meas.copy()
+        self._has_previous = True
+        self._error, self._p_term, self._d_term = error, p_term, d_term
+        self._u_unsat, self._u = u_unsat, u
+        self._integrating = integrating
+        return u.copy()
+
+    def _refuse_inputs(self, sp, meas, dt, ff):
+        """Raise Pid's input refusal for the lowest channel with a bad input, if any."""
+        dt_ok = _is_real(dt) and math.isfinite(dt)
+        bad = ~(np.isfinite(sp) & np.isfinite(meas))
+        if ff is not None:
+            bad |= ~np.isfinite(ff)
+        if dt_ok and dt >= 0.0 and not bad.any():
+            return
+        # A bad dt makes channel 0 refuse, at its first bad input in Pid's order.
+        k = int(np.flatnonzero(bad)[0]) if dt_ok and dt >= 0.0 else 0
+        for name, value in (('setpoint', float(sp[k])), ('measurement', float(meas[k])),
+                            ('dt', dt), ('u_ff', 0.0 if ff is None else float(ff[k]))):
+            if not _is_real(value) or not math.isfinite(value):
+                where = '' if name == 'dt' else f'channel {k}: '
+                raise ValueError(
+                    f'PidBank.update: {where}{name} = {value!r} must be a finite number')
+        raise ValueError(f'PidBank.update: dt = {dt!r} must be >= 0')

@@ -1,0 +1,288 @@
+#!/usr/bin/env python3
+"""
+Time one ``ArAcController.step`` per config and mode (median and p99 in microseconds).
+
+Run from the repository root::
+
+    .venv/bin/python bench/core_step.py [--steps 20000] [--warmup 2000] [--markdown]
+
+Cases: ``one_dof`` and ``squse_hand`` in each mode (``feedforward``, ``feedback``,
+``feedforward_feedback``), on a smooth target trajectory at 200 Hz with fresh, noisy
+measurements.  Each case gets its own controller, is warmed up, then timed with
+``time.perf_counter_ns`` around the ``step`` call alone (inputs are built beforehand); the
+cases are interleaved in rounds so a burst of load on the machine hits all of them alike.
+
+Baseline, measured in the same run: the same controller with its ``PidBank`` replaced by
+the loop it replaced (one scalar ``Pid.update`` per joint, as ``step`` did before), so the
+difference between the two rows is the PID part alone and everything else is identical.
+Two PID-only rows (the bank's ``update`` against that loop, 17 channels) and a numpy
+floor (one ``np.add`` on 17 floats: the cost of any numpy call here) help to read the
+numbers on another machine.  The garbage collector is left as the process has it (enabled,
+like a node) unless ``--no-gc``; the collections during the timed steps are reported.
+"""
+
+import argparse
+import datetime
+import gc
+import math
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIGS = ('one_dof', 'squse_hand')
+GOAL_US = 50.0          # issue 2: squse_hand step <= 50 us median in CPython
+DT = 0.005              # 200 Hz control cycle
+
+
+def _core():
+    """Import the core from this checkout (the script is run without installing it)."""
+    if ROOT not in sys.path:
+        sys.path.insert(0, ROOT)
+    from agonist_ros.core import controller, hand, params, pid
+    return controller, hand, params, pid
+
+
+class ScalarPidLoop:
+    """The controller's PID before PidBank: one scalar ``Pid`` per joint, in a loop."""
+
+    def __init__(self, pid_module, gains):
+        """Create one ``Pid`` per channel."""
+        self._pids = [pid_module.Pid(g) for g in gains]
+
+    def __len__(self):
+        """Return the number of channels."""
+        return len(self._pids)
+
+    def reset(self, keep_integral=False):
+        """Reset every ``Pid``."""
+        for p in self._pids:
+            p.reset(keep_integral=keep_integral)
+
+    def update(self, setpoints, measurements, dt, u_ff=None):
+        """Return the outputs, computed exactly as ``step`` did before ``PidBank``."""
+        if u_ff is None:
+            u_ff = np.zeros(len(self._pids))
+        return np.array([p.update(sp, m, dt, ff) for p, sp, m, ff in
+                         zip(self._pids, setpoints, measurements, u_ff)])
+
+
+def _inputs(model, steps, seed=1):
+    """Return targets and measurements per step: 0.5 Hz sines, 10 ms lag, 0.01 rad noise."""
+    rng = np.random.default_rng(seed)
+    lo = np.array([s.theta_min for s in model.specs])
+    hi = np.array([s.theta_max for s in model.specs])
+    mid, amp = (lo + hi) / 2.0, 0.35 * (hi - lo)
+    phase = rng.uniform(0.0, 2.0 * math.pi, len(lo))
+    t = np.arange(steps)[:, None] * DT
+    targets = mid + amp * np.sin(2.0 * math.pi * 0.5 * t + phase)
+    measured = mid + amp * np.sin(2.0 * math.pi * 0.5 * (t - 0.01) + phase)
+    measured = measured + rng.normal(0.0, 0.01, measured.shape)
+    return [row.copy() for row in targets], [row.copy() for row in measured]
+
+
+class StepCase:
+    """One controller stepping through its own inputs, timed step by step."""
+
+    def __init__(self, core, config, mode, pid_impl, total):
+        """Build the controller (with the scalar loop for the baseline) and its inputs."""
+        controller, hand, params, pid = core
+        self.config, self.mode, self.pid_impl = config, mode, pid_impl
+        model = hand.HandModel.from_parameters(params.load_parameters(params.config_path(config)))
+        self.joints = len(model.joints)
+        self.c = controller.ArAcController(model, controller.ControllerConfig(mode=mode))
+        if pid_impl == 'scalar loop':
+            # Swap the bank for the old loop (private attribute: this is a benchmark).
+            self.c._pid_bank = ScalarPidLoop(pid, self.c._pid_bank.gains)
+        self.targets, self.measured = _inputs(model, total)
+        self.k = 0
+        self.samples = []
+        self.last = None
+
+    def run(self, steps, record):
+        """Run ``steps`` steps, appending their durations (ns) if ``record``."""
+        c, clock, out = self.c, time.perf_counter_ns, self.samples
+        result = self.last
+        for _ in range(steps):
+            k = self.k
+            t = k * DT
+            tg, me = self.targets[k], self.measured[k]
+            start = clock()
+            result = c.step(t, tg, me, t)
+            stop = clock()
+            if record:
+                out.append(stop - start)
+            self.k = k + 1
+        self.last = result
+
+    def label(self):
+        """Return the row label: config, joints, mode and PID implementation."""
+        pid_impl = '-' if self.mode == 'feedforward' else self.pid_impl
+        return (self.config, str(self.joints), self.mode, pid_impl)
+
+
+class CallCase:
+    """A bare call timed like a step (PID-only rows and the numpy floor)."""
+
+    def __init__(self, name, what, call):
+        """Keep the call; ``name`` and ``what`` label the row."""
+        self.name, self.what, self.call = name, what, call
+        self.samples = []
+
+    def run(self, steps, record):
+        """Call ``steps`` times, appending the durations (ns) if ``record``."""
+        call, clock, out = self.call, time.perf_counter_ns, self.samples
+        for _ in range(steps):
+            start = clock()
+            call()
+            stop = clock()
+            if record:
+                out.append(stop - start)
+
+    def label(self):
+        """Return the row label."""
+        return (self.name, '17', self.what, '')
+
+
+def _call_cases(core):
+    controller, hand, params, pid = core
+    model = hand.HandModel.from_parameters(
+        params.load_parameters(params.config_path('squse_hand')))
+    gains = controller.ArAcController(model)._pid_bank.gains
+    bank, loop = pid.PidBank(gains), ScalarPidLoop(pid, gains)
+    targets, measured = _inputs(model, 1)
+    sp, me = targets[0], measured[0]
+    for impl in (bank, loop):
+        impl.update(sp, me, DT)            # past the first sample (no derivative yet)
+    a, b, out = np.ones(17), np.ones(17), np.empty(17)
+    return [
+        CallCase('PID only', 'PidBank.update, 17 channels', lambda: bank.update(sp, me, DT)),
+        CallCase('PID only', '17 x Pid.update (old loop)', lambda: loop.update(sp, me, DT)),
+        CallCase('numpy floor', 'np.add on 17 floats', lambda: np.add(a, b, out=out)),
+    ]
+
+
+def machine():
+    """Return what the numbers depend on: CPU, cores, Python, numpy, BLAS env, date."""
+    cpu = 'unknown'
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    cpu = line.split(':', 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    return {
+        'cpu': cpu,
+        'cores': f'{os.cpu_count()} logical ({usable} usable by this process)',
+        'python': f'{platform.python_implementation()} {platform.python_version()}',
+        'numpy': np.__version__,
+        'OPENBLAS_CORETYPE': os.environ.get('OPENBLAS_CORETYPE', 'not set'),
+        'date': datetime.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z'),
+    }
+
+
+def main(argv=None):
+    """Parse the flags, time every case and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
+    parser.add_argument('--steps', type=int, default=20000,
+                        help='timed steps per case (default 20000, at least 10000 for the '
+                             'recorded numbers)')
+    parser.add_argument('--warmup', type=int, default=2000,
+                        help='untimed steps per case first (default 2000)')
+    parser.add_argument('--rounds', type=int, default=5,
+                        help='interleave the cases in this many rounds (default 5)')
+    parser.add_argument('--no-gc', action='store_true',
+                        help='disable the garbage collector while timing (default: leave it '
+                             'enabled, as in a node)')
+    parser.add_argument('--markdown', action='store_true',
+                        help='print a markdown report (machine, table, verdict) instead of '
+                             'a plain table')
+    args = parser.parse_args(argv)
+    if args.steps < args.rounds or args.rounds < 1 or args.warmup < 0:
+        parser.error('need --steps >= --rounds >= 1 and --warmup >= 0')
+
+    core = _core()
+    controller = core[0]
+    per_round = args.steps // args.rounds
+    steps = per_round * args.rounds
+    total = args.warmup + steps
+    cases = []
+    for config in CONFIGS:
+        for mode in controller.MODES:
+            cases.append(StepCase(core, config, mode, 'PidBank', total))
+            if mode != 'feedforward':
+                cases.append(StepCase(core, config, mode, 'scalar loop', total))
+    calls = _call_cases(core)
+
+    for case in cases + calls:
+        case.run(args.warmup, record=False)
+    gc_was = gc.isenabled()
+    if args.no_gc:
+        gc.disable()
+    collections = sum(s['collections'] for s in gc.get_stats())
+    for _ in range(args.rounds):
+        for case in cases + calls:
+            case.run(per_round, record=True)
+    collections = sum(s['collections'] for s in gc.get_stats()) - collections
+    if args.no_gc and gc_was:
+        gc.enable()
+
+    # The baseline computes the same thing: check it, so the comparison is fair.
+    by_key = {(c.config, c.mode, c.pid_impl): c for c in cases}
+    for (config, mode, impl), case in by_key.items():
+        if impl == 'scalar loop':
+            bank_u = by_key[(config, mode, 'PidBank')].last.u
+            if not np.allclose(case.last.u, bank_u, rtol=1e-12, atol=1e-15):
+                raise SystemExit(f'{config} {mode}: PidBank and the scalar loop disagree')
+
+    rows = []
+    for case in cases + calls:
+        ns = np.array(case.samples, dtype=float)
+        rows.append(case.label() + (f'{np.median(ns) / 1e3:.1f}',
+                                    f'{np.percentile(ns, 99) / 1e3:.1f}',
+                                    f'{ns.mean() / 1e3:.1f}', str(ns.size)))
+    header = ('config', 'joints', 'mode', 'PID', 'median us', 'p99 us', 'mean us', 'samples')
+    gc_note = (f'GC {"disabled" if args.no_gc else "enabled"} while timing, '
+               f'{collections} collections during the timed steps')
+    verdict = []
+    for case in cases:
+        if case.config == 'squse_hand' and case.pid_impl == 'PidBank':
+            med = float(np.median(case.samples)) / 1e3
+            verdict.append(f'{case.mode} {med:.1f} us '
+                           f'({"met" if med <= GOAL_US else "NOT met"})')
+    verdict = f'goal squse_hand step <= {GOAL_US:.0f} us median: ' + '; '.join(verdict)
+
+    if args.markdown:
+        for key, value in machine().items():
+            print(f'- {key}: {value}')
+        print(f'- command: `{" ".join(["bench/core_step.py"] + (argv or sys.argv[1:]))}`')
+        print(f'- {steps} timed steps per case after {args.warmup} warm-up steps, '
+              f'{args.rounds} interleaved rounds; {gc_note}')
+        print()
+        print('| ' + ' | '.join(header) + ' |')
+        print('|' + '|'.join('---:' if h.endswith(('us', 'samples', 'joints')) else '---'
+                             for h in header) + '|')
+        for row in rows:
+            print('| ' + ' | '.join(row) + ' |')
+        print()
+        print(f'**{verdict}**')
+    else:
+        widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header))]
+        for row in [header] + rows:
+            print('  '.join(cell.ljust(w) for cell, w in zip(row, widths)))
+        print(gc_note)
+        print(verdict)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,6 +1,4 @@
-"""
-Calibration of theta_min/theta_max: the YAML it writes works and cuts the feedforward error.
-"""
+"""Calibration of theta_min/theta_max: the YAML it writes works and cuts the FF error."""
 
 import math
 

@@ -1,6 +1,4 @@
-"""
-Qualitative facts of the paper reproduced on the simulator, with reduced protocols.
-"""
+"""Qualitative facts of the paper reproduced on the simulator, with reduced protocols."""
 
 import math
 

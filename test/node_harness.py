@@ -1,0 +1,88 @@
+"""Helpers of the node-layer tests: an rclpy context, a spinning executor, waits, calls."""
+
+import threading
+import time
+
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+TRANSITIONS = {
+    'configure': Transition.TRANSITION_CONFIGURE,
+    'activate': Transition.TRANSITION_ACTIVATE,
+    'deactivate': Transition.TRANSITION_DEACTIVATE,
+    'cleanup': Transition.TRANSITION_CLEANUP,
+}
+
+
+def wait_until(predicate, timeout=2.0, period=0.002):
+    """Poll ``predicate`` until it is truthy or ``timeout`` s passed; return its last value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(period)
+    return predicate()
+
+
+class Graph:
+    """Nodes spun by one SingleThreadedExecutor in a background thread, plus a helper node."""
+
+    def __init__(self, context):
+        self.context = context
+        self.executor = SingleThreadedExecutor(context=context)
+        self.helper = Node(f'test_helper_{threading.get_ident()}_{time.monotonic_ns()}',
+                           context=context)
+        self.nodes = [self.helper]
+        self.executor.add_node(self.helper)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except rclpy.executors.ExternalShutdownException:
+            pass
+
+    def add(self, node):
+        """Spin ``node`` too; returns it."""
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def call(self, client, request, timeout=3.0):
+        """Call a service with a timeout; returns the response (AssertionError if none)."""
+        assert client.wait_for_service(timeout_sec=timeout), f'{client.srv_name} not found'
+        future = client.call_async(request)
+        assert wait_until(future.done, timeout), f'{client.srv_name}: no answer in {timeout} s'
+        return future.result()
+
+    def change_state(self, node_name, transition, timeout=3.0):
+        """Trigger a lifecycle transition through ``<node>/change_state`` (as `ros2 lifecycle`)."""
+        client = self.helper.create_client(ChangeState, f'/{node_name}/change_state')
+        try:
+            request = ChangeState.Request()
+            request.transition.id = TRANSITIONS[transition]
+            return self.call(client, request, timeout).success
+        finally:
+            self.helper.destroy_client(client)
+
+    def close(self):
+        """Stop spinning and destroy every node."""
+        self.executor.shutdown(timeout_sec=2.0)
+        self._thread.join(timeout=5.0)
+        for node in reversed(self.nodes):
+            node.destroy_node()
+
+
+def diagnostics_of(messages, hardware_id):
+    """Return the DiagnosticStatus entries (in order) whose hardware_id matches."""
+    return [s for msg in messages for s in msg.status if s.hardware_id == hardware_id]
+
+
+def values_of(status):
+    """Return a DiagnosticStatus's key/values as a dict."""
+    return {kv.key: kv.value for kv in status.values}

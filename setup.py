@@ -10,6 +10,7 @@ package_name = 'agonist_ros'
 EXECUTABLES = {
     'ar_ac_controller': 'agonist_ros.nodes.ar_ac_controller:main',
     'plant_sim': 'agonist_ros.nodes.plant_sim:main',
+    'bringup': 'agonist_ros.nodes.bringup:main',
 }
 
 setup(

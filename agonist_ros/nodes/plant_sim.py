@@ -180,7 +180,7 @@ class PlantSimNode(Node):
         data = TRACKER if n == 1 else GLOVE
         self._glove_target = (d(self, 'glove.host', '127.0.0.1', 'Where sensor_bridge listens '
                                 'for the glove stream', read_only=True),
-                              d(self, 'glove.port', 49500, 'UDP port of the sensor_bridge glove '
+                              d(self, 'glove.port', 50000, 'UDP port of the sensor_bridge glove '
                                 'stream', 1, 65535, read_only=True))
         self.sensor = SensorModel(
             n, d(self, 'glove.rate_hz', data.rate_hz, 'Sample rate of the simulated sensor, '

@@ -9,6 +9,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -93,6 +94,12 @@ def test_bringup_runs_the_graph_for_the_duration_and_exits_cleanly(
             f'no flexion seen; last angles {observer.truth[-5:]}'
         assert observer.commands, 'no /pressure_commands seen'
         assert any(c[0] > c[1] for c in observer.commands)      # flexor above extensor
+        # the executor also serves the parameter services (what `ros2 param` calls)
+        client = AsyncParameterClient(observer.node, 'ar_ac_controller')
+        assert client.wait_for_services(timeout_sec=10.0)
+        future = client.get_parameters(['gains.hinge.p'])
+        assert wait_for(future.done, 10.0)
+        assert future.result().values[0].double_value == pytest.approx(0.51)
     finally:
         out = finish(proc, 30.0)
     assert proc.returncode == 0, out

@@ -16,9 +16,11 @@ sensor_bridge and plant_sim in one process, on one executor:
 ``--hardware`` leaves plant_sim out and adds no wiring: the YAML's ``can.*`` / ``glove.*``
 parameters decide (socketcan can0 and the glove PC's stream on the lab PC).
 
-Executor: ``single`` (rclpy SingleThreadedExecutor, the default), ``multi``
-(MultiThreadedExecutor) or ``events`` (rclpy.experimental.EventsExecutor); the choice was
-measured with ``bench/executors.py`` (docs/benchmarks.md, section "executors").
+Executor: ``events`` (rclpy.experimental.EventsExecutor, the default; SingleThreaded if
+this rclpy lacks it), ``single`` (SingleThreadedExecutor) or ``multi``
+(MultiThreadedExecutor); the choice was measured with ``bench/executors.py``
+(docs/benchmarks.md, section "executors"): events had the lowest glove-to-CAN latency and
+CPU load, multi missed packets at full CPU (rclpy#1452).
 
 Shutdown (SIGINT, SIGTERM, or the end of ``--duration``): spinning stops, the controller
 publishes its safe output, valve_driver vents and closes the bus, sensor_bridge releases its
@@ -42,18 +44,25 @@ from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
 from rclpy.parameter import Parameter
 
-#: ``--executor`` choices -> factory(context). ``single`` is the measured choice.
+#: ``--executor`` choices -> factory(context).
 EXECUTORS: Dict[str, Callable] = {
     'single': lambda context: SingleThreadedExecutor(context=context),
     'multi': lambda context: MultiThreadedExecutor(context=context),
     'events': lambda context: _events_executor(context),
 }
-DEFAULT_EXECUTOR = 'single'
+#: The measured choice (docs/benchmarks.md, "executors"): lowest latency and CPU.
+DEFAULT_EXECUTOR = 'events'
 NODE_ORDER = ('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
 
 
 def _events_executor(context):
-    from rclpy.experimental import EventsExecutor
+    """Return rclpy's EventsExecutor, or a SingleThreadedExecutor before rclpy 7.1.4."""
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:     # Jazzy before the April 2025 sync: no EventsExecutor yet
+        print('bringup: rclpy has no EventsExecutor; using SingleThreadedExecutor',
+              file=sys.stderr)
+        return SingleThreadedExecutor(context=context)
     return EventsExecutor(context=context)
 
 
@@ -168,7 +177,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='run for S seconds, then shut down cleanly (exit 0)')
     parser.add_argument('--executor', choices=sorted(EXECUTORS), default=DEFAULT_EXECUTOR,
                         help=f'rclpy executor (default {DEFAULT_EXECUTOR}: measured fastest, '
-                             'see docs/benchmarks.md "executors")')
+                             'see docs/benchmarks.md, section executors)')
 
 
 def main(args=None) -> int:

@@ -8,6 +8,8 @@ package_name = 'agonist_ros'
 
 # One console script per executable (docs/architecture.md, section 2).
 EXECUTABLES = {
+    'valve_driver': 'agonist_ros.nodes.valve_driver:main',
+    'sensor_bridge': 'agonist_ros.nodes.sensor_bridge:main',
     'ar_ac_controller': 'agonist_ros.nodes.ar_ac_controller:main',
     'plant_sim': 'agonist_ros.nodes.plant_sim:main',
     'bringup': 'agonist_ros.nodes.bringup:main',

@@ -7,6 +7,40 @@
     actuators: [flexor, extensor]   # order of /pressure_commands
     p_max: 0.2                      # MPa: muscles' rated pressure (Table 1); valves clamp to it
 
+valve_driver:
+  ros__parameters:
+    # Lab PC: the regulators on SocketCAN can0 at 1 Mbit/s. Simulation overrides the bus:
+    # can.interface:=virtual (one process) or udp_multicast (processes on this host only).
+    can.interface: socketcan
+    can.channel: can0
+    can.bitrate: 1000000            # bit/s (socketcan takes it from `ip link set can0 ...`)
+    # Raw regulator layout (docs/can_protocol.md): command frame k on 0x200 + k, four
+    # little-endian u16 channels per frame, 65535 counts = 0.2 MPa.
+    layout.command_base_id: 512     # 0x200
+    layout.feedback_base_id: 640    # 0x280; -1 = the regulators send no pressure feedback
+    layout.channels_per_frame: 4
+    layout.full_scale_mpa: 0.2
+    layout.byte_order: little
+    layout.is_extended_id: false
+    safe_pressure: 0.0              # MPa on watchdog / ~/stop / deactivate / exit (vent)
+    command_timeout: 0.1            # s without a valid /pressure_commands -> safe pressure
+    rate_hz: 100.0                  # setpoints resent at this rate (a command goes out at once)
+
+sensor_bridge:
+  ros__parameters:
+    # Lab PC: the ShapeHand exporter streams UDP to this PC (docs/sensor_stream.md).
+    backend: glove_stream
+    glove.host: 0.0.0.0             # listen on every interface (127.0.0.1 = this host only)
+    glove.port: 50000
+    jump_guard.max_step: 0.5        # rad between two samples; larger steps are refused
+    stale_timeout: 0.1              # s without a sample -> diagnostics ERROR
+    # angle = sign * scale * channel value (rad) + offset; defaults: channel = joint index,
+    # sign 1, scale 1, offset 0. Set sign -1 if the glove counts flexion positive.
+    map.hinge.channel: 0
+    map.hinge.sign: 1.0
+    map.hinge.offset: 0.0
+    map.hinge.scale: 1.0
+
 ar_ac_controller:
   ros__parameters:
     mode: feedback                  # paper section 5: u = PID(e), Ar by eq. 7

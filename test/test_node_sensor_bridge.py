@@ -1,0 +1,289 @@
+"""sensor_bridge node fed by a glove emulator over UDP on 127.0.0.1 (ephemeral port)."""
+
+import math
+import socket
+import struct
+import time
+
+from agonist_ros.nodes.sensor_bridge import SensorBridgeNode
+from agonist_ros.nodes.valve_driver import ValveDriverNode
+from agonist_ros.sim.emulators import GloveEmulator
+from conftest import REPO
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from lifecycle_msgs.msg import State
+from node_harness import diagnostics_of, Graph, values_of, wait_until
+import pytest
+import rclpy
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+JOINTS = ['dip', 'pip', 'mp']
+N_CHANNELS = 4
+
+
+def _packet(seq, t, values, unit=0, magic=b'AGLV', version=1, count=None):
+    """Build a datagram by hand from docs/sensor_stream.md (independent of our encoder)."""
+    n = len(values) if count is None else count
+    return struct.pack('<4sBBHId', magic, version, unit, n, seq, t) + struct.pack(
+        f'<{len(values)}f', *values)
+
+
+@pytest.fixture(scope='module')
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.shutdown(context=ctx)
+
+
+class Rig:
+    """A sensor_bridge on an ephemeral port, a glove emulator, /joint_states recorder."""
+
+    def __init__(self, context, unit='rad', **params):
+        overrides = {'joints': JOINTS, 'glove.host': '127.0.0.1', 'glove.port': 0,
+                     'stale_timeout': 0.1}
+        overrides.update(params)
+        self.graph = Graph(context)
+        self.node = self.graph.add(SensorBridgeNode(
+            context=context,
+            parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()]))
+        self.hardware_id = self.node.address
+        host, port = self.hardware_id.rsplit(':', 1)
+        self.glove = GloveEmulator(host, int(port), N_CHANNELS, unit=unit)
+        self.states = []
+        self.diagnostics = []
+        h = self.graph.helper
+        h.create_subscription(JointState, '/joint_states', self._on_state,
+                              QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+        h.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
+        assert wait_until(lambda: self.node._pub is not None
+                          and self.node._pub.get_subscription_count() > 0, 5.0)
+
+    def _on_state(self, msg):
+        self.states.append((msg, self.node.get_clock().now().nanoseconds * 1e-9))
+
+    def send_raw(self, data):
+        self.glove.sender.send_raw(data)
+
+    def diag(self):
+        return diagnostics_of(self.diagnostics, self.hardware_id)
+
+    def close(self):
+        self.graph.close()
+        self.node.close()
+        self.glove.close()
+
+
+@pytest.fixture
+def rig(context):
+    rigs = []
+
+    def make(**params):
+        r = Rig(context, **params)
+        rigs.append(r)
+        return r
+
+    yield make
+    for r in rigs:
+        r.close()
+
+
+MAPPING = {'map.dip.channel': 2, 'map.dip.sign': -1.0, 'map.dip.offset': 0.1,
+           'map.dip.scale': 2.0, 'map.pip.channel': 0, 'map.mp.channel': 3,
+           'map.mp.offset': -0.05}
+
+
+def _expected(values):
+    return [-1.0 * 2.0 * values[2] + 0.1, values[0], values[3] - 0.05]
+
+
+@pytest.mark.parametrize('publish_from', ['receive_thread', 'executor'])
+@pytest.mark.parametrize('unit', ['rad', 'deg'])
+def test_packets_become_joint_states_with_mapping_and_stamps(rig, publish_from, unit):
+    r = rig(unit=unit, publish_from=publish_from, **MAPPING)
+    sent = []
+    for k in range(20):
+        values = [0.01 * k, -0.2, -0.3 + 0.005 * k, 0.4]
+        t_before = r.node.get_clock().now().nanoseconds * 1e-9
+        r.glove.send_angles(values)
+        sent.append((values, t_before))
+        assert wait_until(lambda: len(r.states) == k + 1, 1.0), f'packet {k} not published'
+    for (values, t_before), (msg, t_received) in zip(sent, r.states):
+        assert list(msg.name) == JOINTS
+        assert msg.position == pytest.approx(_expected(values), abs=1e-6)   # float32 wire
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        assert t_before <= stamp <= t_received
+    assert r.node._counts['published'] == 20
+
+
+def test_malformed_and_out_of_order_packets_are_counted_not_published(rig):
+    r = rig()
+    good = [0.1, 0.2, 0.3, 0.4]
+    for seq in range(5):
+        r.send_raw(_packet(seq, 1.0 + seq * 0.01, good))
+    assert wait_until(lambda: len(r.states) == 5)
+    bad = [
+        b'AGLV\x01',                                      # short
+        _packet(5, 1.1, good, magic=b'XXXX'),             # bad_magic
+        _packet(5, 1.1, good, version=2),                 # bad_version
+        _packet(5, 1.1, good, unit=7),                    # bad_unit
+        _packet(5, 1.1, good, count=3),                   # count_mismatch
+        _packet(5, 1.1, [0.1, math.nan, 0.3, 0.4]),       # non_finite
+        _packet(5, math.inf, good),                       # non_finite (time)
+        _packet(4, 1.04, good),                           # duplicate
+        _packet(2, 1.02, good),                           # out of order
+        _packet(3, 1.03, [0.9, 0.9, 0.9, 0.9]),           # out of order
+    ]
+    for data in bad:
+        r.send_raw(data)
+    assert wait_until(lambda: r.node._backend.device.stats().received == 15)
+    r.send_raw(_packet(5, 1.05, [0.11, 0.2, 0.3, 0.4]))
+    assert wait_until(lambda: len(r.states) == 6)
+    assert r.states[-1][0].position[0] == pytest.approx(0.11, abs=1e-6)
+    status = wait_until(lambda: [s for s in r.diag() if values_of(s)['accepted'] == '6'], 3.0)
+    assert status, [values_of(s) for s in r.diag()]
+    v = values_of(status[-1])
+    assert v['malformed'] == '7' and v['duplicates'] == '1' and v['out_of_order'] == '2'
+    for kind, n in (('short', 1), ('bad_magic', 1), ('bad_version', 1), ('bad_unit', 1),
+                    ('count_mismatch', 1), ('non_finite', 2)):
+        assert v[f'malformed.{kind}'] == str(n)
+    assert v['published'] == '6'
+
+
+def test_too_few_channels_for_the_map_is_dropped(rig):
+    r = rig(**{'map.mp.channel': 7})
+    r.send_raw(_packet(0, 1.0, [0.1, 0.2, 0.3, 0.4]))
+    assert wait_until(lambda: r.node._counts['mapping_errors'] == 1)
+    r.send_raw(_packet(1, 1.0, [0.1] * 8))
+    assert wait_until(lambda: len(r.states) == 1)
+
+
+def test_jump_guard_refuses_implausible_steps_then_reacquires(rig):
+    r = rig(**{'jump_guard.max_step': 0.2})
+    r.glove.send_angles([0.0, 0.0, 0.0, 0.0])
+    assert wait_until(lambda: len(r.states) == 1)
+    r.glove.send_angles([0.0, 0.0, 1.0, 0.0])   # mp (channel 2) jumps 1 rad: refused
+    r.glove.send_angles([0.05, 0.0, 0.0, 0.0])  # back to plausible: published
+    assert wait_until(lambda: len(r.states) == 2)
+    assert r.states[-1][0].position[0] == pytest.approx(0.05, abs=1e-6)
+    assert r.node._counts['jump_rejected'] == 1
+    for _ in range(3):                           # a real move: re-acquired on the third
+        r.glove.send_angles([0.05, 0.0, -1.0, 0.0])
+    assert wait_until(lambda: len(r.states) == 3)
+    assert r.states[-1][0].position[2] == pytest.approx(-1.0, abs=1e-6)
+    assert r.node._counts['jump_reacquired'] == 1
+
+
+def test_stale_stream_is_a_diagnostics_error_and_recovers(rig):
+    r = rig(**{'stale_timeout': 0.1})
+    for _ in range(5):
+        r.glove.send_angles([0.1] * N_CHANNELS)
+        time.sleep(0.01)
+    assert wait_until(lambda: len(r.states) == 5)
+    t_last = time.monotonic()
+    err = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.ERROR], 1.0)
+    assert err and 'stale' in err[0].message
+    assert time.monotonic() - t_last <= 0.1 + 0.1
+    n = len(r.diag())
+    r.glove.send_angles([0.1] * N_CHANNELS)
+    ok = wait_until(lambda: [s for s in r.diag()[n:] if s.level == DiagnosticStatus.OK], 1.0)
+    assert ok, [s.message for s in r.diag()]
+
+
+def test_no_sample_after_activation_is_stale(rig):
+    r = rig(**{'stale_timeout': 0.05})
+    err = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.ERROR], 1.0)
+    assert err and 'stale' in err[0].message
+
+
+def test_deactivate_stops_publishing_and_activate_resumes(rig):
+    r = rig()
+    r.glove.send_angles([0.1] * N_CHANNELS)
+    assert wait_until(lambda: len(r.states) == 1)
+    assert r.graph.change_state('sensor_bridge', 'deactivate')
+    r.glove.send_angles([0.2] * N_CHANNELS)
+    time.sleep(0.1)
+    assert len(r.states) == 1
+    assert r.graph.change_state('sensor_bridge', 'activate')
+    assert wait_until(lambda: r.node._pub.get_subscription_count() > 0, 5.0)
+
+    def resumed():
+        r.glove.send_angles([0.3] * N_CHANNELS)
+        return r.states and r.states[-1][0].position[0] == pytest.approx(0.3, abs=1e-6)
+    assert wait_until(resumed, 2.0, period=0.02)
+
+
+def test_port_in_use_fails_configure_with_the_reason(context, capfd):
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(('127.0.0.1', 0))
+    port = blocker.getsockname()[1]
+    node = SensorBridgeNode(context=context, parameter_overrides=[
+        Parameter('joints', value=JOINTS), Parameter('glove.port', value=port),
+        Parameter('autostart', value=False)])
+    try:
+        capfd.readouterr()
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert f'127.0.0.1:{port}' in capfd.readouterr().err
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
+    finally:
+        node.destroy_node()
+        blocker.close()
+
+
+@pytest.mark.parametrize('params, words', [
+    ({'backend': 'atc3dg_not_yet'}, ['atc3dg_not_yet', 'glove_stream']),
+    ({}, ['joints']),
+])
+def test_bad_construction_parameters_name_the_problem(context, params, words):
+    overrides = {'autostart': False}
+    overrides.update(params)
+    with pytest.raises(ValueError) as err:
+        SensorBridgeNode(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in overrides.items()])
+    assert all(w in str(err.value) for w in words)
+
+
+@pytest.mark.parametrize('sign', [0.5, 0.0, -0.9])
+def test_bad_mapping_fails_configure_with_the_reason(context, sign, capfd):
+    node = SensorBridgeNode(context=context, parameter_overrides=[
+        Parameter('joints', value=JOINTS), Parameter('glove.port', value=0),
+        Parameter('autostart', value=False), Parameter('map.pip.sign', value=sign)])
+    try:
+        capfd.readouterr()
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        logged = capfd.readouterr().err
+        assert 'pip' in logged and 'sign' in logged, logged
+    finally:
+        node.destroy_node()
+
+
+def test_mapping_outside_the_descriptor_range_is_refused_at_start(context):
+    with pytest.raises(InvalidParameterValueException, match='map.dip.scale'):
+        SensorBridgeNode(context=context, parameter_overrides=[
+            Parameter('joints', value=JOINTS), Parameter('autostart', value=False),
+            Parameter('map.dip.scale', value=-1.0)])
+
+
+@pytest.mark.parametrize('config', ['one_dof', 'index_finger', 'squse_hand'])
+def test_shipped_configs_load_into_both_nodes(context, config):
+    args = ['--ros-args', '--params-file', str(REPO / 'config' / f'{config}.yaml'),
+            '-p', 'autostart:=false']
+    bridge = SensorBridgeNode(context=context, cli_args=args)
+    driver = ValveDriverNode(context=context, cli_args=args)
+    try:
+        assert bridge.get_parameter('glove.port').value == 50000
+        assert bridge.get_parameter('backend').value == 'glove_stream'
+        joints = bridge.get_parameter('joints').value
+        assert [bridge.get_parameter(f'map.{j}.channel').value for j in joints] == \
+            list(range(len(joints)))
+        assert driver.get_parameter('can.interface').value == 'socketcan'
+        assert driver.get_parameter('can.channel').value == 'can0'
+        assert driver.get_parameter('can.bitrate').value == 1000000
+        assert driver.get_parameter('p_max').value == pytest.approx(0.2)
+        assert driver.get_parameter('layout.command_base_id').value == 0x200
+    finally:
+        bridge.destroy_node()
+        driver.destroy_node()

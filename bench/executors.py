@@ -11,8 +11,10 @@ free UDP port), with two changes so the bench can play the glove and time the re
 * the controller runs ``mode: feedback`` with ``rate_hz: 1.0`` (its fallback timer then
   never fires while samples arrive), so every command is caused by one glove packet.
 
-Each packet alternates the angles by 0.02 rad, so the command it causes differs from the
-previous one; the valve driver's resend timer repeats the previous content and is ignored.
+Each packet puts every joint 0.02 rad above, then below its target (integral gains 0, so
+no windup or saturation), so the command it causes differs from the previous one; the valve
+driver's resend timer repeats the previous content and is ignored. The graph runs in its
+own ROS domain (``ROS_DOMAIN_ID`` 150-229 unless set, localhost discovery).
 Latency = packet sent (``time.perf_counter``) -> the last frame of the new command read from
 the bus by the bench's own python-can receiver (a cycle is ``n_frames`` frames). A packet
 with no new command within ``--timeout`` counts as missed. Reported: p50 / p99 / max, missed,
@@ -37,17 +39,22 @@ def _modules():
     """Import the package from this checkout (the script is run without installing it)."""
     if ROOT not in sys.path:
         sys.path.insert(0, ROOT)
-    from agonist_ros.core.params import config_path
+    from agonist_ros.core.params import config_path, load_parameters
     from agonist_ros.devices.glove_stream import GloveSender
     from agonist_ros.nodes import bringup
-    return config_path, GloveSender, bringup
+    return config_path, load_parameters, GloveSender, bringup
 
 
 def measure(executor_name: str, config: str, rate_hz: float, packets: int,
             warmup: int, timeout: float):
     """Return (latencies in s, missed, cpu s per wall s) for one executor and config."""
-    config_path, GloveSender, bringup = _modules()
+    config_path, load_parameters, GloveSender, bringup = _modules()
     path = config_path(config)
+    yaml = load_parameters(path)
+    joints = list(yaml['joints'])
+    targets = np.array([yaml.get(f'joint.{j}.target', min(max(0.0, yaml.get(
+        f'joint.{j}.theta_min', -1.57)), yaml.get(f'joint.{j}.theta_max', 1.57)))
+        for j in joints])
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=['bench', '--ros-args', '--params-file', path,
                                   '--log-level', 'warn'])
@@ -56,8 +63,10 @@ def measure(executor_name: str, config: str, rate_hz: float, packets: int,
     glove_port = plan['sensor_bridge']['glove.port']
     plan['plant_sim']['glove.port'] = bringup.free_udp_port()     # nobody listens there
     plan['ar_ac_controller'].update({'mode': 'feedback', 'rate_hz': 1.0})
+    # P only, measurements alternating around the target: no windup, no saturation, so
+    # every packet changes the command
+    plan['ar_ac_controller'].update({f'gains.{j}.i': 0.0 for j in joints})
     nodes = bringup.create_nodes(plan, context=ctx)
-    n_joints = len(nodes[0].plant.joints)
     n_frames = nodes[0].regulators.codec.n_frames
     last_id = 0x200 + n_frames - 1
     executor = bringup.EXECUTORS[executor_name](ctx)
@@ -76,9 +85,8 @@ def measure(executor_name: str, config: str, rate_hz: float, packets: int,
         for k in range(warmup + packets):
             while bus.recv(0.0) is not None:       # drop resends queued meanwhile
                 pass
-            angle = -0.30 - 0.02 * (k % 2)
             t_send = time.perf_counter()
-            sender.send(k, t_send, [angle] * n_joints)
+            sender.send(k, t_send, (targets + 0.02 * (-1) ** k).tolist())
             got = None
             deadline = t_send + timeout
             seen_new = False
@@ -114,7 +122,10 @@ def measure(executor_name: str, config: str, rate_hz: float, packets: int,
 
 def main(argv=None) -> int:
     """Run the comparison and print a markdown table."""
-    bringup = _modules()[2]
+    # an isolated graph: no other process's /joint_states or /pressure_commands
+    os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    bringup = _modules()[3]
     parser = argparse.ArgumentParser(description=__doc__.strip().split('\n')[0])
     parser.add_argument('--configs', nargs='+', default=['one_dof', 'squse_hand'])
     parser.add_argument('--executors', nargs='+', default=sorted(bringup.EXECUTORS))

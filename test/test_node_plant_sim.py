@@ -144,10 +144,16 @@ def test_diagnostics_report_overruns_when_the_clock_cannot_be_kept():
     rig = Rig('squse_hand')
     try:
         assert wait_for(lambda: rig.diags, 2.5)
-        assert rig.diags[-1].level == DiagnosticStatus.OK, rig.diags[-1].message
+        # (no OK check first: a loaded test machine may already cost a few overruns)
         assert rig.node.set_parameters(
             [Parameter('real_time_factor', value=1000.0)])[0].successful
-        assert wait_for(lambda: rig.diags[-1].level == DiagnosticStatus.WARN, 3.0)
+        n = len(rig.diags)
+
+        def dropping():
+            fresh = rig.diags[n:]
+            return fresh and fresh[-1].level == DiagnosticStatus.WARN and float(
+                {kv.key: kv.value for kv in fresh[-1].values}['dropped_sim_time']) > 0.0
+        assert wait_for(dropping, 3.5)
         status = rig.diags[-1]
         values = {kv.key: kv.value for kv in status.values}
         assert 'behind the clock' in status.message

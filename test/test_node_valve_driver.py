@@ -245,6 +245,31 @@ def test_values_above_p_max_are_clamped(rig):
     assert status
 
 
+def test_layout_parameters_reach_the_wire(context):
+    """Big-endian, other IDs, swapped wiring: a change of parameters only."""
+    channel = f'vd-{uuid.uuid4().hex}'
+    with can.Bus(interface='virtual', channel=channel) as regulators:
+        node = ValveDriverNode(context=context, parameter_overrides=[
+            Parameter('can.channel', value=channel), Parameter('actuators', value=['a', 'b']),
+            Parameter('layout.command_base_id', value=0x300),
+            Parameter('layout.byte_order', value='big'),
+            Parameter('layout.channel_map', value=[1, 0]),
+            Parameter('rate_hz', value=1.0), Parameter('autostart', value=False)])
+        try:
+            assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+            assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+            node._gate.submit(node._now(), [0.2, 0.1])
+            node._send()
+            frames = []
+            while (msg := regulators.recv(0.5)) is not None:
+                frames.append(msg)
+            assert frames and frames[-1].arbitration_id == 0x300
+            assert bytes(frames[-1].data) == bytes([0x80, 0x00, 0xFF, 0xFF, 0, 0, 0, 0])
+        finally:
+            node.vent_and_close()
+            node.destroy_node()
+
+
 # -- watchdog, stop/reset, deactivate -------------------------------------------------------
 def test_watchdog_vents_within_command_timeout_plus_50ms(rig):
     r = rig()

@@ -1,0 +1,167 @@
+"""
+Where sensor_bridge publishes: from the receive thread, or handed to the executor.
+
+Three cases, each a glove packet sent over UDP on 127.0.0.1 -> ``/joint_states`` received by
+a subscriber in a separate process (``time.monotonic`` on both sides, one host):
+
+* ``floor``: a bare relay (a thread reading a UDP socket publishes a JointState),
+* ``receive_thread``: sensor_bridge as shipped (decode, filters, map, publish in the
+  receive thread),
+* ``executor``: sensor_bridge with ``publish_from: executor`` (guard-condition hand-off).
+
+Run: ``.venv/bin/python bench/bridge_publish.py [--rate 100 500] [--count 1000]``.
+"""
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+SUBSCRIBER = """
+import sys, time, rclpy
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+n = int(sys.argv[1])
+rclpy.init()
+node = Node('bench_bridge_subscriber')
+times = []
+node.create_subscription(JointState, '/joint_states', lambda m: times.append(time.monotonic()),
+                         QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+print('ready', flush=True)
+deadline = time.monotonic() + 60.0
+while len(times) < n and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.1)
+print(' '.join(repr(t) for t in times), flush=True)
+"""
+
+
+def _pace(send, rate, count):
+    sends = []
+    t = time.monotonic()
+    for _ in range(count):
+        delay = t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        sends.append(time.monotonic())
+        send()
+        t += 1.0 / rate
+    return sends
+
+
+def run_case(case, rate, count, n_joints):
+    """Return latencies (s) of one case, or raise RuntimeError."""
+    from agonist_ros.nodes import common
+    from agonist_ros.nodes.sensor_bridge import SensorBridgeNode
+    from agonist_ros.sim.emulators import GloveEmulator
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    rclpy.init()
+    executor = SingleThreadedExecutor()
+    joints = [f'j{i}' for i in range(n_joints)]
+    sock = sender = node = None
+    if case == 'floor':
+        node = Node('bench_floor')
+        pub = node.create_publisher(JointState, '/joint_states', common.SENSOR_QOS)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(('127.0.0.1', 0))
+        sock.settimeout(0.05)
+        halt = threading.Event()
+
+        def relay():
+            while not halt.is_set():
+                try:
+                    sock.recvfrom(65535)
+                except socket.timeout:
+                    continue
+                msg = JointState(name=joints, position=[0.0] * n_joints)
+                pub.publish(msg)
+
+        threading.Thread(target=relay, daemon=True).start()
+        target = sock.getsockname()
+        out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        payload = bytes(20 + 4 * n_joints)
+
+        def send():
+            out.sendto(payload, target)
+    else:
+        node = SensorBridgeNode(parameter_overrides=[
+            Parameter('joints', value=joints), Parameter('glove.port', value=0),
+            Parameter('publish_from', value=case), Parameter('stale_timeout', value=10.0),
+            Parameter('jump_guard.max_step', value=0.0)])
+        pub = node._pub
+        host, port = node.address.rsplit(':', 1)
+        sender = GloveEmulator(host, int(port), n_joints)
+
+        def send():
+            sender.send_angles([0.0] * n_joints)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    proc = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, str(count)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        if proc.stdout.readline().strip() != 'ready':
+            raise RuntimeError('subscriber did not start')
+        deadline = time.monotonic() + 20.0
+        while pub.get_subscription_count() == 0:
+            if time.monotonic() > deadline:
+                raise RuntimeError('subscriber not discovered')
+            time.sleep(0.01)
+        time.sleep(0.5)
+        sends = _pace(send, rate, count)
+        received = [float(t) for t in proc.stdout.readline().split()]
+    finally:
+        proc.kill()
+        proc.wait()
+        executor.shutdown()
+        if case == 'floor':
+            halt.set()
+        else:
+            node.close()
+            sender.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return np.array(received) - np.array(sends[:len(received)])
+
+
+def main(argv=None):
+    """Run every case at every rate in a fresh process each and print a table."""
+    parser = argparse.ArgumentParser(description=__doc__.strip().split('\n')[0])
+    parser.add_argument('--rate', type=float, nargs='+', default=[100.0, 500.0])
+    parser.add_argument('--count', type=int, default=1000)
+    parser.add_argument('--joints', type=int, default=1)
+    parser.add_argument('--case', choices=('floor', 'receive_thread', 'executor'))
+    args = parser.parse_args(argv)
+    os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if args.case:   # child: one case, print the numbers
+        sys.path.insert(0, ROOT)
+        for rate in args.rate:
+            lat = run_case(args.case, rate, args.count, args.joints) * 1e6
+            print(f'| {args.case} | {rate:g} | {args.joints} | {len(lat)}/{args.count} | '
+                  f'{np.percentile(lat, 50):.0f} | {np.percentile(lat, 99):.0f} | '
+                  f'{lat.max():.0f} |', flush=True)
+        return 0
+    print('| case | rate Hz | joints | received | p50 us | p99 us | max us |')
+    print('|---|---|---|---|---|---|---|')
+    for rate in args.rate:
+        for case in ('floor', 'receive_thread', 'executor'):
+            subprocess.run([sys.executable, __file__, '--case', case, '--rate', str(rate),
+                            '--count', str(args.count), '--joints', str(args.joints)],
+                           check=False, stderr=subprocess.DEVNULL)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -25,11 +25,22 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m pytest test/test_flake8.py test/test_pep257.py
 
+# The feedforward solve of every shipped config, then the live simulated graph (all nodes,
+# plant_sim on a private virtual CAN bus) running the step-response protocol (section 5.2):
+# -30 and -60 deg at Ac 0.15 MPa, feedforward then PID. Report, PNG and MCAP bag land in
+# trials/<timestamp>/.
 demo: $(STAMP)
-	$(PY) -m agonist_ros.experiments.config_table
+	$(PY) -m agonist_ros.experiments.config_table one_dof index_finger
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
+	  $(PY) -m agonist_ros.nodes.trial_runner --launch-sim one_dof --out trials
+
+# The paper's experiments reproduced offline on the simulator (report + plots).
+reproduce: $(STAMP)
+	$(PY) -m agonist_ros.experiments.reproduce --out reproduce_out
 
 bench: $(STAMP)
-	$(PY) bench/core_step.py
+	$(PY) bench/core_step.py --markdown
+	$(PY) bench/sim_speed.py
 
 clean:
 	rm -rf build install log .pytest_cache

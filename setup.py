@@ -13,6 +13,8 @@ EXECUTABLES = {
     'ar_ac_controller': 'agonist_ros.nodes.ar_ac_controller:main',
     'plant_sim': 'agonist_ros.nodes.plant_sim:main',
     'bringup': 'agonist_ros.nodes.bringup:main',
+    'trial_runner': 'agonist_ros.nodes.trial_runner:main',
+    'reproduce': 'agonist_ros.experiments.reproduce:main',
 }
 
 setup(

@@ -59,7 +59,7 @@ def plot(runs: Sequence[Run], path: pathlib.Path, title: str) -> pathlib.Path:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    targets = sorted({r.target for r in runs})
+    targets = sorted({r.target for r in runs}, reverse=True)
     fig, axes = plt.subplots(1, len(targets), figsize=(5.5 * len(targets), 4.2), squeeze=False)
     styles = {'feedforward': '-', 'feedback': '--', 'feedforward_feedback': ':'}
     for ax, target in zip(axes[0], targets):

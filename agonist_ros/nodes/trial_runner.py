@@ -31,6 +31,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -52,9 +53,9 @@ class TrialRunner(Node):
         self._lock = threading.Lock()
         self._samples: collections.deque = collections.deque(maxlen=200_000)
         self._angle_topic = '/plant_sim/ground_truth' if truth else '/joint_states'
+        # Best effort accepts reliable and best-effort publishers alike (no QoS mismatch).
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
         for topic, msgtype in TRIAL_TOPICS.items():
-            qos = common.SENSOR_QOS if topic in ('/joint_states',
-                                                 '/plant_sim/ground_truth') else 10
             self.create_subscription(_TYPES[msgtype], topic,
                                      lambda raw, topic=topic: self._on_raw(topic, raw),
                                      qos, raw=True)

@@ -3,39 +3,56 @@ Calibration of the Ar-theta correspondence (the paper's future research (1), sec
 
 The controller maps a desired angle to Ar by eq. 5 with ``theta_min`` / ``theta_max``. On a
 real (or simulated) joint the steady state at a given Ar differs: asymmetric moment arms,
-unequal muscles, a shared extensor. The routine:
+unequal muscles, a shared extensor. Both routines write the *effective* range
+``theta_min' = a``, ``theta_max' = a + k`` of a fitted line ``theta = a + k Ar`` per joint
+into the ``ar_ac_controller`` block of a copy of the config: a parameters YAML the
+controller takes with ``--params-file`` unchanged (eq. 5 with the corrected range is exactly
+the inverse of the fitted line).
 
-1. sweeps Ar at a fixed Ac in feedforward (every joint of a tendon group at the same Ar, the
-   hand closing evenly; the real controller and sensor in the loop, steady state after
-   ``duration`` s);
-2. fits, per joint, the line ``theta = a + k Ar`` through the points that are clear of the
-   hard stops (a point within ``stop_margin`` of a stop says nothing about the slope);
-3. writes the *effective* range ``theta_min' = a``, ``theta_max' = a + k`` into the
-   ``ar_ac_controller`` block of a copy of the config: a parameters YAML the controller takes
-   with ``--params-file`` unchanged (eq. 5 with the corrected range is exactly the inverse of
-   the fitted line).
-
-``passes > 1`` repeats the sweep with the corrected controller (the shared extensor makes a
-finger joint's line depend on where the others are; a second pass re-centres it).
+* :func:`calibrate` (a lone antagonistic pair, e.g. ``one_dof``): sweeps Ar at a fixed Ac in
+  feedforward (the real controller in the loop, steady state after ``duration`` s) and fits
+  the line through the points inside a working window and clear of the hard stops.
+  ``passes > 1`` repeats the sweep through the corrected range and refits.
+* :func:`calibrate_synergy` (a tendon group with a shared extensor, e.g. ``index_finger``):
+  under the shared extensor a joint's steady angle at a given Ar depends on where the other
+  joints are, so a sweep that moves every joint at the same Ar does not transfer to a
+  grasp posture. Instead the routine picks operating points along a posture family (a grasp
+  synergy) ``s * direction`` for several scales ``s``, finds at each point the Ar vector
+  that holds exactly that posture in feedforward (:func:`solve_postures`: Newton iterations
+  with a finite-difference Jacobian, each iteration one batch of trials), and fits per joint
+  the line through (Ar found, angle wanted) over the points. Postures between the scales
+  are interpolated; the calibration holds for that family, that Ac and that activation
+  schedule (MP delay) only, since a per-joint line cannot express the coupling elsewhere.
 """
 
 import math
-from typing import Any, Dict, Mapping, Optional, Sequence, Union
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
+from agonist_ros.core.coordination import AR_FLOOR
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.params import config_path
-from agonist_ros.experiments.protocols import controller_for, load_config, run_batch
+from agonist_ros.experiments.protocols import (controller_for, FINGER_TARGETS_DEG,
+                                               load_config, run_batch)
 import numpy as np
 import yaml
+
+#: Scales of the §6 posture used by :func:`calibrate_synergy` by default: the §6 targets
+#: themselves (s = 1) are not among them, they are interpolated.
+SYNERGY_SCALES = (0.5, 0.75, 1.25, 1.5)
+
+
+def _ranges(params: Mapping[str, Any]) -> Tuple[HandModel, np.ndarray, np.ndarray]:
+    model = HandModel.from_parameters(params)
+    tmin = np.array([s.theta_min for s in model.specs])
+    tmax = np.array([s.theta_max for s in model.specs])
+    return model, tmin, tmax
 
 
 def sweep(params: Mapping[str, Any], ars: Sequence[float], ac: Optional[float] = None,
           duration: float = 8.0, seed: int = 0,
           sim_overrides: Optional[Mapping[str, Any]] = None, plant_config=None) -> np.ndarray:
     """Return the steady angles (len(ars), N) for every joint at the same Ar (feedforward)."""
-    model = HandModel.from_parameters(params)
-    tmin = np.array([s.theta_min for s in model.specs])
-    tmax = np.array([s.theta_max for s in model.specs])
+    _, tmin, tmax = _ranges(params)
     ars = np.asarray(ars, dtype=float)
     targets = tmin + ars[:, None] * (tmax - tmin)
     ctrls = [controller_for(params, mode='feedforward', ac=ac) for _ in ars]
@@ -49,25 +66,35 @@ def fit_ranges(ars, theta, lower, upper, stop_margin: float = math.radians(3.0),
     """
     Fit ``theta = a + k Ar`` per joint; return (theta_min', theta_max') arrays.
 
-    ``window`` (rad, (low, high)) restricts the fit to the working range of the joint.
+    ``ars`` is (P,) (one Ar for every joint) or (P, N); points within ``stop_margin`` of a
+    hard stop are left out; ``window`` (rad, (low, high)) restricts the fit to the working
+    range of the joint.
     """
-    ars = np.asarray(ars, dtype=float)
     theta = np.asarray(theta, dtype=float)
     n = theta.shape[1]
+    ars = np.asarray(ars, dtype=float)
+    if ars.ndim == 1:
+        ars = np.repeat(ars[:, None], n, axis=1)
     new_min, new_max = np.zeros(n), np.zeros(n)
     for j in range(n):
         keep = (theta[:, j] > lower[j] + stop_margin) & (theta[:, j] < upper[j] - stop_margin)
         if window is not None:
             keep &= (theta[:, j] >= window[0]) & (theta[:, j] <= window[1])
-        if window is not None:
-            keep &= (theta[:, j] >= window[0]) & (theta[:, j] <= window[1])
         if keep.sum() < 2:
-            raise ValueError(f'joint {j}: fewer than 2 sweep points clear of the stops')
-        k, a = np.polyfit(ars[keep], theta[keep, j], 1)
+            raise ValueError(f'joint {j}: fewer than 2 points clear of the stops')
+        k, a = np.polyfit(ars[keep, j], theta[keep, j], 1)
         if k <= 0.0:
             raise ValueError(f'joint {j}: the angle does not increase with Ar (slope {k:.3g})')
         new_min[j], new_max[j] = a, a + k
     return new_min, new_max
+
+
+def _range_changes(model: HandModel, new_min, new_max) -> Dict[str, float]:
+    out = {}
+    for j, name in enumerate(model.joints):
+        out[f'joint.{name}.theta_min'] = float(new_min[j])
+        out[f'joint.{name}.theta_max'] = float(new_max[j])
+    return out
 
 
 def calibrate(config: Union[str, Mapping[str, Any]] = 'one_dof', ac: Optional[float] = None,
@@ -75,32 +102,151 @@ def calibrate(config: Union[str, Mapping[str, Any]] = 'one_dof', ac: Optional[fl
               duration: float = 8.0, seed: int = 0,
               sim_overrides: Optional[Mapping[str, Any]] = None,
               window=None) -> Dict[str, float]:
-    """Return the corrected ``joint.<j>.theta_min`` / ``theta_max`` parameters."""
+    """Return the corrected ``joint.<j>.theta_min`` / ``theta_max`` of an Ar sweep."""
     params = load_config(config)
-    model = HandModel.from_parameters(params)
-    lower = np.array([s.theta_min for s in model.specs])
-    upper = np.array([s.theta_max for s in model.specs])
+    model, lower, upper = _ranges(params)
     current = dict(params)
     ars = np.asarray(ars, dtype=float)
     for _ in range(max(1, passes)):
-        cur_model = HandModel.from_parameters(current)
-        cmin = np.array([s.theta_min for s in cur_model.specs])
-        cmax = np.array([s.theta_max for s in cur_model.specs])
+        # the sweep commands Ar = ars through the current range: that Ar is what the fit needs
         theta = sweep(current, ars, ac, duration, seed, sim_overrides, plant_config=params)
-        # the sweep commanded Ar through the current range: that Ar is what the fit needs
-        ar_used = (theta * 0.0) + ars[:, None]
-        new_min, new_max = fit_ranges(ar_used[:, 0], theta, lower, upper, window=window)
-        # a later pass sweeps through the corrected range: map its Ar back to the line
-        del cmin, cmax
-        for j, name in enumerate(model.joints):
-            current[f'joint.{name}.theta_min'] = float(new_min[j])
-            current[f'joint.{name}.theta_max'] = float(new_max[j])
-    return {k: v for k, v in current.items() if k.endswith(('.theta_min', '.theta_max'))}
+        new_min, new_max = fit_ranges(ars, theta, lower, upper, window=window)
+        current.update(_range_changes(model, new_min, new_max))
+    return _range_changes(model, *_ranges(current)[1:])
+
+
+def steady_angles(params: Mapping[str, Any], ars, ac: Optional[float] = None,
+                  delay: Optional[float] = None, duration: float = 8.0, seed: int = 0,
+                  sim_overrides: Optional[Mapping[str, Any]] = None) -> np.ndarray:
+    """
+    Return the steady angles (P, N) when the controller commands the Ar rows ``ars`` (P, N).
+
+    Feedforward from full extension: the real controller of ``params`` gets the target
+    ``theta_min + Ar (theta_max - theta_min)`` (eq. 5 inverted), so it commands that Ar.
+    """
+    _, tmin, tmax = _ranges(params)
+    ars = np.atleast_2d(np.asarray(ars, dtype=float))
+    ctrls = [controller_for(params, mode='feedforward', ac=ac, delay=delay) for _ in ars]
+    res = run_batch(params, ctrls, tmin + ars * (tmax - tmin), [seed] * len(ars), duration,
+                    sim_overrides, record_every=50)
+    return res.final(0.2)
+
+
+def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
+                   delay: Optional[float] = None, duration: float = 6.0, seed: int = 0,
+                   iterations: int = 10, tolerance: float = math.radians(0.2),
+                   step: float = 0.05, max_change: float = 0.15,
+                   sim_overrides: Optional[Mapping[str, Any]] = None):
+    """
+    Find per posture the Ar vector that holds ``goals`` (P, N, rad) in feedforward.
+
+    Damped Newton iterations from eq. 5, all postures in one batch: each iteration runs the
+    current Ar rows and, per joint, the rows with that joint's Ar moved by ``step`` (a
+    finite-difference Jacobian of the steady angles, the coupling included). A joint that
+    did not move (at a stop) gets the nominal slope of eq. 5 instead; a Newton step is
+    limited to ``max_change`` in Ar, and a step that made the posture worse is taken back and
+    halved. Stops when every joint of every posture is within ``tolerance`` or after
+    ``iterations`` batches. Return ``(ar, theta, iterations_run)``: the best Ar found (P, N)
+    and the steady angles it gave.
+    """
+    _, tmin, tmax = _ranges(params)
+    span = tmax - tmin
+    goals = np.atleast_2d(np.asarray(goals, dtype=float))
+    p, n = goals.shape
+    ar = np.clip((goals - tmin) / span, AR_FLOOR, 1.0)
+    best_ar, best_theta = ar.copy(), np.full_like(goals, np.nan)
+    best_err = np.full(p, np.inf)
+    newton = np.zeros_like(goals)
+    gain = np.ones(p)
+    for it in range(1, iterations + 1):
+        todo = np.flatnonzero(best_err > tolerance)     # postures not yet held
+        q = len(todo)
+        probes = []
+        for j in range(n):
+            probe = ar[todo].copy()
+            up = probe[:, j] + step <= 1.0
+            probe[:, j] = np.where(up, probe[:, j] + step, probe[:, j] - step)
+            probes.append(probe)
+        th = steady_angles(params, np.concatenate([ar[todo], *probes]), ac, delay, duration,
+                           seed, sim_overrides)
+        for r, i in enumerate(todo):
+            theta = th[r]
+            err = float(np.abs(goals[i] - theta).max())
+            if err < best_err[i]:
+                best_ar[i], best_theta[i], best_err[i] = ar[i], theta, err
+                jac = np.empty((n, n))
+                for j in range(n):
+                    jac[:, j] = (th[(1 + j) * q + r] - theta) / (probes[j][r, j] - ar[i, j])
+                    if jac[j, j] < 0.3 * span[j]:   # the joint did not move: eq. 5's slope
+                        jac[:, j] = 0.0
+                        jac[j, j] = span[j]
+                try:
+                    delta = np.linalg.solve(jac, goals[i] - theta)
+                except np.linalg.LinAlgError:
+                    delta = (goals[i] - theta) / span
+                newton[i] = np.clip(delta, -max_change, max_change)
+                gain[i] = 1.0
+            else:                                   # worse: back to the best, half the step
+                gain[i] *= 0.5
+            ar[i] = np.clip(best_ar[i] + gain[i] * newton[i], AR_FLOOR, 1.0)
+        if np.all(best_err <= tolerance):
+            return best_ar, best_theta, it
+    return best_ar, best_theta, iterations
+
+
+def synergy_postures(direction_deg: Sequence[float] = FINGER_TARGETS_DEG,
+                     scales: Sequence[float] = SYNERGY_SCALES) -> np.ndarray:
+    """Return the postures ``s * direction`` (len(scales), N) in rad."""
+    return np.outer(np.asarray(scales, dtype=float), np.radians(direction_deg))
+
+
+def calibrate_synergy(config: Union[str, Mapping[str, Any]] = 'index_finger',
+                      direction_deg: Sequence[float] = FINGER_TARGETS_DEG,
+                      scales: Sequence[float] = SYNERGY_SCALES, ac: Optional[float] = None,
+                      delay: Optional[float] = None, duration: float = 6.0, seed: int = 0,
+                      tolerance: float = math.radians(0.2), iterations: int = 10,
+                      sim_overrides: Optional[Mapping[str, Any]] = None,
+                      info: Optional[Dict[str, Any]] = None) -> Dict[str, float]:
+    """
+    Return the effective ``theta_min`` / ``theta_max`` per joint along a posture family.
+
+    Operating points ``s * direction`` (deg) for every ``s`` in ``scales``; Ac and the
+    activation delay of the master joints as in the config unless ``ac`` / ``delay`` are
+    given (a given ``delay`` is written into the result, since the calibration holds for the
+    schedule it ran with). ``info``, if given, receives the Ar found, the steady angles, the
+    iterations and the fit residual per point and joint (rad).
+    """
+    params = load_config(config)
+    model, _, _ = _ranges(params)
+    goals = synergy_postures(direction_deg, scales)
+    ar, theta, its = solve_postures(params, goals, ac, delay, duration, seed, iterations,
+                                    tolerance, sim_overrides=sim_overrides)
+    miss = np.abs(goals - theta)
+    if np.any(miss > 5.0 * tolerance):
+        raise ValueError(f'no Ar holds the postures within {math.degrees(5 * tolerance):.2f} '
+                         f'deg after {its} iterations (worst '
+                         f'{math.degrees(float(miss.max())):.2f} deg)')
+    new_min, new_max = fit_ranges(ar, goals, np.full(len(model.joints), -np.inf),
+                                  np.full(len(model.joints), np.inf), stop_margin=0.0)
+    changes = _range_changes(model, new_min, new_max)
+    if delay is not None:
+        for g in model.groups:
+            name = model.joints[g.master_joint]
+            if model.specs[g.master_joint].delay > 0.0 or delay == 0.0:
+                changes[f'joint.{name}.delay'] = float(delay)
+    if info is not None:
+        info.update(ar=ar, theta=theta, goals=goals, iterations=its,
+                    residual=goals - (new_min + ar * (new_max - new_min)))
+    return changes
 
 
 def write_params_file(config: str, changes: Mapping[str, float], path: str,
-                      node: str = 'ar_ac_controller') -> str:
-    """Write a copy of the config YAML with ``changes`` in the ``node`` block; return path."""
+                      node: str = 'ar_ac_controller', note: str = '') -> str:
+    """
+    Write a copy of the config YAML with ``changes`` in the ``node`` block; return path.
+
+    ``note`` (e.g. the postures the calibration holds for) goes into the header comment.
+    """
     with open(config_path(config), encoding='utf-8') as f:
         doc = yaml.safe_load(f)
     block = doc.setdefault(node, {}).setdefault('ros__parameters', {})
@@ -109,6 +255,8 @@ def write_params_file(config: str, changes: Mapping[str, float], path: str,
     header = ('# Calibrated by agonist_ros.experiments.calibration (effective theta_min/'
               'theta_max,\n# eq. 5 inverted on the fitted Ar-theta line). Use with '
               '--params-file.\n')
+    for line in note.splitlines():
+        header += f'# {line}\n'
     with open(path, 'w', encoding='utf-8') as f:
         f.write(header)
         yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)

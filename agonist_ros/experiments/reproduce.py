@@ -24,8 +24,13 @@ the real Ar/Ac controller in the loop:
   * Ar sweep (section 4.2): -90..90 deg, Ac 0.1/0.15/0.2 MPa, 6 trials -> Figs. 8, 9, R^2, P-bar
   * step responses (5.2): -30/-60 deg, Ac 0.15/0.2, feedforward vs PID, 5 trials -> Figs. 10-11
   * index finger (6.2): DIP -25, PIP -30, MP -40 deg, with/without the 0.5 s MP delay
-  * beyond the paper: calibration of theta_min/theta_max, feedback on the finger
+  * beyond the paper: calibration of theta_min/theta_max (1-DOF: Ar sweep; finger: along a
+    grasp synergy), feedback on the finger
 Writes report.md, fig*.png and calibrated_*.yaml (usable with --params-file) into --out."""
+
+
+#: A posture off the calibrated synergy (DIP, PIP, MP), deg: shows the calibration's limit.
+OFF_SYNERGY_DEG = (-30.0, -30.0, -30.0)
 
 
 def _line(rows: List[List[str]]) -> str:
@@ -50,10 +55,12 @@ def _ff_errors(params, plant_config, trials, seed, duration):
     return out
 
 
-def _finger_errors(params, seed, duration, mode='feedforward', delays=(0.0, 0.5)):
+def _finger_errors(params, seed, duration, mode='feedforward', delays=(0.0, 0.5),
+                   targets=protocols.FINGER_TARGETS_DEG):
     steps = protocols.finger_step(params, modes=(mode,), delays=delays, seed=seed,
-                                  duration=duration, plant_config='index_finger')
-    err = np.degrees(steps.result.final(0.5)) - np.array(protocols.FINGER_TARGETS_DEG)
+                                  duration=duration, plant_config='index_finger',
+                                  targets_deg=targets)
+    err = np.degrees(steps.result.final(0.5)) - np.array(targets)
     return steps, err
 
 
@@ -126,14 +133,32 @@ def run(out: str, quick: bool = False, seed: int = 0, log=print) -> dict:
     p1c.update(cal1)
     res['cal1_before'] = _ff_errors(p1, 'one_dof', trials_step, seed, dur)
     res['cal1_after'] = _ff_errors(p1c, 'one_dof', trials_step, seed, dur)
-    progress('calibration: index finger (Ac3 0.2, working range -60..-5 deg) ...')
-    calf = calibration.calibrate('index_finger', ars=ars, seed=seed,
-                                 window=(math.radians(-60.0), math.radians(-5.0)))
-    calibration.write_params_file('index_finger', calf,
-                                  os.path.join(out, 'calibrated_index_finger.yaml'))
-    pf = dict(protocols.load_config('index_finger'))
-    pf.update(calf)
-    _, res['finger_cal'] = _finger_errors(pf, seed, dur)
+    progress('calibration: index finger along the grasp synergy s * (-25, -30, -40) deg, '
+             f's = {", ".join(f"{x:g}" for x in calibration.SYNERGY_SCALES)} ...')
+    note = ('Index finger, feedforward, Ac3 0.2 MPa, from full extension, MP delay {:g} s;\n'
+            'holds for postures s * (-25, -30, -40) deg, {:g} <= s <= {:g} (a per-joint line\n'
+            'cannot express the shared-extensor coupling off that family).')
+    s_lo, s_hi = min(calibration.SYNERGY_SCALES), max(calibration.SYNERGY_SCALES)
+    pf0 = protocols.load_config('index_finger')
+    res['finger_cal'], res['finger_cal_iters'] = [], []
+    for delay, name in ((0.0, 'calibrated_index_finger_no_delay.yaml'),
+                        (None, 'calibrated_index_finger.yaml')):
+        info: dict = {}
+        calf = calibration.calibrate_synergy('index_finger', delay=delay, seed=seed, info=info)
+        sched = float(pf0.get('joint.mp.delay', 0.0)) if delay is None else delay
+        calibration.write_params_file('index_finger', calf, os.path.join(out, name),
+                                      note=note.format(sched, s_lo, s_hi))
+        pf = dict(pf0)
+        pf.update(calf)
+        _, err = _finger_errors(pf, seed, dur, delays=(sched,))
+        res['finger_cal'].append(err[0])
+        res['finger_cal_iters'].append(info['iterations'])
+        if delay is None:
+            # the same calibration under the other schedule, and off the synergy
+            _, res['finger_cal_cross'] = _finger_errors(pf, seed, dur, delays=(0.0,))
+            res['finger_off'] = [_finger_errors(c, seed, dur, delays=(0.5,),
+                                                targets=OFF_SYNERGY_DEG)[1][0]
+                                 for c in (pf0, pf)]
     res['elapsed'] = time.perf_counter() - t_start
     report = render(res)
     with open(os.path.join(out, 'report.md'), 'w', encoding='utf-8') as f:
@@ -163,10 +188,19 @@ def render(res: dict) -> str:
         rows.append([f'finger feedforward, {lab}: error (theta - desired) DIP/PIP/MP',
                      'DIP, PIP less flexed; delay better',
                      ' / '.join(f'{e:+.1f}' for e in res['finger_ff'][d]) + ' deg'])
-    rows.append(['finger feedforward, calibrated, no delay / delay',
+    rows.append(['finger feedforward, calibrated along the synergy for its schedule: '
+                 'no delay ; MP delay 0.5 s',
                  '(future research)',
                  ' / '.join(f'{e:+.1f}' for e in res['finger_cal'][0]) + ' ; ' +
                  ' / '.join(f'{e:+.1f}' for e in res['finger_cal'][1]) + ' deg'])
+    rows.append(['finger feedforward, calibrated for the 0.5 s delay, run without it',
+                 '(future research)',
+                 ' / '.join(f'{e:+.1f}' for e in res['finger_cal_cross'][0]) + ' deg'])
+    off = ', '.join(f'{x:g}' for x in OFF_SYNERGY_DEG)
+    rows.append([f'finger feedforward off the synergy ({off} deg), delay 0.5 s: before ; '
+                 'after calibration', '(future research)',
+                 ' / '.join(f'{e:+.1f}' for e in res['finger_off'][0]) + ' ; ' +
+                 ' / '.join(f'{e:+.1f}' for e in res['finger_off'][1]) + ' deg'])
     rows.append(['finger feedforward+feedback (PID, delay 0.5 s)', '(future research)',
                  ' / '.join(f'{e:+.2f}' for e in res['finger_fb']) + ' deg'])
     for target in (-30.0, -60.0):

@@ -15,12 +15,14 @@ PathJoinSubstitution.
 
 import random
 import socket
+import tempfile
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
+import yaml
 
 CONFIGS = ['one_dof', 'index_finger', 'squse_hand']
 
@@ -29,6 +31,23 @@ def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(('127.0.0.1', 0))
         return s.getsockname()[1]
+
+
+def _node_specific(node: str, values: dict, context) -> str:
+    """
+    Write ``values`` as a parameters file addressed to ``node`` and return its path.
+
+    A ``parameters=[..., {dict}]`` entry would be written by launch_ros under ``/**``, and
+    rcl lets the config's own ``<node>:`` block win over a ``/**`` block whenever the config
+    names ``/**`` first (docs/architecture.md, "Parameter precedence"). Addressing the
+    override to ``/<node>`` in a later file makes it win.
+    """
+    resolved = {k: (v.perform(context) if hasattr(v, 'perform') else v)
+                for k, v in values.items()}
+    with tempfile.NamedTemporaryFile('w', prefix=f'agonist_{node}_', suffix='.yaml',
+                                     delete=False) as f:
+        yaml.safe_dump({f'/{node}': {'ros__parameters': resolved}}, f)
+        return f.name
 
 
 def _nodes(context):
@@ -47,17 +66,20 @@ def _nodes(context):
     return [
         Node(package='agonist_ros', executable='plant_sim', name='plant_sim',
              output='screen', emulate_tty=True,
-             parameters=[params, {'config': LaunchConfiguration('config'),
-                                  'real_time_factor': 1.0,
-                                  'glove.host': '127.0.0.1',
-                                  'glove.port': glove_port,
-                                  **can_bus}]),
+             parameters=[params, _node_specific('plant_sim', {
+                 'config': LaunchConfiguration('config'),
+                 'real_time_factor': 1.0,
+                 'glove.host': '127.0.0.1',
+                 'glove.port': glove_port,
+                 **can_bus}, context)]),
         Node(package='agonist_ros', executable='valve_driver', name='valve_driver',
              output='screen', emulate_tty=True,
-             parameters=[params, {**can_bus}]),
+             parameters=[params, _node_specific('valve_driver', {**can_bus}, context)]),
         Node(package='agonist_ros', executable='sensor_bridge', name='sensor_bridge',
              output='screen', emulate_tty=True,
-             parameters=[params, {'glove.host': '127.0.0.1', 'glove.port': glove_port}]),
+             parameters=[params, _node_specific(
+                 'sensor_bridge', {'glove.host': '127.0.0.1', 'glove.port': glove_port},
+                 context)]),
         Node(package='agonist_ros', executable='ar_ac_controller', name='ar_ac_controller',
              output='screen', emulate_tty=True,
              parameters=[params]),

@@ -139,6 +139,15 @@ def test_parameters_come_from_the_package_share(name):
         assert _const(last.elts[1]) == '.yaml'
 
 
+def _override_dict(entry, exe):
+    """Return the ast.Dict of an override: ``_node_specific('<exe>', {...}, context)``."""
+    assert isinstance(entry, ast.Call) and entry.func.id == '_node_specific', \
+        f'{exe}: overrides must be addressed to the node (_node_specific), got {ast.dump(entry)}'
+    assert _const(entry.args[0]) == exe, f'{exe}: override addressed to {_const(entry.args[0])}'
+    assert isinstance(entry.args[1], ast.Dict)
+    return entry.args[1]
+
+
 @pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
 def test_overridden_parameters_exist_in_the_nodes(name):
     tree = _tree(name)
@@ -150,7 +159,7 @@ def test_overridden_parameters_exist_in_the_nodes(name):
         assert isinstance(params.elts[0], ast.Name)   # the config YAML first
         declared = declared_parameters(exe)
         for entry in params.elts[1:]:
-            assert isinstance(entry, ast.Dict), f'{exe}: {ast.dump(entry)}'
+            entry = _override_dict(entry, exe)
             keys = _override_keys(entry, assignments)
             assert keys <= declared, f'{name}: {exe} does not declare {keys - declared}'
 
@@ -163,7 +172,8 @@ def test_sim_bus_is_multicast_and_shared_by_driver_and_plant():
     assert {'can.channel', 'can.port'} <= set(values)
     for call in _calls(tree, 'Node'):
         exe = _const(_keyword(call, 'executable'))
-        spreads = {v.id for d in _keyword(call, 'parameters').elts[1:]
+        spreads = {v.id for e in _keyword(call, 'parameters').elts[1:]
+                   for d in [_override_dict(e, exe)]
                    for k, v in zip(d.keys, d.values) if k is None}
         assert ('can_bus' in spreads) == (exe in ('valve_driver', 'plant_sim')), exe
 
@@ -173,3 +183,32 @@ def test_declared_parameter_reader_sees_the_node_parameters():
         declared_parameters('plant_sim')
     assert {'can.interface', 'can.channel', 'can.port'} <= declared_parameters('valve_driver')
     assert {'glove.host', 'glove.port'} <= declared_parameters('sensor_bridge')
+
+
+@pytest.mark.parametrize('override_key, wins', [('/valve_driver', True), ('/**', False)])
+def test_the_parameter_precedence_the_launch_overrides_rely_on(tmp_path, override_key, wins):
+    """
+    Check how rcl merges the config YAML with a later override file.
+
+    A later file addressed to ``/<node>`` beats the config's ``<node>:`` block; a later
+    ``/**`` block (what launch_ros makes of a plain dict) does not, because the config names
+    ``/**`` first. This is why the launch files address their overrides to the node.
+    """
+    import rclpy
+    from rclpy.node import Node
+    import yaml
+    override = tmp_path / 'override.yaml'
+    override.write_text(yaml.safe_dump(
+        {override_key: {'ros__parameters': {'can.interface': 'udp_multicast'}}}))
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file',
+                                  str(REPO / 'config' / 'one_dof.yaml'),
+                                  '--params-file', str(override)])
+    try:
+        node = Node('valve_driver', context=ctx,
+                    automatically_declare_parameters_from_overrides=True)
+        value = node.get_parameter('can.interface').value
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+    assert value == ('udp_multicast' if wins else 'socketcan')

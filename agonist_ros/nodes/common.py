@@ -115,15 +115,26 @@ PARAMS_EPILOG = (
     'Parameters are listed with `ros2 param list` / `ros2 param describe <node> <name>`.')
 
 
+#: Set by SIGINT/SIGTERM once :func:`init` ran; :func:`spin_nodes` stops on it.
+STOP = threading.Event()
+
+
+def _request_stop(signum, frame):
+    STOP.set()
+
+
 def init(args: Optional[Sequence[str]] = None) -> None:
     """
     Initialise rclpy with our own SIGINT/SIGTERM handling.
 
     rclpy's handlers shut the context down inside the signal, after which no node can
-    publish its safe output any more. :func:`spin_nodes` instead stops spinning, runs the
-    nodes' shutdown actions (vent, publish zero pressures) while the context is alive, and
-    only then shuts down.
+    publish its safe output any more. Here a signal only sets :data:`STOP` (also while a
+    node is still being constructed); :func:`spin_nodes` then stops spinning, runs the nodes'
+    shutdown actions (vent, publish zero pressures) while the context is alive, and only
+    then shuts down.
     """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _request_stop)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
 
 
@@ -133,14 +144,10 @@ def spin_nodes(nodes: Sequence, executor=None,
     executor = executor or SingleThreadedExecutor()
     for n in nodes:
         executor.add_node(n)
-    stop = threading.Event()
-
-    def _stop(signum, frame):
-        stop.set()
-
-    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in (signal.SIGINT, signal.SIGTERM):   # in case init() was not ours
+        signal.signal(sig, _request_stop)
     try:
-        while not stop.is_set() and rclpy.ok():
+        while not STOP.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.05)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -149,8 +156,6 @@ def spin_nodes(nodes: Sequence, executor=None,
             if on_shutdown is not None and rclpy.ok():
                 on_shutdown()
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
             for n in nodes:
                 n.destroy_node()
             executor.shutdown()

@@ -1,0 +1,345 @@
+"""
+The live graph as separate processes (what `ros2 launch agonist_ros sim.launch.py` starts).
+
+Each test starts the installed executables of the colcon-built package as separate processes
+on a ``udp_multicast`` CAN bus (hop limit 0: frames never leave this host) with a per-test
+multicast group and port, and watches the bus with an independent python-can listener that
+decodes the raw protocol. Deadlines everywhere; no bare sleeps decide an outcome.
+"""
+
+import math
+import os
+import random
+import signal
+import socket
+import subprocess
+import threading
+import time
+
+from agonist_ros.core.params import config_path
+from agonist_ros.devices.can_valves import RawCodec, RawLayout
+import can
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+pytestmark = pytest.mark.graph
+
+DEG = math.pi / 180.0
+P_MAX = 0.2
+COMMAND_TIMEOUT = 0.1
+STALE_TIMEOUT = 0.1
+BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+class BusListener:
+    """An independent observer of the CAN bus: every command frame, decoded, with its time."""
+
+    def __init__(self, group: str, port: int, n_actuators: int):
+        self.codec = RawCodec(RawLayout(), n_actuators)
+        self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
+                           receive_own_messages=False)
+        self.frames = []   # (monotonic time, pressures of the actuators in that frame)
+        self._lock = threading.Lock()
+        self._run = True
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self):
+        while self._run:
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None or msg.arbitration_id != self.codec.command_id(0):
+                continue
+            values = [v for _, v in self.codec.decode_command(msg).channels]
+            with self._lock:
+                self.frames.append((time.monotonic(), values))
+
+    def since(self, t0: float):
+        with self._lock:
+            return [(t, v) for t, v in self.frames if t >= t0]
+
+    def close(self):
+        self._run = False
+        self._thread.join(timeout=2.0)
+        self.bus.shutdown()
+
+
+class Processes:
+    """The graph's executables started as separate processes with --params-file."""
+
+    def __init__(self, install, env, tmp_path, config='one_dof'):
+        self.install, self.env, self.tmp = install, env, tmp_path
+        self.config = config_path(config)
+        self.group = f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'
+        self.port = random.randint(40000, 60000)
+        self.glove_port = _free_udp_port()
+        self.procs = {}
+
+    def overrides(self, name):
+        can_bus = {'can.interface': 'udp_multicast', 'can.channel': self.group,
+                   'can.port': self.port}
+        return {
+            'valve_driver': can_bus,
+            'plant_sim': {**can_bus, 'glove.port': self.glove_port},
+            'sensor_bridge': {'glove.host': '127.0.0.1', 'glove.port': self.glove_port},
+            'ar_ac_controller': {},
+        }[name]
+
+    def start(self, *names, extra=None):
+        for name in names:
+            args = [str(self.install / 'lib/agonist_ros' / name), '--ros-args',
+                    '--params-file', self.config]
+            for k, v in {**self.overrides(name), **(extra or {}).get(name, {})}.items():
+                args += ['-p', f'{name}:{k}:={v}']   # node-specific: beats the YAML block
+            log = open(self.tmp / f'{name}.log', 'w')
+            self.procs[name] = (subprocess.Popen(args, env=self.env, stdout=log,
+                                                 stderr=subprocess.STDOUT), log)
+
+    def signal(self, name, sig):
+        self.procs[name][0].send_signal(sig)
+
+    def alive(self, name):
+        return self.procs[name][0].poll() is None
+
+    def logs(self):
+        out = []
+        for name, (_, log) in self.procs.items():
+            log.flush()
+            out.append(f'--- {name}\n' + (self.tmp / f'{name}.log').read_text()[-3000:])
+        return '\n'.join(out)
+
+    def stop(self):
+        for proc, _ in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc, log in self.procs.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            log.close()
+
+
+class Observer:
+    """Test-side ROS node: topics of the graph, a command publisher, service clients."""
+
+    def __init__(self):
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = Node('graph_observer', context=self.ctx)
+        self.truth, self.commands, self.diags = [], [], []
+        self.node.create_subscription(
+            JointState, '/plant_sim/ground_truth',
+            lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
+            BEST_EFFORT)
+        self.node.create_subscription(
+            Float64MultiArray, '/pressure_commands',
+            lambda m: self.commands.append((time.monotonic(), list(m.data))), BEST_EFFORT)
+        self.node.create_subscription(
+            DiagnosticArray, '/diagnostics',
+            lambda m: self.diags.extend((time.monotonic(), s) for s in m.status), 50)
+        self.cmd_pub = self.node.create_publisher(Float64MultiArray, '/pressure_commands', 10)
+        self.stop_cli = self.node.create_client(Trigger, '/valve_driver/stop')
+        self.reset_cli = self.node.create_client(Trigger, '/valve_driver/reset')
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self._run = True
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        while self._run and self.ctx.ok():
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def publish(self, values):
+        self.cmd_pub.publish(Float64MultiArray(data=[float(v) for v in values]))
+
+    def trigger(self, client, timeout=3.0):
+        assert client.wait_for_service(timeout_sec=10.0), f'{client.srv_name} not available'
+        t0 = time.monotonic()
+        future = client.call_async(Trigger.Request())
+        assert wait_for(future.done, timeout), f'{client.srv_name} did not answer'
+        return t0, future.result()
+
+    def close(self):
+        self._run = False
+        self._thread.join(timeout=2.0)
+        self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def wait_for(predicate, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+@pytest.fixture
+def graph(colcon_install, installed_env, tmp_path):
+    procs = Processes(colcon_install, installed_env, tmp_path)
+    listener = BusListener(procs.group, procs.port, 2)
+    obs = Observer()
+    yield procs, listener, obs
+    obs.close()
+    procs.stop()
+    listener.close()
+
+
+def _settled_error(obs, target, window=1.0):
+    now = time.monotonic()
+    recent = [s['hinge'] for t, s in obs.truth if t >= now - window]
+    if len(recent) < 20:
+        return math.inf
+    return abs(sum(recent) / len(recent) - target)
+
+
+def test_minus_30_deg_reaches_the_pid_band_across_processes(graph):
+    """one_dof, feedback (Table 5 gains): -30 deg within 1 deg, as the simulator measured."""
+    procs, listener, obs = graph
+    procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    ok = wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=25.0)
+    assert ok, (f'error {math.degrees(_settled_error(obs, -30 * DEG)):.2f} deg\n'
+                + procs.logs())
+    # the frames the plant obeyed are the controller's, within [0, p_max]
+    frames = listener.since(0.0)
+    assert frames and all(0.0 <= v <= P_MAX for _, vals in frames for v in vals)
+
+
+def test_kill_9_of_the_controller_vents_within_the_command_timeout(graph):
+    procs, listener, obs = graph
+    procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    assert wait_for(lambda: any(max(v) > 0.0 for _, v in listener.since(0.0)), 25.0), \
+        procs.logs()
+    assert wait_for(lambda: len(obs.commands) > 50, 10.0)
+    t_kill = time.monotonic()
+    procs.signal('ar_ac_controller', signal.SIGKILL)
+    assert wait_for(lambda: any(max(v) == 0.0 for _, v in listener.since(t_kill)), 2.0)
+    t_vent = next(t for t, v in listener.since(t_kill) if max(v) == 0.0)
+    assert t_vent - t_kill <= COMMAND_TIMEOUT + 0.05, f'vent after {t_vent - t_kill:.3f} s'
+    # latched: everything after the first vent frame stays vented
+    time.sleep(0.5)
+    after = [v for t, v in listener.since(t_vent)]
+    assert len(after) > 20 and all(max(v) == 0.0 for v in after)
+
+
+def test_malformed_commands_never_reach_a_valve(graph):
+    """NaN, +-Inf, short and long arrays: refused whole; the last valid output stays."""
+    procs, listener, obs = graph
+    procs.start('valve_driver')
+    valid = [0.12, 0.05]
+
+    def valid_on_bus():
+        obs.publish(valid)
+        return any(vals == pytest.approx(valid, abs=1e-4) for _, vals in listener.since(0.0))
+
+    assert wait_for(valid_on_bus, 15.0), procs.logs()
+    bad = [[math.nan, 0.1], [math.inf, 0.1], [0.1, -math.inf], [0.1], [0.1, 0.1, 0.1], []]
+    t0 = time.monotonic()
+    for _ in range(5):              # bursts of bad commands between valid ones (< timeout)
+        obs.publish(valid)
+        for b in bad:
+            time.sleep(0.005)
+            obs.publish(b)
+        time.sleep(0.01)
+    obs.publish(valid)
+    time.sleep(0.03)
+    t_bad_end = time.monotonic()
+    frames = listener.since(t0)
+    assert len(frames) > 10, procs.logs()
+    assert all(0.0 <= v <= P_MAX and math.isfinite(v) for _, vals in frames for v in vals)
+    assert all(vals == pytest.approx(valid, abs=1e-4) for _, vals in frames), \
+        'a refused command changed the output'
+    # out of range is clamped into [0, p_max], not refused
+    assert wait_for(lambda: (obs.publish([0.5, -0.2]), any(
+        vals == pytest.approx([P_MAX, 0.0], abs=1e-4)
+        for _, vals in listener.since(t_bad_end)))[1], 2.0)
+
+
+def test_stop_vents_within_one_cycle_and_holds_until_reset(graph):
+    procs, listener, obs = graph
+    procs.start('valve_driver')
+    assert wait_for(lambda: obs.cmd_pub.get_subscription_count() > 0, 15.0), procs.logs()
+    feeding = threading.Event()
+    feeding.set()
+
+    def feed():
+        while feeding.is_set():
+            obs.publish([0.1, 0.1])
+            time.sleep(0.01)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(0.0)), 5.0)
+        t_req, res = obs.trigger(obs.stop_cli)
+        assert res.success, res.message
+        assert wait_for(lambda: any(max(v) == 0.0 for _, v in listener.since(t_req)), 1.0)
+        t_vent = next(t for t, v in listener.since(t_req) if max(v) == 0.0)
+        cycle = 1.0 / 100.0   # valve_driver rate_hz in the config
+        assert t_vent - t_req <= cycle + 0.02, f'vented {t_vent - t_req:.3f} s after ~/stop'
+        time.sleep(0.5)                        # commands keep coming: still vented
+        held = [v for t, v in listener.since(t_vent)]
+        assert len(held) > 20 and all(max(v) == 0.0 for v in held)
+        t_reset, res = obs.trigger(obs.reset_cli)
+        assert res.success, res.message
+        assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(t_reset)), 1.0)
+    finally:
+        feeding.clear()
+        feeder.join(timeout=1.0)
+
+
+def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(graph):
+    """Freeze the glove stream: the controller drops to eq. 5 (the documented policy)."""
+    procs, listener, obs = graph
+    procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    assert wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, 25.0), procs.logs()
+    # feedforward for -30 deg at Ac 0.15: Ar = 1/3 -> Pf = 0.1, Pe = 0.05 (eq. 3-5)
+    feedforward = [0.1, 0.05]
+    recent = [v for t, v in obs.commands[-20:]]
+    assert all(v != pytest.approx(feedforward, abs=1e-3) for v in recent)  # PID at work
+    t_freeze = time.monotonic()
+    procs.signal('plant_sim', signal.SIGSTOP)
+    try:
+        assert wait_for(lambda: any(v == pytest.approx(feedforward, abs=1e-9)
+                                    for t, v in obs.commands if t >= t_freeze), 2.0)
+        t_ff = next(t for t, v in obs.commands
+                    if t >= t_freeze and v == pytest.approx(feedforward, abs=1e-9))
+        # stale after stale_timeout; the next timer cycle (200 Hz) then runs feedforward
+        assert t_ff - t_freeze <= STALE_TIMEOUT + 0.05, f'fallback after {t_ff - t_freeze:.3f}'
+        assert wait_for(lambda: any(
+            s.level == DiagnosticStatus.WARN and 'stale' in s.message
+            and 'ar_ac_controller' in s.name for t, s in obs.diags if t >= t_freeze), 3.0)
+    finally:
+        procs.signal('plant_sim', signal.SIGCONT)
+
+
+def test_processes_exit_cleanly_on_sigint(graph):
+    procs, listener, obs = graph
+    procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    assert wait_for(lambda: len(obs.commands) > 20, 25.0), procs.logs()
+    t_int = time.monotonic()
+    for name in ('ar_ac_controller', 'valve_driver', 'sensor_bridge', 'plant_sim'):
+        procs.signal(name, signal.SIGINT)
+    for name, (proc, _) in procs.procs.items():
+        assert proc.wait(timeout=10) == 0, f'{name} exit code {proc.returncode}\n' + \
+            procs.logs()
+    # the driver vented on its way out
+    assert any(max(v) == 0.0 for _, v in listener.since(t_int))
+    assert os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'

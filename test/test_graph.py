@@ -343,3 +343,67 @@ def test_processes_exit_cleanly_on_sigint(graph):
     # the driver vented on its way out
     assert any(max(v) == 0.0 for _, v in listener.since(t_int))
     assert os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'
+
+
+def test_parameters_of_the_running_executable(graph):
+    """What `ros2 param set/get/describe` does, against the installed controller process."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    procs, listener, obs = graph
+    procs.start('ar_ac_controller')
+    client = AsyncParameterClient(obs.node, 'ar_ac_controller')
+    assert client.wait_for_services(timeout_sec=15.0), procs.logs()
+    meas = obs.node.create_publisher(JointState, '/joint_states', BEST_EFFORT)
+    feeding = threading.Event()
+    feeding.set()
+
+    def feed():                       # a sensor holding the joint at -10 deg
+        while feeding.is_set():
+            msg = JointState(name=['hinge'], position=[-10 * DEG])
+            msg.header.stamp = obs.node.get_clock().now().to_msg()
+            meas.publish(msg)
+            time.sleep(0.01)
+
+    def call(future):
+        assert wait_for(future.done, 5.0), 'parameter service did not answer'
+        return future.result()
+
+    def set_ok(**values):
+        params = [Parameter(k, value=v) for k, v in values.items()]
+        res = call(client.set_parameters_atomically(params)).result
+        assert res.successful, res.reason
+        return time.monotonic()
+
+    def command_after(t0):
+        assert wait_for(lambda: any(t > t0 + 0.05 for t, _ in obs.commands), 2.0)
+        return next(v for t, v in obs.commands if t > t0 + 0.05)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        # P only, eq. 6-7: u = Kp e, e = -30 - (-10) deg, Ar = (u - theta_min)/range
+        set_ok(mode='feedforward')      # a mode change resets the PID (integral 0)
+        for kp in (0.51, 2.0):
+            t0 = set_ok(**{'mode': 'feedback', 'gains.hinge.i': 0.0, 'gains.hinge.d': 0.0,
+                           'gains.hinge.p': kp})
+            ar = (kp * (-20 * DEG) + math.pi / 2) / math.pi
+            assert command_after(t0) == pytest.approx([(1 - ar) * 0.15, ar * 0.15],
+                                                      abs=1e-6), kp
+        for name, value, reason in (
+                ('joint.hinge.theta_min', 3.0, 'must be < theta_max'),
+                ('joint.hinge.ac', 0.25, 'out of range'),
+                ('gains.hinge.p', -0.5, 'out of range'),
+                ('gains.hinge.i', 'big', 'Wrong parameter type'),
+                ('mode', 'pid', 'must be one of'),
+                ('joint.hinge.flexor', 'extensor', 'read-only')):
+            (res,) = call(client.set_parameters([Parameter(name, value=value)])).results
+            assert not res.successful and reason in res.reason, (name, res.reason)
+        values = call(client.get_parameters(['joint.hinge.theta_min', 'joint.hinge.ac',
+                                             'gains.hinge.p', 'gains.hinge.i'])).values
+        assert [v.double_value for v in values] == pytest.approx([-math.pi / 2, 0.15, 2.0,
+                                                                  0.0])
+        (desc,) = call(client.describe_parameters(['gains.hinge.p'])).descriptors
+        assert desc.floating_point_range[0].from_value == 0.0 and desc.description
+    finally:
+        feeding.clear()
+        feeder.join(timeout=1.0)

@@ -15,6 +15,7 @@ EXECUTABLES = {
     'bringup': 'agonist_ros.nodes.bringup:main',
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
+    'analyze': 'agonist_ros.experiments.analyze:main',
 }
 
 setup(

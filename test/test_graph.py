@@ -322,7 +322,11 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
         t_ff = next(t for t, v in obs.commands
                     if t >= t_freeze and v == pytest.approx(feedforward, abs=1e-9))
         # stale after stale_timeout; the next timer cycle (200 Hz) then runs feedforward
-        assert t_ff - t_freeze <= STALE_TIMEOUT + 0.05, f'fallback after {t_ff - t_freeze:.3f}'
+        stamps = [t for t, v in obs.commands if t_freeze - 0.5 <= t <= t_ff]
+        gap = max(b - a for a, b in zip(stamps, stamps[1:])) if len(stamps) > 1 else math.nan
+        assert t_ff - t_freeze <= STALE_TIMEOUT + 0.05, (
+            f'fallback after {t_ff - t_freeze:.3f} s; longest pause between commands '
+            f'{gap:.3f} s (a starved controller process?)')
         assert wait_for(lambda: any(
             s.level == DiagnosticStatus.WARN and 'stale' in s.message
             and 'ar_ac_controller' in s.name for t, s in obs.diags if t >= t_freeze), 3.0)

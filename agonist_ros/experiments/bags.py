@@ -13,6 +13,7 @@ from typing import Dict, Iterable, List, Mapping, Optional, Tuple, Union
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.serde import SerdeError
 from rosbags.typesys import get_typestore, Stores
+import yaml
 
 #: The topics a trial records, with their ROS 2 message types.
 TRIAL_TOPICS = {
@@ -60,6 +61,10 @@ class BagWriter:
         self._writer.write(conn, int(stamp_ns), bytes(data))
         self.count += 1
 
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Store a string in the bag's metadata (``custom_data``; kept by ``ros2 bag``)."""
+        self._writer.set_custom_data(key, value)
+
     def close(self) -> None:
         """Finish the bag (writes metadata.yaml)."""
         self._writer.close()
@@ -83,6 +88,15 @@ def read_bag(path: Union[str, pathlib.Path],
             out.setdefault(conn.topic, []).append(
                 (t_ns, deserialize(store, raw, conn.msgtype)))
     return out
+
+
+def read_custom_data(path: Union[str, pathlib.Path]) -> Dict[str, str]:
+    """Return the bag's ``custom_data`` from its metadata.yaml (empty when it has none)."""
+    meta = pathlib.Path(path) / 'metadata.yaml'
+    if not meta.is_file():
+        raise FileNotFoundError(f'{path}: not a rosbag2 directory (no metadata.yaml)')
+    info = (yaml.safe_load(meta.read_text()) or {}).get('rosbag2_bagfile_information', {})
+    return dict(info.get('custom_data') or {})
 
 
 def deserialize(store, raw: bytes, msgtype: str):

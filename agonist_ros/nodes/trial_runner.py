@@ -13,6 +13,7 @@ as a child process and stops it at the end: that is ``make demo``.
 import argparse
 import collections
 import datetime
+import json
 import math
 import os
 import pathlib
@@ -146,7 +147,8 @@ def run_step_response(runner: TrialRunner, joint: str, targets_deg: Sequence[flo
                 f'{target_deg:6.1f} deg, recording {hold:g} s ...', end='', flush=True)
             _sleep(hold)
             t, theta = runner.samples_since(t0, joint)
-            run = trial_report.Run(mode, joint, ac_used, target, start, t, theta)
+            run = trial_report.Run(mode, joint, ac_used, target, start, t, theta,
+                                   t0_ns=int(t0 * 1e9), t1_ns=int(runner.now() * 1e9))
             m = run.metrics()
             log(f' final {math.degrees(m["final"]):6.1f} deg, '
                 f'error {math.degrees(m["steady_error"]):+.2f} deg')
@@ -226,6 +228,7 @@ def main(args=None) -> int:
     thread = threading.Thread(target=spin, daemon=True)
     thread.start()
     status = 0
+    runs = []
     try:
         t_start = time.monotonic()
         runner.wait_for_controller(opts.timeout)
@@ -255,6 +258,9 @@ def main(args=None) -> int:
         thread.join(timeout=2.0)
         if bag is not None:
             with runner._lock:
+                if runs:
+                    bag.set_custom_data(trial_report.RUNS_KEY,
+                                        json.dumps([r.describe() for r in runs]))
                 bag.close()
         runner.destroy_node()
         executor.shutdown()

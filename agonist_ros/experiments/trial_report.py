@@ -90,7 +90,8 @@ def runs_from_bag(path, joint: Optional[str] = None, truth: bool = False) -> Lis
 
 def table(runs: Sequence[Run]) -> str:
     """Return a markdown table of the runs' metrics (degrees and seconds)."""
-    lines = ['| mode | joint | Ac MPa | target deg | final deg | steady-state error deg | '
+    lines = ['| mode | joint | Ac MPa | target deg | final deg | '
+             'steady-state error (target - final) deg | '
              'rise time s | overshoot % | settling (2 deg) s |',
              '|---|---|---|---|---|---|---|---|---|']
     for r in runs:

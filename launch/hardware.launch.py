@@ -8,13 +8,11 @@ config's YAML (share/agonist_ros/config/<config>.yaml). The devices are addresse
 YAML's own ``can.*`` (valve_driver) and ``glove.*`` (sensor_bridge) parameters; nothing is
 overridden here.
 
-Needs launch >= 3.4.5 (Jazzy, June 2025) for the concatenated path component of
-PathJoinSubstitution.
 """
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
@@ -23,8 +21,8 @@ CONFIGS = ['one_dof', 'index_finger', 'squse_hand']
 
 def generate_launch_description():
     """Return the hardware graph's launch description."""
-    params = PathJoinSubstitution([FindPackageShare('agonist_ros'), 'config',
-                                   [LaunchConfiguration('config'), '.yaml']])
+    # A list of substitutions is concatenated into one path by launch_ros (any Jazzy).
+    params = [FindPackageShare('agonist_ros'), '/config/', LaunchConfiguration('config'), '.yaml']
     return LaunchDescription([
         DeclareLaunchArgument('config', default_value='one_dof', choices=CONFIGS,
                               description='Which hand: ' + ' | '.join(CONFIGS)),

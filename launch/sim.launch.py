@@ -9,8 +9,6 @@ is ``udp_multicast`` (python-can); both nodes open it with hop_limit 0, so no fr
 this host. Each launch picks its own multicast port and glove-stream port (free ports,
 unless given as arguments), so parallel launches never see each other's frames.
 
-Needs launch >= 3.4.5 (Jazzy, June 2025) for the concatenated path component of
-PathJoinSubstitution.
 """
 
 import random
@@ -19,7 +17,7 @@ import tempfile
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 import yaml
@@ -52,8 +50,8 @@ def _node_specific(node: str, values: dict, context) -> str:
 
 def _nodes(context):
     """Create the four nodes once the arguments are known (ports chosen per launch)."""
-    params = PathJoinSubstitution([FindPackageShare('agonist_ros'), 'config',
-                                   [LaunchConfiguration('config'), '.yaml']])
+    # A list of substitutions is concatenated into one path by launch_ros (any Jazzy).
+    params = [FindPackageShare('agonist_ros'), '/config/', LaunchConfiguration('config'), '.yaml']
     can_port = int(LaunchConfiguration('can_port').perform(context))
     if can_port == 0:
         can_port = random.randint(20000, 60000)

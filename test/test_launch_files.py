@@ -124,19 +124,16 @@ def test_launch_arguments_are_declared_with_the_shipped_configs(name):
 
 @pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
 def test_parameters_come_from_the_package_share(name):
+    """The config file is <share>/config/<config>.yaml, as a list launch_ros concatenates."""
     tree = _tree(name)
-    joins = list(_calls(tree, 'PathJoinSubstitution'))
-    assert joins
-    for join in joins:
-        parts = join.args[0].elts
-        share = parts[0]
-        assert isinstance(share, ast.Call) and share.func.id == 'FindPackageShare'
-        assert _const(share.args[0]) == 'agonist_ros'
-        assert _const(parts[1]) == 'config'
-        last = parts[2]
-        assert isinstance(last, ast.List)
-        assert ast.unparse(last.elts[0]) == "LaunchConfiguration('config')"
-        assert _const(last.elts[1]) == '.yaml'
+    assigns = [n for n in ast.walk(tree) if isinstance(n, ast.Assign)
+               and isinstance(n.targets[0], ast.Name) and n.targets[0].id == 'params']
+    assert len(assigns) == 1, f'{name}: one `params = [...]` expected'
+    parts = assigns[0].value.elts
+    assert ast.unparse(parts[0]) == "FindPackageShare('agonist_ros')"
+    assert _const(parts[1]) == '/config/'
+    assert ast.unparse(parts[2]) == "LaunchConfiguration('config')"
+    assert _const(parts[3]) == '.yaml'
 
 
 def _override_dict(entry, exe):

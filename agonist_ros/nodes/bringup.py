@@ -40,30 +40,14 @@ import uuid
 from agonist_ros.core.params import config_path
 from agonist_ros.nodes import common
 import rclpy
-from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
-                             SingleThreadedExecutor)
+from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 
 #: ``--executor`` choices -> factory(context).
-EXECUTORS: Dict[str, Callable] = {
-    'single': lambda context: SingleThreadedExecutor(context=context),
-    'multi': lambda context: MultiThreadedExecutor(context=context),
-    'events': lambda context: _events_executor(context),
-}
+EXECUTORS: Dict[str, Callable] = common.EXECUTORS
 #: The measured choice (docs/benchmarks.md, "executors"): lowest latency and CPU.
 DEFAULT_EXECUTOR = 'events'
 NODE_ORDER = ('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
-
-
-def _events_executor(context):
-    """Return rclpy's EventsExecutor, or a SingleThreadedExecutor before rclpy 7.1.4."""
-    try:
-        from rclpy.experimental import EventsExecutor
-    except ImportError:     # Jazzy before the April 2025 sync: no EventsExecutor yet
-        print('bringup: rclpy has no EventsExecutor; using SingleThreadedExecutor',
-              file=sys.stderr)
-        return SingleThreadedExecutor(context=context)
-    return EventsExecutor(context=context)
 
 
 def free_udp_port(host: str = '127.0.0.1') -> int:

@@ -6,15 +6,17 @@ Nothing here knows about muscles or protocols; it only keeps the nodes short and
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
-from typing import Callable, Iterable, List, Optional, Sequence
+from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
+                             SingleThreadedExecutor)
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
@@ -138,10 +140,43 @@ def init(args: Optional[Sequence[str]] = None) -> None:
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
 
 
+def events_executor(context=None):
+    """Return rclpy's EventsExecutor, or a SingleThreadedExecutor before rclpy 7.1.4."""
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:     # Jazzy before the April 2025 sync: no EventsExecutor yet
+        print('rclpy has no EventsExecutor; using SingleThreadedExecutor', file=sys.stderr)
+        return SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)
+
+
+#: Executor names (``bringup --executor``, :data:`EXECUTOR_ENV`) -> factory(context).
+EXECUTORS: Dict[str, Callable] = {
+    'single': lambda context: SingleThreadedExecutor(context=context),
+    'multi': lambda context: MultiThreadedExecutor(context=context),
+    'events': events_executor,
+}
+#: Environment variable naming the executor of the single-node processes (default single).
+EXECUTOR_ENV = 'AGONIST_EXECUTOR'
+
+
+def executor_from_env(context=None):
+    """Return the executor :data:`EXECUTOR_ENV` names (SingleThreadedExecutor if unset)."""
+    name = os.environ.get(EXECUTOR_ENV, '') or 'single'
+    if name not in EXECUTORS:
+        raise ValueError(f'{EXECUTOR_ENV}={name!r} is not one of {sorted(EXECUTORS)}')
+    return EXECUTORS[name](context)
+
+
 def spin_nodes(nodes: Sequence, executor=None,
                on_shutdown: Optional[Callable[[], None]] = None) -> int:
-    """Spin until SIGINT/SIGTERM or external shutdown, then shut down safely (Jazzy pattern)."""
-    executor = executor or SingleThreadedExecutor()
+    """
+    Spin until SIGINT/SIGTERM or external shutdown, then shut down safely (Jazzy pattern).
+
+    Without ``executor``: the one named by the environment variable :data:`EXECUTOR_ENV`
+    (``single``, the default, ``events`` or ``multi``).
+    """
+    executor = executor or executor_from_env()
     for n in nodes:
         executor.add_node(n)
     for sig in (signal.SIGINT, signal.SIGTERM):   # in case init() was not ours

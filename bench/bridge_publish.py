@@ -13,17 +13,15 @@ Run: ``.venv/bin/python bench/bridge_publish.py [--rate 100 500] [--count 1000]`
 """
 
 import argparse
-import os
 import socket
 import subprocess
 import sys
 import threading
 import time
 
+import benchlib
 import numpy as np
 import rclpy
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 SUBSCRIBER = """
 import sys, time, rclpy
@@ -42,19 +40,6 @@ while len(times) < n and time.monotonic() < deadline:
     rclpy.spin_once(node, timeout_sec=0.1)
 print(' '.join(repr(t) for t in times), flush=True)
 """
-
-
-def _pace(send, rate, count):
-    sends = []
-    t = time.monotonic()
-    for _ in range(count):
-        delay = t - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        sends.append(time.monotonic())
-        send()
-        t += 1.0 / rate
-    return sends
 
 
 def run_case(case, rate, count, n_joints):
@@ -119,7 +104,7 @@ def run_case(case, rate, count, n_joints):
                 raise RuntimeError('subscriber not discovered')
             time.sleep(0.01)
         time.sleep(0.5)
-        sends = _pace(send, rate, count)
+        sends = benchlib.pace(lambda k: send(), rate, count)
         received = [float(t) for t in proc.stdout.readline().split()]
     finally:
         proc.kill()
@@ -143,10 +128,9 @@ def main(argv=None):
     parser.add_argument('--joints', type=int, default=1)
     parser.add_argument('--case', choices=('floor', 'receive_thread', 'executor'))
     args = parser.parse_args(argv)
-    os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    benchlib.isolate_ros_graph()
     if args.case:   # child: one case, print the numbers
-        sys.path.insert(0, ROOT)
+        benchlib.use_checkout()
         for rate in args.rate:
             lat = run_case(args.case, rate, args.count, args.joints) * 1e6
             print(f'| {args.case} | {rate:g} | {args.joints} | {len(lat)}/{args.count} | '

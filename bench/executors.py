@@ -28,17 +28,15 @@ import sys
 import threading
 import time
 
+import benchlib
 import can
 import numpy as np
 import rclpy
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 def _modules():
     """Import the package from this checkout (the script is run without installing it)."""
-    if ROOT not in sys.path:
-        sys.path.insert(0, ROOT)
+    benchlib.use_checkout()
     from agonist_ros.core.params import config_path, load_parameters
     from agonist_ros.devices.glove_stream import GloveSender
     from agonist_ros.nodes import bringup
@@ -123,8 +121,7 @@ def measure(executor_name: str, config: str, rate_hz: float, packets: int,
 def main(argv=None) -> int:
     """Run the comparison and print a markdown table."""
     # an isolated graph: no other process's /joint_states or /pressure_commands
-    os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    benchlib.isolate_ros_graph()
     bringup = _modules()[3]
     parser = argparse.ArgumentParser(description=__doc__.strip().split('\n')[0])
     parser.add_argument('--configs', nargs='+', default=['one_dof', 'squse_hand'])

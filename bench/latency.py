@@ -1,0 +1,452 @@
+"""
+Glove packet -> CAN frame through the three-process graph, beside a bare two-hop floor.
+
+For each case (a config at a glove packet rate) two graphs run one after the other, each
+as three processes in its own ROS domain (localhost discovery) on its own ``udp_multicast``
+CAN bus (hop limit 0, a per-run group and port):
+
+* ``nodes``: ``python -m agonist_ros.nodes.<name> --ros-args --params-file
+  config/<cfg>.yaml -p <node>:<param>:=<value>`` for sensor_bridge, ar_ac_controller and
+  valve_driver, as shipped except the wiring (glove port, CAN bus) and the controller's law;
+* ``floor``: bench/floor_relay.py: UDP -> JointState (process a), -> Float64MultiArray
+  (process b), -> one CAN frame (process c), the same message types, QoS, spin loop and
+  executor, none of the nodes' work.
+
+The executor of every process is the one ``--executor`` names (``AGONIST_EXECUTOR``, read
+by ``common.spin_nodes``; the nodes ship with ``single``).
+
+Attribution. Every packet (``encode_packet``, the real protocol) puts each joint at its
+configured target plus a common offset that sweeps a triangle of +-0.2 rad in 1 mrad steps,
+the down ramp shifted by half a step, so no two packets within a sweep period (800 packets)
+carry the same angles. The controller runs ``mode: feedforward_feedback`` with integral and
+derivative gains 0, i.e. ``u = theta_d + Kp e`` (Kp from the config): the command is a pure
+function of the packet's angles, moves with every packet (some 4-16 counts per 1 mrad on
+frame 0x200) and stays away from the clamps. The bench predicts frame 0x200 of every packet
+with the package's own code (decode_packet, the bridge's ChannelMap, ArAcController, RawCodec)
+and takes the first frame whose four counts all lie within 1 count of the prediction. (Plain
+``feedback`` with Kp only sits at u = Kp e near 0, which for the hand's flexion-only joints is
+Ar = 1, a clamp: the commands would not move.) The floor's frame carries the first angle as a
+float64, matched exactly.
+
+Latency = ``time.time()`` just before the packet's ``sendto`` -> the kernel receive timestamp
+(SO_TIMESTAMPNS, same clock) of that frame on the bench's python-can bus. The packet reaches
+sensor_bridge's socket some tens of microseconds after the send time on loopback; that is in
+both chains alike. A packet with no matching frame within ``--timeout`` is missed. The first
+``--warmup`` seconds of each rate are sent but not counted; the graph is first sent packets
+until it answers (discovery).
+"""
+
+import argparse
+import math
+import os
+import random
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import benchlib
+import can
+import numpy as np
+
+CONFIGS = ('one_dof', 'squse_hand')
+RATES = (100.0, 500.0)
+DEFAULT_CASES = tuple(f'{c}@{r:g}' for c in CONFIGS for r in RATES)
+#: samples counted per rate (after the warm-up): >= 2000 at 500 Hz, >= 500 at 100 Hz
+DEFAULT_SAMPLES = {100.0: 550, 500.0: 2200}
+NODES = ('valve_driver', 'ar_ac_controller', 'sensor_bridge')
+SWEEP_AMPLITUDE = 0.2    # rad
+SWEEP_STEPS = 400        # packets per ramp (1 mrad steps)
+COMMAND_ID = 0x200
+GOAL_P50_RATIO = 1.3
+GOAL_P99_MS = 2.0
+
+
+def sweep(k: int) -> float:
+    """Return the common angle offset of packet ``k`` (rad); unique within 800 packets."""
+    step = 2.0 * SWEEP_AMPLITUDE / SWEEP_STEPS
+    i = k % (2 * SWEEP_STEPS)
+    if i < SWEEP_STEPS:
+        return -SWEEP_AMPLITUDE + step * i
+    return SWEEP_AMPLITUDE - step * (i - SWEEP_STEPS + 0.5)
+
+
+class Config:
+    """One config: its joints and targets, and the frame 0x200 the nodes answer a packet with."""
+
+    def __init__(self, name: str):
+        benchlib.use_checkout()
+        from agonist_ros.core.controller import ArAcController, ControllerConfig
+        from agonist_ros.core.hand import HandModel
+        from agonist_ros.core.params import config_path, load_parameters
+        from agonist_ros.devices.can_valves import RawCodec, RawLayout
+        from agonist_ros.devices.glove_stream import ChannelMap
+        from agonist_ros.nodes.valve_driver import LAYOUT_DEFAULTS
+        self.name = name
+        self.path = config_path(name)
+        params = load_parameters(self.path)
+        self.joints = list(params['joints'])
+        self.actuators = list(params['actuators'])
+        params.update(self.controller_overrides())
+        self.kp = [params[f'gains.{j}.p'] for j in self.joints]
+        model = HandModel.from_parameters(params)
+        self._ctl = ArAcController(model, ControllerConfig(
+            mode='feedforward_feedback', **{k: params[k] for k in (
+                'stale_timeout', 'stale_policy', 'antiwindup', 'd_filter_tau') if k in params}))
+        self.targets = np.array([s.target if s.target is not None
+                                 else min(max(0.0, s.theta_min), s.theta_max)
+                                 for s in model.specs])
+        self._ctl.step(0.0, self.targets, self.targets, 0.0)   # starts the delay clock
+        bridge = load_parameters(self.path, 'sensor_bridge')
+        defaults = {'channel': None, 'sign': 1.0, 'offset': 0.0, 'scale': 1.0}   # the node's
+        self._map = ChannelMap.from_flat({
+            f'map.{j}.{f}': bridge.get(f'map.{j}.{f}', k if d is None else d)
+            for k, j in enumerate(self.joints) for f, d in defaults.items()},
+            self.joints, prefix='map')
+        driver = load_parameters(self.path, 'valve_driver')
+        layout = {k: driver.get(f'layout.{k}', v) for k, v in LAYOUT_DEFAULTS.items()}
+        self._codec = RawCodec(RawLayout.from_dict(layout), len(self.actuators))
+        self._t = 1000.0     # well past every activation delay
+
+    def controller_overrides(self) -> Dict[str, object]:
+        """Return the controller parameters the bench sets (its law: u = theta_d + Kp e)."""
+        out: Dict[str, object] = {'mode': 'feedforward_feedback'}
+        for j in self.joints:
+            out[f'gains.{j}.i'] = 0.0
+            out[f'gains.{j}.d'] = 0.0
+        return out
+
+    def packet(self, k: int) -> Tuple[bytes, np.ndarray]:
+        """Return packet ``k`` and the counts of frame 0x200 the nodes should answer with."""
+        from agonist_ros.devices.glove_stream import decode_packet, encode_packet
+        data = encode_packet(k, k * 1e-3, (self.targets + sweep(k)).tolist())
+        measured = self._map.apply(decode_packet(data))
+        self._t += 1e-3
+        r = self._ctl.step(self._t, self.targets, measured, self._t)
+        frame = self._codec.encode_commands(r.pressures)[0]
+        return data, np.frombuffer(bytes(frame.data), '<u2').astype(float)
+
+    @staticmethod
+    def floor_key(data: bytes) -> np.ndarray:
+        """Return what the floor's frame carries for packet ``data``: its first angle."""
+        from agonist_ros.devices.glove_stream import HEADER_SIZE
+        return np.array(struct.unpack_from('<f', data, HEADER_SIZE), dtype=float)
+
+
+class Recorder:
+    """The bench's own python-can bus: kernel timestamp and payload of every 0x200 frame."""
+
+    def __init__(self, group: str, port: int):
+        self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
+                           receive_own_messages=False)
+        self._frames: List[Tuple[float, bytes]] = []
+        self._lock = threading.Lock()
+        self._run = True
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self):
+        while self._run:
+            msg = self.bus.recv(timeout=0.05)
+            if msg is not None and msg.arbitration_id == COMMAND_ID:
+                with self._lock:
+                    self._frames.append((msg.timestamp, bytes(msg.data)))
+
+    def frames(self) -> List[Tuple[float, bytes]]:
+        with self._lock:
+            return list(self._frames)
+
+    def close(self):
+        self._run = False
+        self._thread.join(timeout=2.0)
+        self.bus.shutdown()
+
+
+class Graph:
+    """Three processes (the nodes or the floor) on a private bus; SIGINT, then kill."""
+
+    def __init__(self, chain: str, config: Config, executor: str, logdir: str):
+        benchlib.use_checkout()
+        from agonist_ros.nodes.bringup import free_udp_port
+        self.chain, self.config, self.logdir = chain, config, logdir
+        self.group = f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'
+        self.port = random.randint(40000, 60000)
+        self.glove_port = free_udp_port()
+        self.env = dict(os.environ, AGONIST_EXECUTOR=executor, PYTHONUNBUFFERED='1')
+        self.procs: Dict[str, Tuple[subprocess.Popen, object]] = {}
+
+    def commands(self) -> Dict[str, List[str]]:
+        cfg = self.config
+        if self.chain == 'floor':
+            script = os.path.join(benchlib.ROOT, 'bench', 'floor_relay.py')
+            return {
+                'floor_c': [sys.executable, script, 'c', '--group', self.group,
+                            '--can-port', str(self.port)],
+                'floor_b': [sys.executable, script, 'b', '--actuators',
+                            str(len(cfg.actuators))],
+                'floor_a': [sys.executable, script, 'a', '--glove-port',
+                            str(self.glove_port), '--joints', str(len(cfg.joints))],
+            }
+        overrides = {
+            'valve_driver': {'can.interface': 'udp_multicast', 'can.channel': self.group,
+                             'can.port': self.port},
+            'ar_ac_controller': cfg.controller_overrides(),
+            'sensor_bridge': {'glove.host': '127.0.0.1', 'glove.port': self.glove_port},
+        }
+        out = {}
+        for name in NODES:
+            args = [sys.executable, '-m', f'agonist_ros.nodes.{name}', '--ros-args',
+                    '--params-file', cfg.path]
+            for k, v in overrides[name].items():
+                args += ['-p', f'{name}:{k}:={v}']   # node-addressed: beats the YAML block
+            out[name] = args
+        return out
+
+    def start(self) -> None:
+        for name, args in self.commands().items():
+            log = open(os.path.join(self.logdir, f'{self.chain}_{self.config.name}_{name}.log'),
+                       'w')
+            self.procs[name] = (subprocess.Popen(args, cwd=benchlib.ROOT, env=self.env,
+                                                 stdout=log, stderr=subprocess.STDOUT), log)
+
+    def check_alive(self) -> None:
+        for name, (proc, _) in self.procs.items():
+            if proc.poll() is not None:
+                raise RuntimeError(f'{name} exited with {proc.returncode}:\n{self.logs()}')
+
+    def cpu_seconds(self) -> float:
+        """Return the CPU time (user + system) the three processes used so far, s."""
+        total = 0
+        for proc, _ in self.procs.values():
+            try:
+                with open(f'/proc/{proc.pid}/stat', encoding='ascii') as f:
+                    fields = f.read().rsplit(')', 1)[1].split()
+                total += int(fields[11]) + int(fields[12])   # utime, stime (clock ticks)
+            except (OSError, IndexError, ValueError):
+                return math.nan
+        return total / os.sysconf('SC_CLK_TCK')
+
+    def logs(self) -> str:
+        out = []
+        for name, (_, log) in self.procs.items():
+            log.flush()
+            with open(log.name, encoding='utf-8', errors='replace') as f:
+                out.append(f'--- {name}\n' + f.read()[-2000:])
+        return '\n'.join(out)
+
+    def stop(self, timeout: float = 5.0) -> List[str]:
+        """SIGINT every process, kill what is left after ``timeout``; return the killed."""
+        for proc, _ in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        killed = []
+        deadline = time.monotonic() + timeout
+        for name, (proc, log) in self.procs.items():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                killed.append(name)
+            log.close()
+        return killed
+
+
+def match(sends: np.ndarray, expected: np.ndarray, frames: Sequence[Tuple[float, bytes]],
+          decode, tol: float, timeout: float) -> np.ndarray:
+    """Return per packet: first matching frame time - send time (s), NaN if none in time."""
+    lat = np.full(len(sends), math.nan)
+    if not frames:
+        return lat
+    frames = sorted(frames)
+    t = np.array([f[0] for f in frames])
+    keys = np.array([decode(f[1]) for f in frames])
+    lo = np.searchsorted(t, sends)
+    hi = np.searchsorted(t, sends + timeout)
+    for k in range(len(sends)):
+        if hi[k] > lo[k]:
+            seg = keys[lo[k]:hi[k]]
+            hit = np.flatnonzero(np.abs(seg - expected[k]).max(axis=1) <= tol)
+            if hit.size:
+                lat[k] = t[lo[k] + hit[0]] - sends[k]
+    return lat
+
+
+class Session:
+    """One running graph and the bench's sender and bus; sends packets, times the frames."""
+
+    def __init__(self, chain: str, config: Config, executor: str, logdir: str,
+                 timeout: float):
+        benchlib.use_checkout()
+        from agonist_ros.devices.glove_stream import GloveSender
+        self.chain, self.config, self.timeout = chain, config, timeout
+        self.graph = Graph(chain, config, executor, logdir)
+        self.recorder = Recorder(self.graph.group, self.graph.port)
+        self.sender = GloveSender('127.0.0.1', self.graph.glove_port)
+        self.k = 0      # next sequence number (the sweep index)
+        if chain == 'floor':
+            self.decode = lambda data: np.array(struct.unpack('<d', data), dtype=float)
+            self.tol = 0.0
+        else:
+            self.decode = lambda data: np.frombuffer(data, '<u2').astype(float)
+            self.tol = 1.0
+
+    def send(self, rate: float, count: int) -> np.ndarray:
+        """Send ``count`` packets at ``rate``; return the latency of each (s, NaN = missed)."""
+        packets = []
+        for k in range(self.k, self.k + count):
+            data, counts = self.config.packet(k)
+            packets.append((data, Config.floor_key(data) if self.chain == 'floor' else counts))
+        self.k += count
+        sends = benchlib.pace(lambda i: self.sender.send_raw(packets[i][0]), rate, count,
+                              clock=time.time)
+        time.sleep(self.timeout + 0.05)
+        self.sends = np.array(sends)
+        self.expected = np.array([p[1] for p in packets])
+        return match(self.sends, self.expected, self.recorder.frames(), self.decode, self.tol,
+                     self.timeout)
+
+    def wait_ready(self, limit: float = 30.0) -> float:
+        """Send packets at 100 Hz until most are answered; return the seconds it took."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < limit:
+            self.graph.check_alive()
+            lat = self.send(100.0, 20)
+            if np.isfinite(lat[-10:]).sum() >= 8:
+                return time.monotonic() - t0
+        raise RuntimeError(f'{self.chain} graph of {self.config.name} did not answer within '
+                           f'{limit:g} s:\n{self.graph.logs()}')
+
+    def close(self) -> List[str]:
+        try:
+            return self.graph.stop()
+        finally:
+            self.recorder.close()
+            self.sender.close()
+
+
+def run_chain(chain: str, config: Config, rates: Sequence[float], executor: str,
+              samples: Dict[float, int], warmup: float, timeout: float,
+              logdir: str) -> Dict[float, Dict[str, object]]:
+    """Start one graph, measure every rate, stop it; return results per rate."""
+    session = Session(chain, config, executor, logdir, timeout)
+    out: Dict[float, Dict[str, object]] = {}
+    killed: List[str] = []
+    try:
+        session.graph.start()
+        ready = session.wait_ready()
+        for rate in rates:
+            n_warm = int(round(warmup * rate))
+            cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
+            lat = session.send(rate, n_warm + samples[rate])[n_warm:]
+            cpu = (session.graph.cpu_seconds() - cpu0) / (time.monotonic() - wall0)
+            session.graph.check_alive()
+            got = lat[np.isfinite(lat)]
+            out[rate] = {'n': len(lat), 'missed': int(len(lat) - got.size), 'cpu': cpu,
+                         **benchlib.percentiles(got, 1e3), 'ready_s': ready}
+    finally:
+        killed = session.close()
+    for r in out.values():
+        r['killed'] = killed
+    return out
+
+
+def parse_cases(names: Sequence[str]) -> Dict[str, List[float]]:
+    """``one_dof@500`` ... -> {config: [rates]} in the given order."""
+    out: Dict[str, List[float]] = {}
+    for name in names:
+        config, _, rate = name.partition('@')
+        if config not in CONFIGS or not rate:
+            raise ValueError(f'case {name!r}: expected <config>@<rate>, config one of '
+                             f'{list(CONFIGS)}')
+        out.setdefault(config, []).append(float(rate))
+    return out
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the cases and print the table (and the verdict against the goal)."""
+    parser = argparse.ArgumentParser(
+        description=__doc__.strip().split('\n')[0],
+        epilog=__doc__.strip().split('\n', 2)[2],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--cases', nargs='+', default=list(DEFAULT_CASES),
+                        metavar='CONFIG@RATE',
+                        help='cases to run (default: %(default)s); one graph per config '
+                             'runs its rates in turn')
+    parser.add_argument('--executor', choices=('single', 'events', 'multi'),
+                        default='single', help='executor of every process, nodes and floor '
+                        '(default single: what the nodes ship with)')
+    parser.add_argument('--samples', type=int, default=None,
+                        help='counted packets per rate (default 550 at 100 Hz, 2200 at 500 '
+                             'Hz, 4.4 s worth otherwise)')
+    parser.add_argument('--warmup', type=float, default=1.0,
+                        help='seconds sent at each rate before counting (default 1)')
+    parser.add_argument('--timeout', type=float, default=0.05,
+                        help='s after which a packet without its frame is missed')
+    parser.add_argument('--markdown', action='store_true',
+                        help='print the machine and a markdown table (docs/benchmarks.md)')
+    parser.add_argument('--logs', default=None,
+                        help='directory for the logs of the processes (default: a temporary one)')
+    args = parser.parse_args(argv)
+    try:
+        plan = parse_cases(args.cases)
+    except ValueError as exc:
+        parser.error(str(exc))
+    benchlib.isolate_ros_graph()
+    rates = sorted({r for rs in plan.values() for r in rs})
+    samples = {r: args.samples or DEFAULT_SAMPLES.get(r, int(round(4.4 * r))) for r in rates}
+    logdir = args.logs or tempfile.mkdtemp(prefix='agonist_latency_')
+    os.makedirs(logdir, exist_ok=True)
+    t_start = time.monotonic()
+    if args.markdown:
+        print('\n'.join(benchlib.machine()))
+        print(f'- executor: {args.executor} in all six processes; ROS_DOMAIN_ID '
+              f'{os.environ["ROS_DOMAIN_ID"]}, localhost discovery')
+        print(f'- per rate: {args.warmup:g} s warm-up not counted, then '
+              + ', '.join(f'{samples[r]} packets at {r:g} Hz' for r in rates)
+              + f'; timeout {args.timeout * 1e3:g} ms')
+        print()
+    results = {}
+    for name, config_rates in plan.items():
+        config = Config(name)
+        for chain in ('floor', 'nodes'):
+            res = run_chain(chain, config, config_rates, args.executor, samples,
+                            args.warmup, args.timeout, logdir)
+            for rate, r in res.items():
+                results[(name, rate, chain)] = r
+    print('| config | rate Hz | chain | samples | missed | p50 ms | p99 ms | max ms | '
+          'p50 / floor | CPU s/s |')
+    print('|---|---:|---|---:|---:|---:|---:|---:|---:|---:|')
+    verdicts = []
+    for name, config_rates in plan.items():
+        for rate in config_rates:
+            floor = results[(name, rate, 'floor')]
+            for chain in ('floor', 'nodes'):
+                r = results[(name, rate, chain)]
+                ratio = r['p50'] / floor['p50']
+                print(f'| {name} | {rate:g} | {chain} | {r["n"] - r["missed"]} | '
+                      f'{r["missed"]} | {r["p50"]:.3f} | {r["p99"]:.3f} | {r["max"]:.3f} | '
+                      f'{ratio:.2f} | {r["cpu"]:.2f} |')
+            if rate == 500.0:
+                r = results[(name, rate, 'nodes')]
+                ratio = r['p50'] / floor['p50']
+                ok = ratio <= GOAL_P50_RATIO and r['p99'] <= GOAL_P99_MS
+                verdicts.append(
+                    f'- {name} at 500 Hz: p50 {r["p50"]:.3f} ms = {ratio:.2f} x floor '
+                    f'({"<=" if ratio <= GOAL_P50_RATIO else ">"} {GOAL_P50_RATIO}), p99 '
+                    f'{r["p99"]:.3f} ms ({"<=" if r["p99"] <= GOAL_P99_MS else ">"} '
+                    f'{GOAL_P99_MS:g} ms): {"met" if ok else "MISSED"}')
+    killed = sorted({f'{k[2]}:{n}' for k, r in results.items() for n in r['killed']})
+    print()
+    print('\n'.join(verdicts))
+    print(f'- total run time {time.monotonic() - t_start:.0f} s; processes killed after the '
+          f'SIGINT timeout: {", ".join(killed) if killed else "none"}; logs in {logdir}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

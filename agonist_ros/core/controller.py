@@ -170,6 +170,9 @@ class ArAcController:
         self._masters = np.flatnonzero(is_master)
         self._extensor = np.array([model.actuator_index(specs[k].extensor)
                                    for k in self._masters])
+        # joint -> position of its group's master in _masters (for the extensor's flag)
+        self._group_pos = np.searchsorted(self._masters, master_of)
+        self._n_act = len(model.actuators)
 
     @property
     def pid_states(self) -> Tuple[PidState, ...]:
@@ -204,7 +207,8 @@ class ArAcController:
             raise ControllerError(f'time went backwards: t = {t!r} < previous {self._t_prev!r}')
         self._t_prev = t
         cfg = self._config
-        clamped_t = np.clip(target, self._tmin, self._tmax)
+        # np.minimum/np.maximum: the same as np.clip for finite input, a third of its cost.
+        clamped_t = np.minimum(np.maximum(target, self._tmin), self._tmax)
         target_clamped = clamped_t != target
         fresh = meas is not None and (measured_stamp is None or (
             math.isfinite(measured_stamp) and t - measured_stamp <= cfg.stale_timeout))
@@ -243,11 +247,12 @@ class ArAcController:
         if arr.shape != (self._n,):
             raise ControllerError(f'{name}: expected {self._n} values (joints '
                                   f'{list(self._model.joints)}), got shape {arr.shape}')
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise ControllerError(
-                f'{name}[{self._model.joints[k]}] = {float(arr[k])!r} is not finite')
+        if not math.isfinite(np.add.reduce(arr)):   # one reduction; diagnose only then
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ControllerError(
+                    f'{name}[{self._model.joints[k]}] = {float(arr[k])!r} is not finite')
         return arr
 
     def _active(self, t: float) -> np.ndarray:
@@ -266,7 +271,7 @@ class ArAcController:
     def _solve(self, t: float, u: np.ndarray):
         """Eq. 7 -> eq. 11-17 -> delay -> saturation, vectorised over all joints."""
         raw = (u - self._tmin) / self._range
-        ar = np.clip(raw, self._floor, 1.0)
+        ar = np.minimum(np.maximum(raw, self._floor), 1.0)
         ar_limited = ar != raw
         pe_group = ar[self._master_of] * self._ac_given[self._master_of]
         # Non-masters are always in shared groups, so their Ar >= AR_FLOOR > 0.
@@ -274,17 +279,18 @@ class ArAcController:
                       pe_group / np.where(self._is_master, 1.0, ar))
         pf = (1.0 - ar) * ac
         active = self._active(t)
-        pressures = np.zeros(len(self._model.actuators))
+        pressures = np.zeros(self._n_act)
         pressures[self._flexor] = np.where(active, pf, 0.0)
         masters = self._masters
         pressures[self._extensor] = np.where(active[masters], pe_group[masters], 0.0)
-        if not np.all(np.isfinite(pressures)):   # cannot happen with a valid model
+        # pressures are bounded by Ac, so only a non-finite entry makes the sum non-finite
+        if not math.isfinite(np.add.reduce(pressures)):   # cannot happen with a valid model
             raise ControllerError(f'non-finite pressure computed: {pressures!r}')
-        clipped = np.clip(pressures, 0.0, self._model.p_max)
+        clipped = np.minimum(np.maximum(pressures, 0.0), self._model.p_max)
         saturated = clipped != pressures
         joint_sat = ar_limited | saturated[self._flexor]
         ext_sat = saturated[self._extensor]
-        joint_sat |= ext_sat[np.searchsorted(masters, self._master_of)]
+        joint_sat |= ext_sat[self._group_pos]
         return clipped, saturated, ar, ac, joint_sat, active
 
 

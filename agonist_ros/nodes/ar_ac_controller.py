@@ -10,8 +10,15 @@ Topics: subscribes ``/joint_states`` (best effort) and ``/joint_targets``; publi
 A control cycle runs on every valid measurement (lowest latency) and, as a fallback, from a
 timer at ``rate_hz`` whenever no measurement-driven cycle ran within the last period, so
 feedforward also runs with no sensor at all.
+
+Latency: a cycle publishes ``/pressure_commands`` first, from preallocated layouts with the
+data as ``array.array`` (no per-element conversion); ``~/state`` follows, at most at
+``state_rate_hz`` (the latest cycle's row; 0 = every cycle), because it costs about as much
+as the command and nothing waits for it (docs/benchmarks.md, latency).
 """
 
+import array
+from collections import deque
 import math
 import sys
 import threading
@@ -72,8 +79,17 @@ class ArAcControllerNode(Node):
         self._last_warn: Dict[str, float] = {}
         self._last_result = None
         self._last_cycle = -math.inf
-        self._latency = []   # s, measurement stamp -> command published
+        self._latency = deque(maxlen=500)   # s, measurement stamp -> command published
         self._n_act = m
+        self._measured_complete = False   # every joint measured once (then always finite)
+        self._cmd_dim = [MultiArrayDimension(label='actuators', size=m, stride=m)]
+        f = len(STATE_FIELDS)
+        self._state_dim = [MultiArrayDimension(label='joints', size=n, stride=n * f),
+                           MultiArrayDimension(label=','.join(STATE_FIELDS), size=f, stride=f)]
+        self._state_rows = np.empty((n, f))
+        state_rate = self.get_parameter('state_rate_hz').value
+        self._state_period = 1.0 / state_rate if state_rate > 0.0 else 0.0
+        self._last_state = -math.inf
 
         self._pub_cmd = self.create_publisher(Float64MultiArray, '/pressure_commands',
                                               common.COMMAND_QOS)
@@ -112,6 +128,8 @@ class ArAcControllerNode(Node):
                   '(muscles rated 0.2 MPa)', 0.0, RATED_PRESSURE, read_only=True)
         d(self, 'rate_hz', 200.0, 'Fallback control rate when no measurement drives the '
           'loop, Hz', 1.0, 2000.0, read_only=True)
+        d(self, 'state_rate_hz', 100.0, 'Largest rate of ~/state (the latest cycle), Hz; '
+          '0 = every cycle', 0.0, 2000.0, read_only=True)
         d(self, 'safe_pressure', 0.0, 'Pressure published on every actuator at shutdown, MPa',
           0.0, p_max, read_only=True)
         d(self, 'mode', 'feedforward', 'Control law: ' + ' | '.join(MODES),
@@ -247,6 +265,8 @@ class ArAcControllerNode(Node):
         with self._lock:
             self._measured[idx] = pos
             self._measured_stamp[idx] = stamp
+            if not self._measured_complete:
+                self._measured_complete = bool(np.isfinite(self._measured).all())
         self._counts['measurements'] += 1
         self._cycle(measurement_stamp=stamp)
 
@@ -267,7 +287,7 @@ class ArAcControllerNode(Node):
                 targets = self._targets.copy()
             measured = None
             stamp = None
-            if np.all(np.isfinite(self._measured)):
+            if self._measured_complete:
                 measured = self._measured.copy()
                 stamp = float(self._measured_stamp.min())
             try:
@@ -277,25 +297,30 @@ class ArAcControllerNode(Node):
                 self.get_logger().error(f'control cycle refused: {exc}',
                                         throttle_duration_sec=WARN_PERIOD)
                 return
-        self._last_cycle = time.monotonic()
+        msg = Float64MultiArray()
+        msg.layout.dim = self._cmd_dim
+        msg.data = array.array('d', np.ascontiguousarray(r.pressures, dtype=float).tobytes())
+        self._pub_cmd.publish(msg)
+        if measurement_stamp is not None:
+            self._latency.append(self._now() - measurement_stamp)
+        now = time.monotonic()
+        self._last_cycle = now
         self._counts['cycles'] += 1
         self._counts['stale_cycles'] += int(r.stale)
         self._counts['saturated_cycles'] += int(bool(r.saturated.any()))
-        self._pub_cmd.publish(common.multiarray(r.pressures, 'actuators'))
-        if measurement_stamp is not None:
-            self._latency.append(self._now() - measurement_stamp)
-            del self._latency[:-500]
         self._last_result = r
-        self._publish_state(r)
+        if now - self._last_state >= self._state_period:
+            self._last_state = now
+            self._publish_state(r)
 
     def _publish_state(self, r) -> None:
-        rows = np.column_stack([r.target, r.measured, r.error, r.u, r.ar, r.ac,
-                                r.joint_saturated, r.target_clamped, r.active]).astype(float)
+        rows = self._state_rows
+        for k, column in enumerate((r.target, r.measured, r.error, r.u, r.ar, r.ac,
+                                    r.joint_saturated, r.target_clamped, r.active)):
+            rows[:, k] = column
         msg = Float64MultiArray()
-        n, f = rows.shape
-        msg.layout.dim = [MultiArrayDimension(label='joints', size=n, stride=n * f),
-                          MultiArrayDimension(label=','.join(STATE_FIELDS), size=f, stride=f)]
-        msg.data = rows.ravel().tolist()
+        msg.layout.dim = self._state_dim
+        msg.data = array.array('d', rows.tobytes())
         self._pub_state.publish(msg)
 
     def _publish_diagnostics(self) -> None:

@@ -5,6 +5,7 @@ Nothing here knows about muscles or protocols; it only keeps the nodes short and
 """
 
 import argparse
+import gc
 import math
 import os
 import signal
@@ -175,10 +176,17 @@ def spin_nodes(nodes: Sequence, executor=None,
 
     Without ``executor``: the one named by the environment variable :data:`EXECUTOR_ENV`
     (``single``, the default, ``events`` or ``multi``).
+
+    Before spinning, everything built at start-up is collected once and frozen
+    (:func:`gc.freeze`): the garbage collector's full passes then no longer walk the
+    nodes, messages types and modules, which shortens the pauses they put into the tail
+    of the control loop's latency.
     """
     executor = executor or executor_from_env()
     for n in nodes:
         executor.add_node(n)
+    gc.collect()
+    gc.freeze()
     for sig in (signal.SIGINT, signal.SIGTERM):   # in case init() was not ours
         signal.signal(sig, _request_stop)
     try:

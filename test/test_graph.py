@@ -20,10 +20,9 @@ from agonist_ros.core.params import config_path
 from agonist_ros.devices.can_valves import RawCodec, RawLayout
 import can
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from node_harness import Graph, wait_until
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -139,7 +138,8 @@ class Observer:
     def __init__(self):
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
-        self.node = Node('graph_observer', context=self.ctx)
+        self.graph = Graph(self.ctx)
+        self.node = self.graph.helper
         self.truth, self.commands, self.diags = [], [], []
         self.node.create_subscription(
             JointState, '/plant_sim/ground_truth',
@@ -154,41 +154,24 @@ class Observer:
         self.cmd_pub = self.node.create_publisher(Float64MultiArray, '/pressure_commands', 10)
         self.stop_cli = self.node.create_client(Trigger, '/valve_driver/stop')
         self.reset_cli = self.node.create_client(Trigger, '/valve_driver/reset')
-        self.ex = SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self._run = True
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self):
-        while self._run and self.ctx.ok():
-            self.ex.spin_once(timeout_sec=0.01)
 
     def publish(self, values):
         self.cmd_pub.publish(Float64MultiArray(data=[float(v) for v in values]))
 
     def trigger(self, client, timeout=3.0):
+        """Call a Trigger service; return (time of the request, response)."""
         assert client.wait_for_service(timeout_sec=10.0), f'{client.srv_name} not available'
         t0 = time.monotonic()
-        future = client.call_async(Trigger.Request())
-        assert wait_for(future.done, timeout), f'{client.srv_name} did not answer'
-        return t0, future.result()
+        return t0, self.graph.call(client, Trigger.Request(), timeout)
 
     def close(self):
-        self._run = False
-        self._thread.join(timeout=2.0)
-        self.ex.shutdown()
-        self.node.destroy_node()
+        self.graph.close()
         rclpy.shutdown(context=self.ctx)
 
 
 def wait_for(predicate, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
+    """Poll until ``predicate`` is true or ``timeout`` s passed (see node_harness)."""
+    return bool(wait_until(predicate, timeout))
 
 
 @pytest.fixture

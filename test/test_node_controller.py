@@ -1,16 +1,13 @@
 """ar_ac_controller as a live rclpy node: parameters (what `ros2 param` does), topics, safety."""
 
 import math
-import threading
-import time
 
 from agonist_ros.core.params import config_path
 from agonist_ros.nodes.ar_ac_controller import ArAcControllerNode, STATE_FIELDS
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from node_harness import Graph, wait_until
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -20,15 +17,16 @@ from std_msgs.msg import Float64MultiArray
 DEG = math.pi / 180.0
 
 
-class Graph:
+class ControllerGraph:
     """A controller node plus a test-side node, spun in a background thread."""
 
     def __init__(self, config, extra_args=()):
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, args=['--ros-args', '--params-file', config_path(config),
                                            *extra_args])
-        self.node = ArAcControllerNode(context=self.ctx)
-        self.peer = Node('peer', context=self.ctx)
+        self.graph = Graph(self.ctx)
+        self.node = self.graph.add(ArAcControllerNode(context=self.ctx))
+        self.peer = self.graph.helper
         self.commands = []
         self.states = []
         self.diags = []
@@ -44,25 +42,10 @@ class Graph:
                                                     reliability=ReliabilityPolicy.BEST_EFFORT))
         self.target_pub = self.peer.create_publisher(JointState, '/joint_targets', 10)
         self.params = AsyncParameterClient(self.peer, 'ar_ac_controller')
-        self.ex = SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.ex.add_node(self.peer)
-        self._run = True
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
         assert self.params.wait_for_services(timeout_sec=5.0)
 
-    def _spin(self):
-        while self._run and self.ctx.ok():
-            self.ex.spin_once(timeout_sec=0.01)
-
     def wait(self, predicate, timeout=3.0):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(0.005)
-        return False
+        return bool(wait_until(predicate, timeout))
 
     def call(self, future, timeout=3.0):
         assert self.wait(future.done, timeout), 'parameter service call timed out'
@@ -95,24 +78,20 @@ class Graph:
         return self.commands[-1]
 
     def close(self):
-        self._run = False
-        self.thread.join(timeout=2.0)
-        self.ex.shutdown()
-        self.node.destroy_node()
-        self.peer.destroy_node()
+        self.graph.close()
         rclpy.shutdown(context=self.ctx)
 
 
 @pytest.fixture
 def one_dof():
-    g = Graph('one_dof')
+    g = ControllerGraph('one_dof')
     yield g
     g.close()
 
 
 @pytest.fixture
 def finger():
-    g = Graph('index_finger')
+    g = ControllerGraph('index_finger')
     yield g
     g.close()
 

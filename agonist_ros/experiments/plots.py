@@ -12,6 +12,16 @@ import matplotlib.pyplot as plt  # noqa: E402, I100, I202
 import numpy as np  # noqa: E402
 
 
+def _finish(fig, ax, path: str, legend_size: int) -> str:
+    """Add legend and grid, save the figure to ``path`` and close it; return ``path``."""
+    ax.legend(fontsize=legend_size)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def fig8(sweep, ac_index: int, path: str, fit=None) -> str:
     """Plot normalised angle vs Ar with its linear fit and eq. 5 (paper Fig. 8)."""
     y = (sweep.theta[ac_index, 0] - sweep.theta_min) / (sweep.theta_max - sweep.theta_min)
@@ -23,12 +33,7 @@ def fig8(sweep, ac_index: int, path: str, fit=None) -> str:
     ax.set_xlabel('Ar')
     ax.set_ylabel('(θ − θmin) / (θmax − θmin)')
     ax.set_title(f'Fig. 8 analogue, Ac = {sweep.acs[ac_index]:.2f} MPa')
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, legend_size=8)
 
 
 def fig9(sweep, path: str) -> str:
@@ -39,12 +44,7 @@ def fig9(sweep, path: str) -> str:
     ax.set_xlabel('Ar')
     ax.set_ylabel('steady-state angle (deg)')
     ax.set_title('Fig. 9 analogue (trial 1)')
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, legend_size=8)
 
 
 def step_figure(steps, target_deg: float, path: str, trial: int = 0, title: str = '') -> str:
@@ -61,12 +61,7 @@ def step_figure(steps, target_deg: float, path: str, trial: int = 0, title: str 
     ax.set_xlabel('time (s)')
     ax.set_ylabel('joint angle (deg)')
     ax.set_title(title or f'Step response {target_deg:g} deg (trial {trial + 1})')
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, legend_size=7)
 
 
 def finger_figure(steps, joint: int, target_deg: float, path: str, name: str) -> str:
@@ -84,12 +79,7 @@ def finger_figure(steps, joint: int, target_deg: float, path: str, name: str) ->
     ax.set_xlabel('time (s)')
     ax.set_ylabel(f'{name} angle (deg)')
     ax.set_title(f'{name}: {target_deg:g} deg')
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, legend_size=7)
 
 
 def deg(x) -> float:

@@ -9,6 +9,21 @@ import numpy as np
 import pytest
 
 
+def _node_parameters(path, names):
+    """Start the real ar_ac_controller node with ``--params-file path``; return values."""
+    import rclpy
+    from agonist_ros.nodes.ar_ac_controller import ArAcControllerNode
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(path)])
+    try:
+        node = ArAcControllerNode(context=ctx)
+        values = [node.get_parameter(n).value for n in names]
+        node.destroy_node()
+        return values
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
 def test_one_dof_calibration_cuts_feedforward_error(tmp_path):
     ars = np.linspace(0.05, 0.95, 11)
     changes = calibration.calibrate('one_dof', ac=0.15, ars=ars, duration=6.0,
@@ -17,6 +32,8 @@ def test_one_dof_calibration_cuts_feedforward_error(tmp_path):
     params = load_parameters(path)
     HandModel.from_parameters(params)                  # the controller accepts it
     assert params['joint.hinge.theta_min'] == changes['joint.hinge.theta_min']
+    assert _node_parameters(path, ['joint.hinge.theta_min', 'joint.hinge.theta_max']) == [
+        changes['joint.hinge.theta_min'], changes['joint.hinge.theta_max']]
     # the steps' targets are not sweep points
     swept = np.degrees(-math.pi / 2 + ars * math.pi)
     assert np.min(np.abs(swept[:, None] - np.array([-30.0, -60.0]))) > 1.0

@@ -125,13 +125,15 @@ class SafetyGate:
         if v.ndim != 1 or v.shape[0] != self.n_channels:
             got = v.shape[0] if v.ndim == 1 else f'shape {v.shape}'
             return self._refuse(f'expected {self.n_channels} values, got {got}')
-        bad = np.flatnonzero(~np.isfinite(v))
-        if bad.size:
+        finite = np.isfinite(v)
+        if not finite.all():
+            bad = np.flatnonzero(~finite)
             i = int(bad[0])
             more = f' (and {bad.size - 1} more)' if bad.size > 1 else ''
             return self._refuse(f'value[{i}] = {v[i]} is not finite{more}')
-        clamped_v = np.clip(v, 0.0, self.p_max)
-        clamped = tuple(int(i) for i in np.flatnonzero(clamped_v != v))
+        clamped_v = np.minimum(np.maximum(v, 0.0), self.p_max)   # a new array: never aliases
+        changed = clamped_v != v
+        clamped = tuple(int(i) for i in np.flatnonzero(changed)) if changed.any() else ()
         self._command = clamped_v
         self._t_last = now
         self._accepted += 1
@@ -179,8 +181,10 @@ class SafetyGate:
             state = self._state
             out = (self._command if state is GateState.ACTIVE else self._safe).copy()
         # Belt and braces: never let anything outside [0, p_max] through.
-        np.clip(np.nan_to_num(out, nan=self.safe_pressure, posinf=self.safe_pressure,
-                              neginf=self.safe_pressure), 0.0, self.p_max, out=out)
+        finite = np.isfinite(out)
+        if not finite.all():
+            out[~finite] = self.safe_pressure
+        np.minimum(np.maximum(out, 0.0, out=out), self.p_max, out=out)
         return out, state
 
     @property

@@ -260,7 +260,8 @@ class ValveDriverNode(Node):
         if gate is None or not self._active:
             return
         self._counts['commands'] += 1
-        verdict = gate.submit(self._now(), msg.data)
+        now = self._now()
+        verdict = gate.submit(now, msg.data)
         if not verdict.accepted:
             self.get_logger().warning(
                 f'refused /pressure_commands: {verdict.reason} (previous output kept; '
@@ -269,7 +270,7 @@ class ValveDriverNode(Node):
         if verdict.clamped:
             self.get_logger().warning(f'/pressure_commands {verdict.reason}',
                                       throttle_duration_sec=WARN_PERIOD)
-        self._send()   # at once: the timer only resends
+        self._send(now)   # at once (same time as the submit); the timer only resends
 
     def _on_tick(self) -> None:
         valves = self._valves

@@ -189,6 +189,7 @@ def test_stale_measurement_falls_back_to_feedforward_and_holds_integrator():
     i_held = c.pid_states[0].i_term
     r = c.step(10.0, [-30 * DEG], [0.0], measured_stamp=9.8)   # 0.2 s old
     assert r.stale and not r.feedback
+    assert np.isnan(r.measured[0]) and np.isnan(r.error[0])  # not shown as the angle
     ff = ArAcController(m).step(0.0, [-30 * DEG])
     assert r.pressures == pytest.approx(ff.pressures)
     r = c.step(10.1, [-30 * DEG], None)                         # no measurement at all

@@ -86,8 +86,8 @@ class StepResult:
     pressures: np.ndarray          # MPa per actuator, within [0, p_max]
     saturated: np.ndarray          # bool per actuator: the solve asked for more than p_max
     target: np.ndarray             # rad per joint (clamped into [theta_min, theta_max])
-    measured: np.ndarray           # rad per joint (NaN when no measurement was used)
-    error: np.ndarray              # target - measured (NaN when no measurement was used)
+    measured: np.ndarray           # rad per joint (NaN when no fresh measurement was given)
+    error: np.ndarray              # target - measured (NaN when no fresh measurement)
     u: np.ndarray                  # control signal (eq. 6; = target in feedforward)
     ar: np.ndarray                 # Ar used (after clamp and group floor)
     ac: np.ndarray                 # Ac per joint (given on masters, eq. 14-15 elsewhere)
@@ -232,7 +232,8 @@ class ArAcController:
             measured_out, error = meas, clamped_t - meas
         else:
             u = clamped_t
-            measured_out = meas if meas is not None else np.full(n, np.nan)
+            # A stale or missing measurement is not reported as if it were the joint's angle.
+            measured_out = meas if fresh else np.full(n, np.nan)
             error = clamped_t - measured_out
         self._was_fresh = feedback_mode and fresh
         pressures, saturated, ar, ac, joint_sat, active = self._solve(t, u)

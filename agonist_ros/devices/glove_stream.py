@@ -33,6 +33,8 @@ HEADER_SIZE = HEADER.size  # 20 bytes
 VALUE = struct.Struct('<f')
 MAX_CHANNELS = 1024
 SEQ_MOD = 1 << 32
+#: degrees -> rad, the factor np.deg2rad multiplies by
+_DEG = math.pi / 180.0
 
 # PacketError kinds
 KIND_SHORT = 'short'
@@ -181,6 +183,9 @@ class ChannelMap:
         self._idx = np.array([e.channel for e in self.entries], dtype=int)
         self._gain = np.array([e.sign * e.scale for e in self.entries])
         self._offset = np.array([e.offset for e in self.entries])
+        self._terms = tuple((int(e.channel), float(e.sign * e.scale), float(e.offset))
+                            for e in self.entries)
+        self._required = int(self._idx.max()) + 1
 
     @property
     def required_channels(self) -> int:
@@ -227,11 +232,22 @@ class ChannelMap:
 
     def apply(self, sample: GloveSample) -> np.ndarray:
         """Joint angles in rad, in ``joints`` order."""
-        if len(sample.values) < self.required_channels:
-            raise MappingError(f'sample has {len(sample.values)} channels, the channel map '
-                               f'needs {self.required_channels}')
-        raw = sample.values_rad()[self._idx]
-        return self._gain * raw + self._offset
+        return np.array(self.apply_list(sample), dtype=float)
+
+    def apply_list(self, sample: GloveSample) -> List[float]:
+        """
+        Return :meth:`apply` as a list of floats (the per-packet path: no numpy).
+
+        The same arithmetic as :meth:`apply` (``gain * value + offset``, degrees times
+        ``pi / 180``), so the results are identical.
+        """
+        values = sample.values
+        if len(values) < self._required:
+            raise MappingError(f'sample has {len(values)} channels, the channel map '
+                               f'needs {self._required}')
+        if sample.unit == 'deg':
+            return [g * (values[i] * _DEG) + o for i, g, o in self._terms]
+        return [g * values[i] + o for i, g, o in self._terms]
 
 
 # -- filters --------------------------------------------------------------------------------
@@ -363,54 +379,80 @@ class JumpGuard:
 
     def reset(self) -> None:
         """Forget all references (the next sample is accepted as is)."""
-        self._ref: Optional[np.ndarray] = None
-        self._cand: Optional[np.ndarray] = None
-        self._cand_n: Optional[np.ndarray] = None
+        # Plain lists of floats: a sample is a handful of joints, for which numpy's per-call
+        # cost is most of the work.
+        self._ref: Optional[List[float]] = None
+        self._cand: List[float] = []
+        self._cand_n: List[int] = []
         self.rejected_samples = 0
         self.reacquisitions = 0
 
+    @staticmethod
+    def _floats(angles: Sequence[float]) -> List[float]:
+        if isinstance(angles, np.ndarray):
+            if angles.ndim != 1 or angles.size == 0:
+                raise ValueError(f'angles must be a non-empty 1-D sequence, '
+                                 f'got shape {angles.shape}')
+            return angles.astype(float).tolist()
+        try:
+            a = [float(v) for v in angles]
+        except TypeError:
+            a = None
+        if not a:   # empty, or not a flat sequence of numbers: diagnose with numpy
+            shape = np.asarray(angles, dtype=float).shape
+            raise ValueError(f'angles must be a non-empty 1-D sequence, got shape {shape}')
+        return a
+
     def check(self, angles: Sequence[float]) -> JumpVerdict:
         """Check one sample of joint angles (rad)."""
-        a = np.asarray(angles, dtype=float)
-        if a.ndim != 1 or a.size == 0:
-            raise ValueError(f'angles must be a non-empty 1-D sequence, got shape {a.shape}')
-        if not np.isfinite(a).all():
+        a = self._floats(angles)
+        isfinite = math.isfinite
+        if not isfinite(sum(a)) and not all(isfinite(v) for v in a):
             self.rejected_samples += 1
-            bad = tuple(int(i) for i in np.flatnonzero(~np.isfinite(a)))
+            bad = tuple(i for i, v in enumerate(a) if not isfinite(v))
             return JumpVerdict(False, bad, (), f'non-finite angle at joint(s) {list(bad)}')
-        if self._ref is None or self._ref.shape != a.shape:
-            self._ref = a.copy()
-            self._cand = a.copy()
-            self._cand_n = np.zeros(a.shape, dtype=int)
-            return JumpVerdict(True)
-        step = np.abs(a - self._ref)
-        jumped = step > self.max_step_rad
+        ref = self._ref
+        if ref is None or len(ref) != len(a):
+            self._ref = list(a)
+            self._cand = list(a)
+            self._cand_n = [0] * len(a)
+            return _ACCEPTED
+        max_step = self.max_step_rad
+        cand, cand_n = self._cand, self._cand_n
         rejected: List[int] = []
         reacquired: List[int] = []
-        for j in np.flatnonzero(jumped):
-            j = int(j)
-            if self._cand_n[j] > 0 and abs(a[j] - self._cand[j]) <= self.max_step_rad:
-                self._cand_n[j] += 1
+        steps = {}
+        for j, v in enumerate(a):
+            step = abs(v - ref[j])
+            if not step > max_step:
+                ref[j] = v
+                cand_n[j] = 0
+                continue
+            steps[j] = step
+            if cand_n[j] > 0 and abs(v - cand[j]) <= max_step:
+                cand_n[j] += 1
             else:
-                self._cand_n[j] = 1
-            self._cand[j] = a[j]
-            if self._cand_n[j] >= self.reacquire_count:
+                cand_n[j] = 1
+            cand[j] = v
+            if cand_n[j] >= self.reacquire_count:
                 reacquired.append(j)
-                self._ref[j] = a[j]
-                self._cand_n[j] = 0
+                ref[j] = v
+                cand_n[j] = 0
             else:
                 rejected.append(j)
-        ok = ~jumped
-        self._ref[ok] = a[ok]
-        self._cand_n[ok] = 0
+        if not steps:
+            return _ACCEPTED
         self.reacquisitions += len(reacquired)
         if rejected:
             self.rejected_samples += 1
-            detail = ', '.join(f'joint {j}: step {step[j]:.3f} rad' for j in rejected)
+            detail = ', '.join(f'joint {j}: step {steps[j]:.3f} rad' for j in rejected)
             return JumpVerdict(False, tuple(rejected), tuple(reacquired),
                                f'{detail} > max_step_rad {self.max_step_rad}')
         return JumpVerdict(True, (), tuple(reacquired),
                            f're-acquired joint(s) {reacquired}' if reacquired else 'ok')
+
+
+_ACCEPTED = JumpVerdict(True)
 
 
 # -- backends -------------------------------------------------------------------------------

@@ -46,8 +46,9 @@ class Backend:
     """A started-on-demand device: the backend and how its samples become joint angles."""
 
     device: SensorBackend
-    #: sample -> joint angles (rad, ``joints`` order); may raise MappingError
-    to_angles: Callable[[Any], np.ndarray]
+    #: sample -> joint angles (rad, ``joints`` order; a list of floats or an array); may raise
+    #: MappingError
+    to_angles: Callable[[Any], Any]
     #: what to show in diagnostics (``host:port``, serial number, ...)
     hardware_id: str
     close: Callable[[], None]
@@ -65,7 +66,7 @@ def _create_glove_stream(node: Node, channel_map: ChannelMap,
     receiver = GloveReceiver(node.get_parameter('glove.host').value,
                              node.get_parameter('glove.port').value, clock=clock)
     host, port = receiver.address
-    return Backend(device=receiver, to_angles=channel_map.apply, hardware_id=f'{host}:{port}',
+    return Backend(device=receiver, to_angles=channel_map.apply_list, hardware_id=f'{host}:{port}',
                    close=receiver.close)
 
 
@@ -263,7 +264,7 @@ class SensorBridgeNode(Node):
         msg = JointState()
         msg.header.stamp = _stamp(receive_time)
         msg.name = self._joints
-        msg.position = angles.tolist()
+        msg.position = angles if isinstance(angles, list) else angles.tolist()
         return msg
 
     def _on_sample(self, sample, receive_time: float) -> None:

@@ -38,14 +38,18 @@ class Graph:
                            context=context)
         self.nodes = [self.helper]
         self.executor.add_node(self.helper)
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self):
-        try:
-            self.executor.spin()
-        except rclpy.executors.ExternalShutdownException:
-            pass
+        # spin_once with a short timeout, not spin(): the wait set is rebuilt every 10 ms, so
+        # subscriptions and clients created after the thread started are served promptly.
+        while not self._stop.is_set() and self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.01)
+            except rclpy.executors.ExternalShutdownException:
+                break
 
     def add(self, node):
         """Spin ``node`` too; returns it."""
@@ -72,8 +76,9 @@ class Graph:
 
     def close(self):
         """Stop spinning and destroy every node."""
-        self.executor.shutdown(timeout_sec=2.0)
+        self._stop.set()
         self._thread.join(timeout=5.0)
+        self.executor.shutdown(timeout_sec=2.0)
         for node in reversed(self.nodes):
             node.destroy_node()
 

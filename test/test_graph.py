@@ -7,6 +7,7 @@ multicast group and port, and watches the bus with an independent python-can lis
 decodes the raw protocol. Deadlines everywhere; no bare sleeps decide an outcome.
 """
 
+import bisect
 import math
 import os
 import random
@@ -35,6 +36,11 @@ P_MAX = 0.2
 COMMAND_TIMEOUT = 0.1
 STALE_TIMEOUT = 0.1
 BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def since(entries, t0):
+    """Return the (t, value) entries with t >= t0 of a time-ordered, append-only list."""
+    return entries[bisect.bisect_left(entries, t0, key=lambda e: e[0]):]
 
 
 def _free_udp_port() -> int:
@@ -67,7 +73,7 @@ class BusListener:
 
     def since(self, t0: float):
         with self._lock:
-            return [(t, v) for t, v in self.frames if t >= t0]
+            return since(self.frames, t0)
 
     def close(self):
         self._run = False
@@ -170,8 +176,12 @@ class Observer:
 
 
 def wait_for(predicate, timeout):
-    """Poll until ``predicate`` is true or ``timeout`` s passed (see node_harness)."""
-    return bool(wait_until(predicate, timeout))
+    """
+    Poll until ``predicate`` is true or ``timeout`` s passed (see node_harness).
+
+    Every 10 ms: the observer's executor thread shares the GIL with this loop.
+    """
+    return bool(wait_until(predicate, timeout, period=0.01))
 
 
 @pytest.fixture
@@ -187,7 +197,7 @@ def graph(colcon_install, installed_env, tmp_path):
 
 def _settled_error(obs, target, window=1.0):
     now = time.monotonic()
-    recent = [s['hinge'] for t, s in obs.truth if t >= now - window]
+    recent = [s['hinge'] for t, s in since(obs.truth, now - window)]
     if len(recent) < 20:
         return math.inf
     return abs(sum(recent) / len(recent) - target)
@@ -300,19 +310,20 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
     t_freeze = time.monotonic()
     procs.signal('plant_sim', signal.SIGSTOP)
     try:
-        assert wait_for(lambda: any(v == pytest.approx(feedforward, abs=1e-9)
-                                    for t, v in obs.commands if t >= t_freeze), 2.0)
-        t_ff = next(t for t, v in obs.commands
-                    if t >= t_freeze and v == pytest.approx(feedforward, abs=1e-9))
+        def is_ff(v):
+            return max(abs(a - b) for a, b in zip(v, feedforward)) <= 1e-9
+
+        assert wait_for(lambda: any(is_ff(v) for t, v in since(obs.commands, t_freeze)), 2.0)
+        t_ff = next(t for t, v in since(obs.commands, t_freeze) if is_ff(v))
         # stale after stale_timeout; the next timer cycle (200 Hz) then runs feedforward
-        stamps = [t for t, v in obs.commands if t_freeze - 0.5 <= t <= t_ff]
+        stamps = [t for t, v in since(obs.commands, t_freeze - 0.5) if t <= t_ff]
         gap = max(b - a for a, b in zip(stamps, stamps[1:])) if len(stamps) > 1 else math.nan
         assert t_ff - t_freeze <= STALE_TIMEOUT + 0.05, (
             f'fallback after {t_ff - t_freeze:.3f} s; longest pause between commands '
             f'{gap:.3f} s (a starved controller process?)')
         assert wait_for(lambda: any(
             s.level == DiagnosticStatus.WARN and 'stale' in s.message
-            and 'ar_ac_controller' in s.name for t, s in obs.diags if t >= t_freeze), 3.0)
+            and 'ar_ac_controller' in s.name for t, s in since(obs.diags, t_freeze)), 3.0)
     finally:
         procs.signal('plant_sim', signal.SIGCONT)
 

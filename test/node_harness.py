@@ -8,6 +8,7 @@ from lifecycle_msgs.srv import ChangeState
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from waiting import wait_until
 
 TRANSITIONS = {
     'configure': Transition.TRANSITION_CONFIGURE,
@@ -15,17 +16,6 @@ TRANSITIONS = {
     'deactivate': Transition.TRANSITION_DEACTIVATE,
     'cleanup': Transition.TRANSITION_CLEANUP,
 }
-
-
-def wait_until(predicate, timeout=2.0, period=0.002):
-    """Poll ``predicate`` until it is truthy or ``timeout`` s passed; return its last value."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(period)
-    return predicate()
 
 
 class Graph:

@@ -13,21 +13,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 import numpy as np
 import pytest
+from waiting import wait_until
 
 FS = 0.2
 
 
 def _channel():
     return f'agonist-test-{uuid.uuid4().hex}'
-
-
-def _wait_until(predicate, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 # -- layout ---------------------------------------------------------------------------------
@@ -278,7 +270,7 @@ def test_emulator_feedback_reaches_valve_bus(rig):
     t0 = time.monotonic()
     actual = [0.01, 0.02, 0.03, 0.04, 0.05, 0.06]
     emulator.send_feedback(actual)
-    assert _wait_until(lambda: valves.status().feedback_frames >= 2)
+    assert wait_until(lambda: valves.status().feedback_frames >= 2)
     fb = valves.latest_feedback()
     np.testing.assert_allclose(fb.pressures, actual, atol=FS / COUNTS_MAX)
     assert fb.latest_stamp >= t0 and fb.oldest_stamp >= t0
@@ -289,7 +281,7 @@ def test_partial_feedback_leaves_nan(rig):
     valves, _, channel = rig
     with can.Bus(interface='virtual', channel=channel) as regulator:
         regulator.send(_fb(data=bytes([0, 0x80] * 4)))  # frame 0 only
-        assert _wait_until(lambda: valves.status().feedback_frames >= 1)
+        assert wait_until(lambda: valves.status().feedback_frames >= 1)
     fb = valves.latest_feedback()
     np.testing.assert_allclose(fb.pressures[:4], 0x8000 * FS / COUNTS_MAX)
     assert np.isnan(fb.pressures[4:]).all() and math.isnan(fb.oldest_stamp)
@@ -302,13 +294,13 @@ def test_malformed_feedback_is_counted_not_fatal(rig):
         other.send(_fb(arbitration_id=0x281, data=bytes(6)))
         other.send(_fb(arbitration_id=0x123))                # foreign device
         other.send(_fb(is_extended_id=True))                 # wrong id type
-        assert _wait_until(lambda: valves.status().malformed_frames == 3
-                           and valves.status().foreign_frames == 1)
+        assert wait_until(lambda: valves.status().malformed_frames == 3
+                          and valves.status().foreign_frames == 1)
     status = valves.status()
     assert status.malformed_by_kind == {KIND_DLC: 2, KIND_ID_TYPE: 1}
     assert status.health is BusHealth.OK and valves.latest_feedback() is None
     emulator.send_feedback([0.1] * 6)
-    assert _wait_until(lambda: valves.status().feedback_frames == 2)
+    assert wait_until(lambda: valves.status().feedback_frames == 2)
 
 
 def test_dead_bus_reports_error_and_reconnect_recovers(rig):
@@ -328,13 +320,13 @@ def test_dead_bus_reports_error_and_reconnect_recovers(rig):
     assert emulator.wait_for_frames(2, timeout=2.0)
     np.testing.assert_allclose(emulator.commanded()[0], 0.05, atol=FS / COUNTS_MAX)
     emulator.send_feedback([0.07] * 6)
-    assert _wait_until(lambda: valves.status().feedback_frames >= 2)
+    assert wait_until(lambda: valves.status().feedback_frames >= 2)
 
 
 def test_receive_thread_failure_sets_error_without_sending(rig):
     valves, _, _ = rig
     valves.bus.shutdown()
-    assert _wait_until(lambda: valves.health is BusHealth.ERROR)
+    assert wait_until(lambda: valves.health is BusHealth.ERROR)
     status = valves.status()
     assert status.receive_errors >= 1 and 'receive failed' in status.last_error
     assert valves.maybe_reconnect(now=0.0) is True
@@ -433,7 +425,7 @@ def test_emulator_on_a_caller_owned_bus_and_malformed_commands():
         for msg in RawCodec(RawLayout(), 4).encode_commands([0.2, 0.0, 0.1, 0.0]):
             driver.send(msg)
         assert emulator.wait_for_frames(1, timeout=2.0)
-        assert _wait_until(lambda: emulator.stats()['malformed'] == 1)
+        assert wait_until(lambda: emulator.stats()['malformed'] == 1)
         stats = emulator.stats()
         assert stats['foreign'] == 1 and 'dlc' in stats['last_error']
         np.testing.assert_allclose(emulator.commanded()[0], [0.2, 0.0, 0.1, 0.0],
@@ -447,7 +439,7 @@ def test_emulator_on_a_caller_owned_bus_and_malformed_commands():
 def test_emulator_feedback_clamps_like_a_sensor_and_refuses_nan(rig):
     valves, emulator, _ = rig
     emulator.send_feedback([-0.01, 0.3, 0.1, 0.1, 0.1, 0.1])
-    assert _wait_until(lambda: valves.status().feedback_frames >= 2)
+    assert wait_until(lambda: valves.status().feedback_frames >= 2)
     assert valves.latest_feedback().pressures[:2].tolist() == [0.0, FS]
     with pytest.raises(ValueError, match='actual_pressures\\[2\\]'):
         emulator.send_feedback([0.0, 0.0, math.nan, 0.0, 0.0, 0.0])
@@ -463,6 +455,6 @@ def test_hand_sized_layout_end_to_end():
         assert emu.wait_for_frames(7, timeout=2.0)
         np.testing.assert_allclose(emu.commanded()[0], target, atol=FS / COUNTS_MAX)
         emu.send_feedback(target[::-1])
-        assert _wait_until(lambda: valves.status().feedback_frames >= 7)
+        assert wait_until(lambda: valves.status().feedback_frames >= 7)
         np.testing.assert_allclose(valves.latest_feedback().pressures, target[::-1],
                                    atol=FS / COUNTS_MAX)

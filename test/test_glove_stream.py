@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 import numpy as np
 import pytest
+from waiting import wait_until
 
 
 # -- packet codec ---------------------------------------------------------------------------
@@ -264,15 +265,6 @@ class _Collector:
             return self.cond.wait_for(lambda: len(self.samples) >= n, timeout=timeout)
 
 
-def _wait_until(predicate, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
-
-
 def test_receiver_gets_packets_from_sender():
     got = _Collector()
     with GloveReceiver('127.0.0.1', 0, got) as rx:
@@ -307,7 +299,7 @@ def test_receiver_counts_malformed_duplicates_and_reordering():
             tx.send(9, 0.0, [0.0, 0.0])            # late
             tx.send(12, 0.0, [1.0, 1.0])
             assert got.wait(2)
-            assert _wait_until(lambda: rx.stats().received == 7)
+            assert wait_until(lambda: rx.stats().received == 7)
         stats = rx.stats()
     finally:
         rx.close()
@@ -330,7 +322,7 @@ def test_receiver_survives_a_failing_callback():
         with GloveSender(*rx.address) as tx:
             tx.send(0, 0.0, [0.0])
             tx.send(1, 0.0, [0.0])
-            assert _wait_until(lambda: len(calls) == 2)
+            assert wait_until(lambda: len(calls) == 2)
         stats = rx.stats()
         assert stats.callback_errors == 1 and 'boom' in stats.last_error
 
@@ -385,7 +377,7 @@ def test_glove_emulator_restart_is_resynced_by_the_receiver():
             for _ in range(4):
                 emu.send_angles([0.2])
             assert got.wait(5)
-        assert _wait_until(lambda: rx.stats().received == 7)
+        assert wait_until(lambda: rx.stats().received == 7)
         stats = rx.stats()
     assert [s.sequence for s, _ in got.samples] == [1000, 1001, 1002, 2, 3]
     assert stats.restarts == 1 and stats.out_of_order == 2

@@ -281,3 +281,33 @@ def test_time_going_backwards_is_refused():
     c.step(1.0, [0.0])
     with pytest.raises(ControllerError, match='backwards'):
         c.step(0.5, [0.0])
+
+
+def test_step_result_arrays_match_the_cycle_values_and_are_read_only():
+    m = model('squse_hand')
+    c = ArAcController(m, ControllerConfig(mode='feedforward_feedback'))
+    t = targets_of(m)
+    c.step(0.0, t, t, 0.0)
+    r = c.step(0.01, t, t + 0.05, 0.01)
+    assert isinstance(r.pressures, np.ndarray) and r.pressures.dtype == float
+    assert r.pressures is r.pressures                   # built once, then kept
+    assert r.pressures.tolist() == list(r.pressure_values)
+    assert r.saturated.dtype == bool and r.any_saturated == bool(r.saturated.any())
+    assert r.target.shape == r.u.shape == r.active.shape == (len(m.joints),)
+    assert r.pressures.shape == (len(m.actuators),)
+    assert r.feedback and not r.stale and not r.waiting
+    with pytest.raises(AttributeError, match='read-only'):
+        r.stale = True
+    assert 'StepResult(t=0.01, pressures=' in repr(r)
+
+
+@pytest.mark.parametrize('kind', ['list', 'tuple', 'array', 'ints'])
+def test_inputs_of_any_sequence_type_give_the_same_cycle(kind):
+    m = model('index_finger')
+    convert = {'list': list, 'tuple': tuple, 'array': np.array,
+               'ints': lambda v: [int(round(x)) for x in v]}[kind]
+    t = targets_of(m)
+    if kind == 'ints':
+        t = np.round(t)
+    want = ArAcController(m).step(1.0, np.array(t, dtype=float)).pressures.tolist()
+    assert ArAcController(m).step(1.0, convert(t)).pressures.tolist() == want

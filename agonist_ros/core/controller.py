@@ -31,9 +31,10 @@ Before the first target arrives the controller commands 0 MPa on every actuator 
 pressurised until somebody asks for an angle).
 """
 
+import array
 from dataclasses import dataclass, replace
 import math
-from typing import Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 from agonist_ros.core.coordination import AR_FLOOR
 from agonist_ros.core.hand import HandModel
@@ -78,25 +79,95 @@ class ControllerConfig:
                         d_filter_tau=self.d_filter_tau).validate()
 
 
-@dataclass(frozen=True)
-class StepResult:
-    """Outcome of one control cycle. Per-actuator and per-joint arrays in model order."""
+class _Column:
+    """A StepResult array built from its list on first access, then kept."""
 
-    t: float
-    pressures: np.ndarray          # MPa per actuator, within [0, p_max]
-    saturated: np.ndarray          # bool per actuator: the solve asked for more than p_max
-    target: np.ndarray             # rad per joint (clamped into [theta_min, theta_max])
-    measured: np.ndarray           # rad per joint (NaN when no fresh measurement was given)
-    error: np.ndarray              # target - measured (NaN when no fresh measurement)
-    u: np.ndarray                  # control signal (eq. 6; = target in feedforward)
-    ar: np.ndarray                 # Ar used (after clamp and group floor)
-    ac: np.ndarray                 # Ac per joint (given on masters, eq. 14-15 elsewhere)
-    target_clamped: np.ndarray     # bool per joint: target outside [theta_min, theta_max]
-    joint_saturated: np.ndarray    # bool per joint: Ar clamped/floored or an actuator saturated
-    active: np.ndarray             # bool per joint: activation delay elapsed
-    feedback: bool                 # a fresh measurement closed the loop this cycle
-    stale: bool                    # a feedback mode ran without a fresh measurement
-    waiting: bool                  # no target yet: everything vented
+    def __init__(self, index: int, dtype) -> None:
+        self.index, self.dtype = index, dtype
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        arrays = obj._arrays
+        array = arrays[self.index]
+        if array is None:
+            array = arrays[self.index] = np.array(obj._columns[self.index], dtype=self.dtype)
+        return array
+
+
+class StepResult:
+    """
+    Outcome of one control cycle. Per-actuator and per-joint arrays in model order.
+
+    * ``pressures``: MPa per actuator, within [0, p_max];
+    * ``saturated``: bool per actuator, the solve asked for more than p_max;
+    * ``target``: rad per joint (clamped into [theta_min, theta_max]);
+    * ``measured``: rad per joint (NaN when no fresh measurement was given);
+    * ``error``: target - measured (NaN when no fresh measurement);
+    * ``u``: control signal (eq. 6; = target in feedforward);
+    * ``ar``: Ar used (after clamp and group floor);
+    * ``ac``: Ac per joint (given on masters, eq. 14-15 elsewhere);
+    * ``target_clamped``: bool per joint, target outside [theta_min, theta_max];
+    * ``joint_saturated``: bool per joint, Ar clamped/floored or an actuator saturated;
+    * ``active``: bool per joint, activation delay elapsed;
+    * ``feedback``: a fresh measurement closed the loop this cycle;
+    * ``stale``: a feedback mode ran without a fresh measurement;
+    * ``waiting``: no target yet, everything vented.
+
+    A cycle computes with lists of floats; each array is built on first access and then kept
+    (the same object on every access). :attr:`pressure_values` and :attr:`any_saturated`
+    give what a control loop needs on every cycle without building one. Read-only.
+    """
+
+    __slots__ = ('t', 'feedback', 'stale', 'waiting', '_columns', '_arrays')
+    pressures = _Column(0, float)
+    saturated = _Column(1, bool)
+    target = _Column(2, float)
+    measured = _Column(3, float)
+    error = _Column(4, float)
+    u = _Column(5, float)
+    ar = _Column(6, float)
+    ac = _Column(7, float)
+    target_clamped = _Column(8, bool)
+    joint_saturated = _Column(9, bool)
+    active = _Column(10, bool)
+    _NAMES = ('pressures', 'saturated', 'target', 'measured', 'error', 'u', 'ar', 'ac',
+              'target_clamped', 'joint_saturated', 'active')
+
+    def __init__(self, t: float, pressures, saturated, target, measured, error, u, ar, ac,
+                 target_clamped, joint_saturated, active, feedback: bool, stale: bool,
+                 waiting: bool) -> None:
+        """Keep the columns (sequences, one value per actuator or joint) and the flags."""
+        put = object.__setattr__
+        put(self, 't', t)
+        put(self, 'feedback', feedback)
+        put(self, 'stale', stale)
+        put(self, 'waiting', waiting)
+        put(self, '_columns', (tuple(pressures), saturated, target, measured, error, u, ar,
+                               ac, target_clamped, joint_saturated, active))
+        put(self, '_arrays', [None] * 11)
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f'StepResult is read-only (tried to set {name!r})')
+
+    @property
+    def pressure_values(self) -> Tuple[float, ...]:
+        """Return the pressures (MPa per actuator) as a tuple of floats."""
+        return self._columns[0]
+
+    @property
+    def any_saturated(self) -> bool:
+        """Return True if any actuator saturated this cycle."""
+        return any(self._columns[1])
+
+    def __repr__(self) -> str:
+        columns = ', '.join(f'{name}={list(column)!r}'
+                            for name, column in zip(self._NAMES, self._columns))
+        return (f'StepResult(t={self.t!r}, {columns}, feedback={self.feedback!r}, '
+                f'stale={self.stale!r}, waiting={self.waiting!r})')
 
 
 class ArAcController:
@@ -149,30 +220,30 @@ class ArAcController:
             self._pid_bank.set_gains(gains)
         else:
             self._pid_bank = PidBank(gains)
-        tmin = np.array([s.theta_min for s in specs])
-        tmax = np.array([s.theta_max for s in specs])
-        master_of = np.zeros(n, dtype=int)
-        is_master = np.zeros(n, dtype=bool)
-        shared = np.zeros(n, dtype=bool)
+        master_of = [0] * n
+        shared = [False] * n
+        extensor_of = [0] * n       # joint -> actuator index of its group's extensor
         for g in model.groups:
             for k in g.joints:
                 master_of[k] = g.master_joint
                 shared[k] = len(g.joints) > 1
-            is_master[g.master_joint] = True
+                extensor_of[k] = g.extensor
+        ac_given = [float(s.ac) if s.ac is not None else 0.0 for s in specs]
         self._model = model
         self._n = n
-        self._tmin, self._tmax, self._range = tmin, tmax, tmax - tmin
-        self._ac_given = np.array([s.ac if s.ac is not None else 0.0 for s in specs])
-        self._delay = np.array([s.delay for s in specs])
-        self._master_of, self._is_master, self._shared = master_of, is_master, shared
-        self._floor = np.where(shared, AR_FLOOR, 0.0)
-        self._flexor = np.array([model.actuator_index(s.flexor) for s in specs])
-        self._masters = np.flatnonzero(is_master)
-        self._extensor = np.array([model.actuator_index(specs[k].extensor)
-                                   for k in self._masters])
-        # joint -> position of its group's master in _masters (for the extensor's flag)
-        self._group_pos = np.searchsorted(self._masters, master_of)
         self._n_act = len(model.actuators)
+        self._p_max = float(model.p_max)
+        self._limits = [(float(s.theta_min), float(s.theta_max)) for s in specs]
+        self._delay = [float(s.delay) for s in specs]
+        # Per joint, what the solve needs: theta_min, range and Ar floor (first pass), then
+        # its group's master, its Ac if it is the master (None otherwise), the master's Ac,
+        # its flexor and its group's extensor (actuator indices).
+        self._ar_rows = [(float(s.theta_min), float(s.theta_max) - float(s.theta_min),
+                          AR_FLOOR if shared[k] else 0.0) for k, s in enumerate(specs)]
+        self._joint_rows = [
+            (master_of[k], ac_given[k] if master_of[k] == k else None, ac_given[master_of[k]],
+             model.actuator_index(s.flexor), extensor_of[k])
+            for k, s in enumerate(specs)]
 
     @property
     def pid_states(self) -> Tuple[PidState, ...]:
@@ -185,7 +256,7 @@ class ArAcController:
         self._t0: Optional[float] = None
         self._t_prev: Optional[float] = None
         self._was_fresh = False
-        self._last_pressures = np.zeros(len(self._model.actuators))
+        self._last_pressures = (0.0,) * len(self._model.actuators)
         self._pid_bank.reset()
 
     def step(self, t: float, targets: Optional[Sequence[float]],
@@ -207,92 +278,107 @@ class ArAcController:
             raise ControllerError(f'time went backwards: t = {t!r} < previous {self._t_prev!r}')
         self._t_prev = t
         cfg = self._config
-        # np.minimum/np.maximum: the same as np.clip for finite input, a third of its cost.
-        clamped_t = np.minimum(np.maximum(target, self._tmin), self._tmax)
-        target_clamped = clamped_t != target
+        clamped_t = [lo if x < lo else (hi if x > hi else x)
+                     for x, (lo, hi) in zip(target, self._limits)]
+        target_clamped = [a != b for a, b in zip(clamped_t, target)]
         fresh = meas is not None and (measured_stamp is None or (
             math.isfinite(measured_stamp) and t - measured_stamp <= cfg.stale_timeout))
         feedback_mode = cfg.mode != 'feedforward'
         stale = feedback_mode and not fresh
         if stale and cfg.stale_policy != 'feedforward':
             self._was_fresh = False
-            nan = np.full(n, np.nan)
-            p = self._last_pressures if cfg.stale_policy == 'hold' else np.zeros_like(
-                self._last_pressures)
-            self._last_pressures = p.copy()
-            false_a = np.zeros(len(p), dtype=bool)
-            false_j = np.zeros(n, dtype=bool)
-            return StepResult(t, p.copy(), false_a, clamped_t, nan, nan, nan, nan, nan,
-                              target_clamped, false_j, self._active(t), False, True, False)
+            nan = [math.nan] * n
+            if cfg.stale_policy != 'hold':
+                self._last_pressures = (0.0,) * self._n_act
+            return StepResult(t, self._last_pressures, [False] * self._n_act, clamped_t, nan,
+                              nan, nan, nan, nan, target_clamped, [False] * n,
+                              self._active(t), False, True, False)
         if feedback_mode and fresh:
             if not self._was_fresh:
                 self._pid_bank.reset(keep_integral=True)   # re-seed the derivative, keep I
             u_ff = clamped_t if cfg.mode == 'feedforward_feedback' else None
-            u = self._pid_bank.update(clamped_t, meas, dt, u_ff)
-            measured_out, error = meas, clamped_t - meas
+            u = self._pid_bank.update_lists(clamped_t, meas, dt, u_ff)
+            measured_out = meas
         else:
             u = clamped_t
             # A stale or missing measurement is not reported as if it were the joint's angle.
-            measured_out = meas if fresh else np.full(n, np.nan)
-            error = clamped_t - measured_out
+            measured_out = meas if fresh else [math.nan] * n
+        error = [a - b for a, b in zip(clamped_t, measured_out)]
         self._was_fresh = feedback_mode and fresh
         pressures, saturated, ar, ac, joint_sat, active = self._solve(t, u)
         self._last_pressures = pressures
-        return StepResult(t, pressures.copy(), saturated, clamped_t, measured_out, error, u,
-                          ar, ac, target_clamped, joint_sat | target_clamped, active,
-                          feedback_mode and fresh, stale, False)
+        joint_sat = [a or b for a, b in zip(joint_sat, target_clamped)]
+        return StepResult(t, pressures, saturated, clamped_t, measured_out, error, u, ar, ac,
+                          target_clamped, joint_sat, active, feedback_mode and fresh, stale,
+                          False)
 
     # -- internals -----------------------------------------------------------------------
-    def _vector(self, name: str, values: Sequence[float]) -> np.ndarray:
-        arr = np.asarray(values, dtype=float)
-        if arr.shape != (self._n,):
-            raise ControllerError(f'{name}: expected {self._n} values (joints '
-                                  f'{list(self._model.joints)}), got shape {arr.shape}')
-        if not math.isfinite(np.add.reduce(arr)):   # one reduction; diagnose only then
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                k = int(np.flatnonzero(bad)[0])
-                raise ControllerError(
-                    f'{name}[{self._model.joints[k]}] = {float(arr[k])!r} is not finite')
-        return arr
+    def _vector(self, name: str, values: Sequence[float]) -> List[float]:
+        """Return ``values`` as a list of n finite floats, or raise ControllerError."""
+        try:
+            v = values.tolist() if isinstance(values, (np.ndarray, array.array)) else \
+                [float(x) for x in values]
+        except (TypeError, ValueError):
+            v = None
+        if v is None or len(v) != self._n or (v and type(v[0]) is not float):
+            # odd input (nested, wrong length, not numbers): numpy's view of it for the error
+            arr = np.asarray(values, dtype=float)
+            if arr.shape != (self._n,):
+                raise ControllerError(f'{name}: expected {self._n} values (joints '
+                                      f'{list(self._model.joints)}), got shape {arr.shape}')
+            v = arr.tolist()
+        if not math.isfinite(sum(v)):   # one sum; diagnose only then (it may just overflow)
+            for k, x in enumerate(v):
+                if not math.isfinite(x):
+                    raise ControllerError(
+                        f'{name}[{self._model.joints[k]}] = {x!r} is not finite')
+        return v
 
-    def _active(self, t: float) -> np.ndarray:
+    def _active(self, t: float) -> List[bool]:
         if self._t0 is None:
-            return np.zeros(self._n, dtype=bool)
-        return (t - self._t0) >= self._delay
+            return [False] * self._n
+        elapsed = t - self._t0
+        return [elapsed >= d for d in self._delay]
 
     def _waiting(self, t: float) -> StepResult:
-        n, m = self._n, len(self._model.actuators)
-        nan = np.full(n, np.nan)
-        self._last_pressures = np.zeros(m)
-        false_j = np.zeros(n, dtype=bool)
-        return StepResult(t, np.zeros(m), np.zeros(m, dtype=bool), nan, nan, nan, nan, nan,
-                          nan, false_j, false_j, false_j, False, False, True)
+        n, m = self._n, self._n_act
+        nan = [math.nan] * n
+        self._last_pressures = (0.0,) * m
+        false_j = [False] * n
+        return StepResult(t, self._last_pressures, [False] * m, nan, nan, nan, nan, nan, nan,
+                          false_j, false_j, false_j, False, False, True)
 
-    def _solve(self, t: float, u: np.ndarray):
-        """Eq. 7 -> eq. 11-17 -> delay -> saturation, vectorised over all joints."""
-        raw = (u - self._tmin) / self._range
-        ar = np.minimum(np.maximum(raw, self._floor), 1.0)
-        ar_limited = ar != raw
-        pe_group = ar[self._master_of] * self._ac_given[self._master_of]
-        # Non-masters are always in shared groups, so their Ar >= AR_FLOOR > 0.
-        ac = np.where(self._is_master, self._ac_given,
-                      pe_group / np.where(self._is_master, 1.0, ar))
-        pf = (1.0 - ar) * ac
+    def _solve(self, t: float, u: List[float]):
+        """Eq. 7 -> eq. 11-17 -> delay -> saturation, one pass over the joints."""
+        ar = []
+        ar_limited = []
+        for uk, (theta_min, span, floor) in zip(u, self._ar_rows):
+            raw = (uk - theta_min) / span
+            a = floor if raw < floor else (1.0 if raw > 1.0 else raw)
+            ar.append(a)
+            ar_limited.append(a != raw)
+        rows = self._joint_rows
         active = self._active(t)
-        pressures = np.zeros(self._n_act)
-        pressures[self._flexor] = np.where(active, pf, 0.0)
-        masters = self._masters
-        pressures[self._extensor] = np.where(active[masters], pe_group[masters], 0.0)
+        pressures = [0.0] * self._n_act
+        ac = []
+        for (master, ac_own, ac_master, flexor, extensor), a, on in zip(rows, ar, active):
+            pe = ar[master] * ac_master          # the group's shared extensor (eq. 11)
+            # Non-masters are always in shared groups, so their Ar >= AR_FLOOR > 0.
+            ac_k = ac_own if ac_own is not None else pe / a      # eq. 14-15
+            ac.append(ac_k)
+            if on:
+                pressures[flexor] = (1.0 - a) * ac_k               # eq. 12, 16-17
+                if ac_own is not None:
+                    pressures[extensor] = pe
         # pressures are bounded by Ac, so only a non-finite entry makes the sum non-finite
-        if not math.isfinite(np.add.reduce(pressures)):   # cannot happen with a valid model
+        if not math.isfinite(sum(pressures)):   # cannot happen with a valid model
             raise ControllerError(f'non-finite pressure computed: {pressures!r}')
-        clipped = np.minimum(np.maximum(pressures, 0.0), self._model.p_max)
-        saturated = clipped != pressures
-        joint_sat = ar_limited | saturated[self._flexor]
-        ext_sat = saturated[self._extensor]
-        joint_sat |= ext_sat[self._group_pos]
-        return clipped, saturated, ar, ac, joint_sat, active
+        p_max = self._p_max
+        clipped = [0.0 if x < 0.0 else (p_max if x > p_max else x) for x in pressures]
+        saturated = [c != x for c, x in zip(clipped, pressures)]
+        joint_sat = [lim or saturated[row[3]] or saturated[row[4]]
+                     for lim, row in zip(ar_limited, rows)]
+        return tuple(clipped), saturated, ar, ac, joint_sat, active
 
 
 def replace_config(config: ControllerConfig, **changes) -> ControllerConfig:

@@ -60,11 +60,13 @@ from dataclasses import dataclass
 import math
 import numbers
 import threading
-from typing import Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
 ANTIWINDUP_MODES = ('back_calculation', 'conditional_integration', 'none')
+#: PidBank's per-channel anti-windup rule: none to apply, back-calculation, conditional.
+_PLAIN, _TRACK, _CONDITIONAL = 0, 1, 2
 
 
 def _clamp(value, low, high):
@@ -324,7 +326,7 @@ class Pid:
 
 class PidBank:
     """
-    N independent :class:`Pid` laws evaluated together with numpy, one :class:`PidGains` each.
+    N independent :class:`Pid` laws evaluated together, one :class:`PidGains` each.
 
     Channel ``k`` of ``update(setpoints, measurements, dt, u_ff)`` computes exactly what
     ``Pid(gains[k]).update(setpoints[k], measurements[k], dt, u_ff[k])`` would, with the same
@@ -338,13 +340,15 @@ class PidBank:
       finite number'`` is ``Pid``'s message for that channel behind the prefix (a bad
       ``dt``, shared by all channels, names none).  Input refusals are reported before
       overflows, each for the lowest channel concerned, and the state is unchanged;
-    * the state is kept as arrays; :attr:`states` builds the per-channel :class:`PidState`
-      records, :attr:`i_terms`, :attr:`outputs` and :attr:`errors` give single arrays;
+    * the channels' constants are unpacked once per gain set and the state is kept as lists
+      of floats, so an update is one pass of plain float arithmetic over the channels: for
+      the tens of channels of a hand this is several times faster than numpy, whose cost
+      per call dominates at that size (``bench/core_step.py``).  :attr:`states` builds the
+      per-channel :class:`PidState` records, :attr:`i_terms`, :attr:`outputs` and
+      :attr:`errors` give arrays;
     * :meth:`set_gains` refuses one transfer that ``Pid`` accepts (see there), so no
       non-finite value ever comes out of a bank;
-    * numpy's overflow / invalid warnings are silenced inside (Python floats overflow
-      silently too, and some lanes compute values their mode then discards); results are
-      checked for finiteness instead.
+    * overflow gives ``inf`` / ``nan`` as in ``Pid``; results are checked for finiteness.
 
     Safe to call from several threads (one lock around its state).
     """
@@ -357,11 +361,9 @@ class PidBank:
             raise ValueError('PidBank: needs at least one channel')
         self._n = len(gains)
         self._shape = (self._n,)
-        self._all_true = np.ones(self._n, dtype=bool)     # never written to
-        self._zeros = np.zeros(self._n)                     # never written to
-        self._arrays = self._gain_arrays(gains)
+        self._consts = self._constants(gains)
         self._gains = gains
-        self._i_term = np.zeros(self._n)
+        self._i_term = [0.0] * self._n
         self._reset_locked(keep_integral=False)
 
     def __len__(self) -> int:
@@ -377,9 +379,8 @@ class PidBank:
     def states(self) -> Tuple[PidState, ...]:
         """State of the last update per channel, as :attr:`Pid.state` would report it."""
         with self._lock:
-            columns = (self._error, self._p_term, self._i_term, self._d_term, self._u_unsat,
-                       self._u)
-            rows = zip(*(c.tolist() for c in columns), self._integrating.tolist())
+            rows = zip(self._error, self._p_term, self._i_term, self._d_term, self._u_unsat,
+                       self._u, self._integrating)
             return tuple(PidState(error=e, p_term=p, i_term=i, d_term=d, u_unsat=uu, u=u,
                                   saturated=u != uu, integrating=g)
                          for e, p, i, d, uu, u, g in rows)
@@ -387,17 +388,17 @@ class PidBank:
     @property
     def i_terms(self) -> np.ndarray:
         """Integral terms (output units) per channel, a copy."""
-        return self._i_term.copy()
+        return np.array(self._i_term, dtype=float)
 
     @property
     def outputs(self) -> np.ndarray:
         """Last outputs ``u`` per channel (as returned by the last update), a copy."""
-        return self._u.copy()
+        return np.array(self._u, dtype=float)
 
     @property
     def errors(self) -> np.ndarray:
         """Errors ``setpoint - measurement`` of the last update per channel, a copy."""
-        return self._error.copy()
+        return np.array(self._error, dtype=float)
 
     # -- gains -----------------------------------------------------------------------------
     def _validated(self, gains, who):
@@ -412,28 +413,24 @@ class PidBank:
         return gains
 
     @staticmethod
-    def _gain_arrays(gains):
-        def column(name):
-            return np.array([float(getattr(g, name)) for g in gains])
-
-        a = {name: column(name) for name in
-             ('p', 'i', 'd', 'i_min', 'i_max', 'u_min', 'u_max', 'd_filter_tau')}
-        a['neg_d'] = -a['d']
-        t_t = np.array([g.effective_tracking_time() for g in gains])
-        mode = np.array([g.antiwindup for g in gains])
-        # Channels where back-calculation tracks (Pid._back_calculate does more than return
-        # the candidate): the mode, Ki > 0 and a finite Tt.
-        tracking = (mode == 'back_calculation') & (a['i'] > 0.0) & np.isfinite(t_t)
-        a['tracking'] = tracking
-        a['all_tracking'] = bool(tracking.all())
-        a['any_tracking'] = bool(tracking.any())
-        a['t_t'] = np.where(tracking, t_t, 1.0)     # finite placeholder where unused
-        conditional = mode == 'conditional_integration'
-        a['conditional'] = conditional
-        a['any_conditional'] = bool(conditional.any())
-        a['i_clamped'] = bool(np.isfinite(a['i_min']).any() or np.isfinite(a['i_max']).any())
-        a['dt'] = None                                  # cache of update's denominators
-        return a
+    def _constants(gains):
+        """Per channel: (Kp, Ki, -Kd, tau, u_min, u_max, i_min, i_max, clamp_i, mode, Tt)."""
+        rows = []
+        for g in gains:
+            t_t = g.effective_tracking_time()
+            if g.antiwindup == 'back_calculation':
+                # Pid._back_calculate does more than return the candidate only with Ki > 0
+                # and a finite Tt.
+                mode = _TRACK if g.i > 0.0 and math.isfinite(t_t) else _PLAIN
+            elif g.antiwindup == 'conditional_integration':
+                mode = _CONDITIONAL
+            else:
+                mode = _PLAIN
+            clamp_i = math.isfinite(g.i_min) or math.isfinite(g.i_max)
+            rows.append((float(g.p), float(g.i), -float(g.d), float(g.d_filter_tau),
+                         float(g.u_min), float(g.u_max), float(g.i_min), float(g.i_max),
+                         clamp_i, mode, t_t if mode == _TRACK else 1.0))
+        return tuple(rows)
 
     def set_gains(self, gains: Sequence[PidGains]) -> None:
         """
@@ -449,34 +446,43 @@ class PidBank:
         if len(gains) != self._n:
             raise ValueError(
                 f'PidBank.set_gains: expected {self._n} PidGains, got {len(gains)}')
-        new = self._gain_arrays(gains)
-        with self._lock, np.errstate(over='ignore', invalid='ignore'):
-            old = self._arrays
-            i_term = self._i_term
-            if self._has_previous:
-                moved = i_term + (old['p'] - new['p']) * self._error
-                moved = moved + (new['d'] - old['d']) * self._d_meas
-                i_term = np.where(new['i'] > 0.0, moved, i_term)
-            i_term = np.minimum(np.maximum(i_term, new['i_min']), new['i_max'])
-            if self._has_previous:
-                p_term = new['p'] * self._error
-                d_term = new['neg_d'] * self._d_meas
-                rest = self._u_unsat - self._p_term - self._i_term - self._d_term
-                u_unsat = rest + p_term + i_term + d_term
-            else:
-                p_term = d_term = u_unsat = np.zeros(self._n)
-            bad = np.flatnonzero(~(np.isfinite(i_term) & np.isfinite(u_unsat)))
-            if bad.size:
-                k = int(bad[0])
-                what = 'integral term' if not math.isfinite(i_term[k]) else 'u_unsat'
-                value = i_term[k] if what == 'integral term' else u_unsat[k]
-                raise ValueError(
-                    f'PidBank.set_gains: channel {k}: bumpless transfer gives a non-finite '
-                    f'{what} {float(value)!r}')
-            self._u = np.minimum(np.maximum(u_unsat, new['u_min']), new['u_max'])
-            self._p_term, self._d_term, self._u_unsat = p_term, d_term, u_unsat
-            self._i_term = i_term
-            self._arrays = new
+        new = self._constants(gains)
+        with self._lock:
+            has_previous = self._has_previous
+            i_terms, p_terms, d_terms, u_unsats, us = [], [], [], [], []
+            for k, (old_c, new_c) in enumerate(zip(self._consts, new)):
+                p, i, neg_d, _, u_min, u_max, i_min, i_max = new_c[:8]
+                i_term = self._i_term[k]
+                if has_previous:
+                    error, d_meas = self._error[k], self._d_meas[k]
+                    if i > 0.0:
+                        d_old, d_new = -old_c[2], -neg_d     # exact: negation is exact
+                        i_term = i_term + (old_c[0] - p) * error
+                        i_term = i_term + (d_new - d_old) * d_meas
+                i_term = _clamp(i_term, i_min, i_max)
+                if has_previous:
+                    p_term = p * error
+                    d_term = neg_d * d_meas
+                    rest = self._u_unsat[k] - self._p_term[k] - self._i_term[k] - \
+                        self._d_term[k]
+                    u_unsat = rest + p_term + i_term + d_term
+                else:
+                    p_term = d_term = u_unsat = 0.0
+                if not (math.isfinite(i_term) and math.isfinite(u_unsat)):
+                    what = 'integral term' if not math.isfinite(i_term) else 'u_unsat'
+                    value = i_term if what == 'integral term' else u_unsat
+                    raise ValueError(
+                        f'PidBank.set_gains: channel {k}: bumpless transfer gives a non-finite '
+                        f'{what} {float(value)!r}')
+                i_terms.append(i_term)
+                p_terms.append(p_term)
+                d_terms.append(d_term)
+                u_unsats.append(u_unsat)
+                us.append(_clamp(u_unsat, u_min, u_max))
+            self._u = us
+            self._p_term, self._d_term, self._u_unsat = p_terms, d_terms, u_unsats
+            self._i_term = i_terms
+            self._consts = new
             self._gains = gains
 
     # -- run -------------------------------------------------------------------------------
@@ -486,25 +492,25 @@ class PidBank:
             self._reset_locked(keep_integral)
 
     def _reset_locked(self, keep_integral):
-        a, n = self._arrays, self._n
-        i_term = self._i_term if keep_integral else np.zeros(n)
-        self._i_term = np.minimum(np.maximum(i_term, a['i_min']), a['i_max'])
-        self._prev_measurement = np.zeros(n)
-        self._d_meas = np.zeros(n)          # filtered d(measurement)/dt
+        n = self._n
+        i_terms = self._i_term if keep_integral else [0.0] * n
+        self._i_term = [_clamp(i, c[6], c[7]) for i, c in zip(i_terms, self._consts)]
+        self._prev_measurement = [0.0] * n
+        self._d_meas = [0.0] * n          # filtered d(measurement)/dt
         self._has_previous = False
-        self._error = np.zeros(n)
-        self._p_term = np.zeros(n)
-        self._d_term = np.zeros(n)
-        self._u_unsat = np.zeros(n)
-        self._u = np.minimum(np.maximum(self._u_unsat, a['u_min']), a['u_max'])
-        self._integrating = np.zeros(n, dtype=bool)
+        self._error = [0.0] * n
+        self._p_term = [0.0] * n
+        self._d_term = [0.0] * n
+        self._u_unsat = [0.0] * n
+        self._u = [_clamp(0.0, c[4], c[5]) for c in self._consts]
+        self._integrating = [False] * n
 
     def _vector(self, name, values):
         arr = np.asarray(values, dtype=float)
         if arr.shape != self._shape:
             raise ValueError(
                 f'PidBank.update: {name} must have shape {self._shape}, got {arr.shape}')
-        return arr
+        return arr.tolist()
 
     def update(self, setpoints: Sequence[float], measurements: Sequence[float], dt: float,
                u_ff: Optional[Sequence[float]] = None) -> np.ndarray:
@@ -519,98 +525,95 @@ class PidBank:
         sp = self._vector('setpoints', setpoints)
         meas = self._vector('measurements', measurements)
         ff = None if u_ff is None else self._vector('u_ff', u_ff)
+        return np.array(self.update_lists(sp, meas, dt, ff), dtype=float)
+
+    def update_lists(self, sp: List[float], meas: List[float], dt: float,
+                     ff: Optional[List[float]] = None) -> List[float]:
+        """
+        Do :meth:`update` on lists of N Python floats (no conversion); return a new list.
+
+        For callers that hold their vectors as lists (the controller); the lengths are the
+        caller's responsibility, everything else is checked as in :meth:`update`.
+        """
         if not (type(dt) is float or _is_real(dt)) or not math.isfinite(dt) or dt < 0.0:
             self._refuse_inputs(sp, meas, dt, ff)
         dt = float(dt)
         with self._lock:
             if dt == 0.0:
                 self._refuse_inputs(sp, meas, dt, ff)
-                return self._u.copy()
-            with np.errstate(over='ignore', invalid='ignore'):
-                return self._update_locked(sp, meas, dt, ff)
+                return list(self._u)
+            return self._update_locked(sp, meas, dt, ff)
 
     def _update_locked(self, sp, meas, dt, ff):
-        a = self._arrays
-        if a['dt'] != dt:                   # per-dt denominators, reused while dt repeats
-            a['dt'], a['tau_dt'], a['t_t_dt'] = dt, a['d_filter_tau'] + dt, a['t_t'] + dt
-        error = sp - meas
-        p_term = a['p'] * error
-        if self._has_previous:
-            d_meas = (a['d_filter_tau'] * self._d_meas + (meas - self._prev_measurement)) \
-                / a['tau_dt']
-        else:
-            d_meas = self._zeros
-        d_term = a['neg_d'] * d_meas
-        base = p_term + d_term if ff is None else ff + p_term + d_term
-        i_prev = self._i_term
-        increment = a['i'] * error * dt
-        candidate = i_prev + increment
-        u_min, u_max = a['u_min'], a['u_max']
-        # The plain integral's output; it is the result wherever no rule below moves I.
-        unsat = base + candidate
-        limit = np.minimum(np.maximum(unsat, u_min), u_max)
-        i_term = candidate
-        moved = False
-        integrating = self._all_true
-        if a['any_tracking']:
-            # Pid._back_calculate: where a tracking channel saturates, the convex combination
-            # of the plain integral and the one that puts u_unsat on the limit.
-            use = limit != unsat
-            if not a['all_tracking']:
-                use &= a['tracking']
-            if np.logical_or.reduce(use):
-                tracked = (a['t_t'] * candidate + dt * (limit - base)) / a['t_t_dt']
-                i_term = np.where(use, tracked, candidate)
-                moved = True
-        if a['any_conditional']:
-            cond = a['conditional']
-            up = cond & (increment > 0.0) & (unsat > u_max)
-            down = cond & (increment < 0.0) & (unsat < u_min)
-            i_up = np.minimum(candidate, np.maximum(i_prev, u_max - base))
-            i_down = np.maximum(candidate, np.minimum(i_prev, u_min - base))
-            i_term = np.where(up, i_up, np.where(down, i_down, i_term))
-            integrating = np.where(up, i_up > i_prev, np.where(down, i_down < i_prev, True))
-            moved = True
-        if a['i_clamped']:
-            i_term = np.minimum(np.maximum(i_term, a['i_min']), a['i_max'])
-            moved = True
-        if moved:
+        has_previous = self._has_previous
+        errors, p_terms, d_terms, i_terms, u_unsats, us, integ, d_meases = \
+            [], [], [], [], [], [], [], []
+        for k, (c, s, m, d_prev, m_prev, i_prev) in enumerate(zip(
+                self._consts, sp, meas, self._d_meas, self._prev_measurement, self._i_term)):
+            p, i, neg_d, tau, u_min, u_max, i_min, i_max, clamp_i, mode, t_t = c
+            error = s - m
+            p_term = p * error
+            d_meas = (tau * d_prev + (m - m_prev)) / (tau + dt) if has_previous else 0.0
+            d_term = neg_d * d_meas
+            base = p_term + d_term if ff is None else ff[k] + p_term + d_term
+            increment = i * error * dt
+            i_term = i_prev + increment     # the plain integral (the candidate)
+            integrating = True
+            if mode == _TRACK:
+                unsat = base + i_term
+                if unsat > u_max:
+                    i_term = (t_t * i_term + dt * (u_max - base)) / (t_t + dt)
+                elif unsat < u_min:
+                    i_term = (t_t * i_term + dt * (u_min - base)) / (t_t + dt)
+            elif mode == _CONDITIONAL:
+                if increment > 0.0 and base + i_term > u_max:
+                    i_term = min(i_term, max(i_prev, u_max - base))
+                    integrating = i_term > i_prev
+                elif increment < 0.0 and base + i_term < u_min:
+                    i_term = max(i_term, min(i_prev, u_min - base))
+                    integrating = i_term < i_prev
+            if clamp_i:
+                i_term = _clamp(i_term, i_min, i_max)
             u_unsat = base + i_term
-            u = np.minimum(np.maximum(u_unsat, u_min), u_max)
-        else:
-            u_unsat, u = unsat, limit
+            errors.append(error)
+            p_terms.append(p_term)
+            d_terms.append(d_term)
+            i_terms.append(i_term)
+            u_unsats.append(u_unsat)
+            us.append(_clamp(u_unsat, u_min, u_max))
+            integ.append(integrating)
+            d_meases.append(d_meas)
         # Any non-finite input, d_term or i_term makes u_unsat, so its sum, non-finite; the
         # sum can also overflow with finite terms, hence the full diagnosis before refusing.
-        if not math.isfinite(np.add.reduce(u_unsat)):
+        if not math.isfinite(sum(u_unsats)):
             self._refuse_inputs(sp, meas, dt, ff)
-            bad = np.flatnonzero(~np.isfinite(u_unsat))
-            if bad.size:            # the lowest such channel, checked in Pid's order
-                k = int(bad[0])
-                for name, value in (('d_term', d_term[k]), ('i_term', i_term[k]),
-                                    ('u_unsat', u_unsat[k])):
-                    if not math.isfinite(value):
-                        raise ValueError(
-                            f'PidBank.update: channel {k}: non-finite {name} = '
-                            f'{float(value)!r} (inputs too large for gains)')
-        self._i_term = i_term
-        self._d_meas = d_meas
-        self._prev_measurement = meas.copy()
+            for k, u_unsat in enumerate(u_unsats):
+                if not math.isfinite(u_unsat):   # the lowest such channel, in Pid's order
+                    for name, value in (('d_term', d_terms[k]), ('i_term', i_terms[k]),
+                                        ('u_unsat', u_unsat)):
+                        if not math.isfinite(value):
+                            raise ValueError(
+                                f'PidBank.update: channel {k}: non-finite {name} = '
+                                f'{float(value)!r} (inputs too large for gains)')
+        self._i_term = i_terms
+        self._d_meas = d_meases
+        self._prev_measurement = list(meas)
         self._has_previous = True
-        self._error, self._p_term, self._d_term = error, p_term, d_term
-        self._u_unsat, self._u = u_unsat, u
-        self._integrating = integrating
-        return u.copy()
+        self._error, self._p_term, self._d_term = errors, p_terms, d_terms
+        self._u_unsat, self._u = u_unsats, us
+        self._integrating = integ
+        return list(us)
 
     def _refuse_inputs(self, sp, meas, dt, ff):
         """Raise Pid's input refusal for the lowest channel with a bad input, if any."""
         dt_ok = _is_real(dt) and math.isfinite(dt)
-        bad = ~(np.isfinite(sp) & np.isfinite(meas))
-        if ff is not None:
-            bad |= ~np.isfinite(ff)
-        if dt_ok and dt >= 0.0 and not bad.any():
+        isfinite = math.isfinite
+        bad = [k for k in range(self._n)
+               if not (isfinite(sp[k]) and isfinite(meas[k]) and (ff is None or isfinite(ff[k])))]
+        if dt_ok and dt >= 0.0 and not bad:
             return
         # A bad dt makes channel 0 refuse, at its first bad input in Pid's order.
-        k = int(np.flatnonzero(bad)[0]) if dt_ok and dt >= 0.0 else 0
+        k = bad[0] if dt_ok and dt >= 0.0 else 0
         for name, value in (('setpoint', float(sp[k])), ('measurement', float(meas[k])),
                             ('dt', dt), ('u_ff', 0.0 if ff is None else float(ff[k]))):
             if not _is_real(value) or not math.isfinite(value):

@@ -94,6 +94,17 @@ def encode_packet(sequence: int, device_time: float, values: Sequence[float],
     return head + struct.pack(f'<{len(vals)}f', *vals)
 
 
+#: count -> the compiled struct of that many little-endian float32 values (filled on use)
+_VALUES: Dict[int, struct.Struct] = {}
+
+
+def _values_struct(count: int) -> struct.Struct:
+    packer = _VALUES.get(count)
+    if packer is None:
+        packer = _VALUES[count] = struct.Struct(f'<{count}f')
+    return packer
+
+
 def decode_packet(data: bytes) -> GloveSample:
     """Parse one datagram; raises :class:`PacketError` for anything malformed."""
     data = bytes(data)
@@ -115,12 +126,14 @@ def decode_packet(data: bytes) -> GloveSample:
                           f'{expected}')
     if not math.isfinite(device_time):
         raise PacketError(KIND_NON_FINITE, f'device time {device_time} is not finite')
-    values = struct.unpack_from(f'<{count}f', data, HEADER_SIZE)
-    for i, v in enumerate(values):
-        if not math.isfinite(v):
-            raise PacketError(KIND_NON_FINITE, f'channel {i} = {v} is not finite')
-    return GloveSample(sequence=sequence, device_time=device_time, unit=UNIT_NAMES[unit_code],
-                       values=tuple(values))
+    values = _values_struct(count).unpack_from(data, HEADER_SIZE)
+    # float32 values sum to far below the float64 limit, so the sum is finite iff every
+    # value is: one check, and the search for the culprit only when it fails.
+    if not math.isfinite(sum(values)):
+        for i, v in enumerate(values):
+            if not math.isfinite(v):
+                raise PacketError(KIND_NON_FINITE, f'channel {i} = {v} is not finite')
+    return GloveSample(sequence, device_time, UNIT_NAMES[unit_code], values)
 
 
 # -- calibration ----------------------------------------------------------------------------

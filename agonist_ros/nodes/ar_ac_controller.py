@@ -61,12 +61,14 @@ class ArAcControllerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('ar_ac_controller', **kwargs)
+        self._now = common.clock_seconds(self)   # node clock, s
         self._lock = threading.Lock()
         model, config = self._declare_parameters()
         self._ctl = ArAcController(model, config)
         self._model = model
         n, m = len(model.joints), len(model.actuators)
         self._index = {name: k for k, name in enumerate(model.joints)}
+        self._last_names = {'targets': (None, None), 'measurements': (None, None)}
         self._targets = np.array([s.target if s.target is not None
                                   else min(max(0.0, s.theta_min), s.theta_max)
                                   for s in model.specs])
@@ -220,7 +222,19 @@ class ArAcControllerNode(Node):
                                       f'so far)')
 
     def _parse(self, msg: JointState, kind: str):
-        names, pos = list(msg.name), list(msg.position)
+        """
+        Return ``(index, positions)`` of a valid message, else count, warn and return None.
+
+        ``index`` addresses the joint arrays (a slice when the message names every joint in
+        model order). The name list of the last valid message of each kind is kept with its
+        index: a message naming the same joints only needs its length and finiteness checked
+        (one sum; a sum that overflows on finite values takes the full path and passes).
+        """
+        names, pos = msg.name, msg.position
+        last_names, last_index = self._last_names[kind]
+        if names == last_names and len(pos) == len(names) and math.isfinite(sum(pos)):
+            return last_index, pos
+        names, pos = list(names), list(pos)
         reason = None
         if len(names) != len(pos):
             reason = f'{len(names)} names but {len(pos)} positions'
@@ -240,7 +254,11 @@ class ArAcControllerNode(Node):
             self._warn(kind, f'refused /joint_{"states" if kind == "measurements" else kind}: '
                        f'{reason}')
             return None
-        return [self._index[n] for n in names], np.array(pos, dtype=float)
+        index = [self._index[n] for n in names]
+        if index == list(range(len(self._index))):
+            index = slice(None)
+        self._last_names[kind] = (names, index)
+        return index, np.array(pos, dtype=float)
 
     def _on_target(self, msg: JointState) -> None:
         parsed = self._parse(msg, 'targets')
@@ -275,9 +293,6 @@ class ArAcControllerNode(Node):
             self._cycle()
 
     # -- the control cycle -------------------------------------------------------------------
-    def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
-
     def _cycle(self, measurement_stamp: Optional[float] = None) -> None:
         t = self._now()
         with self._lock:
@@ -299,7 +314,7 @@ class ArAcControllerNode(Node):
                 return
         msg = Float64MultiArray()
         msg.layout.dim = self._cmd_dim
-        msg.data = array.array('d', np.ascontiguousarray(r.pressures, dtype=float).tobytes())
+        msg.data = array.array('d', r.pressure_values)
         self._pub_cmd.publish(msg)
         if measurement_stamp is not None:
             self._latency.append(self._now() - measurement_stamp)
@@ -307,7 +322,7 @@ class ArAcControllerNode(Node):
         self._last_cycle = now
         self._counts['cycles'] += 1
         self._counts['stale_cycles'] += int(r.stale)
-        self._counts['saturated_cycles'] += int(bool(r.saturated.any()))
+        self._counts['saturated_cycles'] += r.any_saturated
         self._last_result = r
         if now - self._last_state >= self._state_period:
             self._last_state = now

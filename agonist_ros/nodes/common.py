@@ -11,6 +11,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -69,6 +70,24 @@ def multiarray(values: Sequence[float], label: str) -> Float64MultiArray:
     msg.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=len(values))]
     msg.data = [float(v) for v in values]
     return msg
+
+
+def clock_seconds(node) -> Callable[[], float]:
+    """
+    Return a function that reads ``node``'s clock in seconds, at a fraction of its cost.
+
+    The node clock is ROS time: the ``/clock`` topic's time with ``use_sim_time``, else the
+    system time. ``Clock.now()`` builds a ``Time`` through rcl on every call (some 10 us per
+    call in a running graph); this reads ``time.time()`` (the same system clock) unless ROS
+    time is active, checked on every call, so switching ``use_sim_time`` at run time works.
+    """
+    clock = node.get_clock()
+
+    def now() -> float:
+        if clock.ros_time_is_active:
+            return clock.now().nanoseconds * 1e-9
+        return time.time()
+    return now
 
 
 def key_values(pairs: Iterable) -> List[KeyValue]:

@@ -86,6 +86,7 @@ class SensorBridgeNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('sensor_bridge', **kwargs)
+        self._now = common.clock_seconds(self)   # node clock, s
         self._declare_parameters()
         self._backend: Optional[Backend] = None
         self._pub = None
@@ -240,9 +241,6 @@ class SensorBridgeNode(Node):
         return self._backend.hardware_id if self._backend is not None else ''
 
     # -- samples (receive thread) ------------------------------------------------------------
-    def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
-
     def _to_message(self, sample, receive_time: float) -> Optional[JointState]:
         try:
             angles = self._backend.to_angles(sample)

@@ -57,6 +57,7 @@ class ValveDriverNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('valve_driver', **kwargs)
+        self._now = common.clock_seconds(self)   # node clock, s
         self._lock = threading.Lock()
         self._declare_parameters()
         self._gate: Optional[SafetyGate] = None
@@ -252,9 +253,6 @@ class ValveDriverNode(Node):
         self._close('shutdown')
 
     # -- commands, timer ---------------------------------------------------------------------
-    def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
-
     def _on_command(self, msg: Float64MultiArray) -> None:
         gate = self._gate
         if gate is None or not self._active:

@@ -1,11 +1,12 @@
 """Raw regulator protocol: layout, codec, ValveBus and the regulator emulator (virtual CAN)."""
 
+import array
 import math
 import time
 import uuid
 
 from agonist_ros.devices.can_valves import (
-    BusHealth, COUNTS_MAX, KIND_DLC, KIND_ERROR_FRAME, KIND_ID_TYPE, KIND_REMOTE,
+    BusHealth, BYTE_ORDERS, COUNTS_MAX, KIND_DLC, KIND_ERROR_FRAME, KIND_ID_TYPE, KIND_REMOTE,
     KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout, ValveBus, ValveBusError)
 from agonist_ros.sim.emulators import RegulatorEmulator
 import can
@@ -184,6 +185,79 @@ def test_channel_map_places_actuators_in_wire_slots():
     assert codec.decode_command(frames[1]).channels == ((0, lsb),)
 
 
+def _reference_frames(layout, n, pressures, base_id):
+    """Encode the raw layout the plain way: numpy rint per actuator, to_bytes per slot."""
+    cpf = layout.channels_per_frame
+    scale = COUNTS_MAX / layout.full_scale_mpa
+    counts = np.minimum(np.rint(np.asarray(pressures, dtype=float) * scale), COUNTS_MAX)
+    slots = list(layout.channel_map) if layout.channel_map is not None else list(range(n))
+    n_frames = max(slots) // cpf + 1
+    wire = [0] * (n_frames * cpf)
+    for actuator, slot in enumerate(slots):
+        wire[slot] = int(counts[actuator])
+    return [(base_id + k, b''.join(c.to_bytes(2, layout.byte_order)
+                                   for c in wire[k * cpf:(k + 1) * cpf]), layout.is_extended_id)
+            for k in range(n_frames)]
+
+
+def _frames(msgs):
+    for msg in msgs:
+        assert type(msg.data) is bytearray and msg.dlc == len(msg.data)
+        assert not (msg.is_remote_frame or msg.is_error_frame or msg.is_fd)
+    return [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in msgs]
+
+
+@st.composite
+def _layout_and_pressures(draw):
+    n = draw(st.integers(1, 25))
+    cpf = draw(st.integers(1, 4))
+    full_scale = draw(st.sampled_from([FS, 0.5, 1.0, 0.3, 65535.0 / 1024]))
+    channel_map = None
+    if draw(st.booleans()):   # a permutation of wire slots, maybe with unused ones
+        channel_map = tuple(draw(st.permutations(range(n + draw(st.integers(0, 6)))))[:n])
+    layout = RawLayout(command_base_id=draw(st.sampled_from([0x0, 0x200, 0x1F0])),
+                       feedback_base_id=0x400, channels_per_frame=cpf,
+                       full_scale_mpa=full_scale, byte_order=draw(st.sampled_from(BYTE_ORDERS)),
+                       is_extended_id=draw(st.booleans()), channel_map=channel_map)
+    lsb = full_scale / COUNTS_MAX
+    # any value in range, and values on and next to the rounding boundaries (k + 0.5) LSB
+    count_value = st.builds(lambda k, f: min(full_scale, (k + f) * lsb),
+                            st.integers(0, COUNTS_MAX),
+                            st.sampled_from([0.0, 0.5, 0.5 - 1e-9, 0.5 + 1e-9, 1.5]))
+    value = st.one_of(st.floats(0.0, full_scale), count_value,
+                      st.sampled_from([0.0, -0.0, full_scale, full_scale / 2]))
+    return layout, n, draw(st.lists(value, min_size=n, max_size=n))
+
+
+@settings(max_examples=400, deadline=None)
+@given(_layout_and_pressures(), st.sampled_from(['list', 'tuple', 'ndarray', 'array']))
+def test_encoding_matches_a_reference_encoder(case, form):
+    layout, n, pressures = case
+    values = {'list': list, 'tuple': tuple, 'ndarray': np.array,
+              'array': lambda v: array.array('d', v)}[form](pressures)
+    codec = RawCodec(layout, n)
+    assert _frames(codec.encode_commands(values)) == _reference_frames(
+        layout, n, pressures, layout.command_base_id)
+    assert _frames(codec.encode_feedback(values)) == _reference_frames(
+        layout, n, pressures, layout.feedback_base_id)
+    counts = codec.to_counts(values)
+    assert type(counts) is np.ndarray and counts.dtype == np.int64 and counts.shape == (n,)
+    scale = COUNTS_MAX / layout.full_scale_mpa
+    expected = np.minimum(np.rint(np.asarray(pressures) * scale), COUNTS_MAX).astype(np.int64)
+    assert counts.tolist() == expected.tolist()
+
+
+def test_odd_inputs_encode_like_their_float_values():
+    codec = RawCodec(RawLayout(channel_map=(2, 0, 5)), 3)
+    lsb = FS / COUNTS_MAX
+    expected = _frames(codec.encode_commands([1.0 * lsb, 0.0, FS]))
+    for values in ([1.0 * lsb, 0, FS], [1.0 * lsb, False, FS], np.array([1.0 * lsb, 0.0, FS]),
+                   np.array([1.0 * lsb, 0.0, FS])[::1], np.array([[1.0 * lsb, 0.0, FS]])[0],
+                   [np.float64(lsb), 0.0, FS], (lsb, 0.0, FS)):
+        assert _frames(codec.encode_commands(values)) == expected
+    assert codec.to_counts([lsb, 0, FS]).tolist() == [1, 0, COUNTS_MAX]
+
+
 @pytest.mark.parametrize('value, words', [
     (math.nan, ['pressure[1]', 'nan', 'not finite']),
     (math.inf, ['pressure[1]', 'inf']),
@@ -202,6 +276,24 @@ def test_encode_refuses_values_the_gate_should_have_clamped(value, words):
 def test_encode_refuses_wrong_length():
     with pytest.raises(ValueError, match='expected 4 pressures'):
         RawCodec(RawLayout(), 4).encode_commands([0.0] * 3)
+
+
+@pytest.mark.parametrize('values, message', [
+    (array.array('d', [0.0, -1e-6, 0.0, 0.0]),
+     'pressure[1] = np.float64(-1e-06) MPa is outside [0, 0.2] MPa'),
+    (np.array([0.0, 0.0, math.nan, 0.0]), 'pressure[2] = nan is not finite'),
+    ((0.0, 0.0, 0.0, math.inf), 'pressure[3] = inf is not finite'),
+    ([1e308, 1e308, 0.0, 0.0], 'pressure[0] = np.float64(1e+308) MPa is outside'),
+    (np.zeros(5), 'expected 4 pressures, got shape (5,)'),
+    (array.array('d', [0.0] * 3), 'expected 4 pressures, got shape (3,)'),
+    ([[0.0] * 4], 'expected 4 pressures, got shape (1, 4)'),
+])
+def test_encode_error_messages_for_every_input_form(values, message):
+    codec = RawCodec(RawLayout(), 4)
+    for call in (codec.encode_commands, codec.encode_feedback, codec.to_counts):
+        with pytest.raises(ValueError) as err:
+            call(values)
+        assert message in str(err.value)
 
 
 def _fb(arbitration_id=0x280, data=bytes(8), **kwargs):

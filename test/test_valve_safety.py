@@ -1,5 +1,6 @@
 """SafetyGate: refusal, clamping, watchdog, stop/reset latch; output bounds as a property."""
 
+import array
 import math
 
 from agonist_ros.devices.valve_safety import GateState, SafetyGate
@@ -228,3 +229,98 @@ def test_output_always_finite_and_within_bounds(p_max, safe_frac, timeout, ops):
         assert (out >= 0.0).all() and (out <= p_max).all()
         if state is not GateState.ACTIVE:
             assert (out == gate.safe_pressure).all()
+
+
+def _reference_submit(values, n, p_max):
+    """Validate and clamp one command the numpy way: (accepted, reason, clamped, output)."""
+    try:
+        v = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        return False, f'command is not a list of numbers: {exc}', (), None
+    if v.ndim != 1 or v.shape[0] != n:
+        got = v.shape[0] if v.ndim == 1 else f'shape {v.shape}'
+        return False, f'expected {n} values, got {got}', (), None
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        more = f' (and {bad.size - 1} more)' if bad.size > 1 else ''
+        return False, f'value[{bad[0]}] = {v[bad[0]]} is not finite{more}', (), None
+    out = np.minimum(np.maximum(v, 0.0), p_max)
+    clamped = tuple(int(i) for i in np.flatnonzero(out != v))
+    if not clamped:
+        return True, 'ok', (), out
+    detail = ', '.join(f'[{i}]={v[i]:g}' for i in clamped)
+    return True, f'clamped {detail} into [0, {p_max}] MPa', clamped, out
+
+
+_number = st.one_of(
+    st.floats(-0.1, 0.3), st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, -0.0, P_MAX, math.nan, math.inf, -math.inf, 1e308, -1e308]),
+    st.integers(-2, 2), st.booleans())
+
+
+def _forms(values):
+    forms = [list(values), tuple(values), np.array(values, dtype=object)]
+    if all(isinstance(x, float) for x in values):
+        forms += [array.array('d', values), np.array(values)]
+    return forms
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 6), st.floats(0.001, P_MAX),
+       st.lists(st.tuples(st.integers(-1, 1), st.lists(_number, min_size=7, max_size=7),
+                          st.integers(0, 4)), min_size=1, max_size=10))
+def test_submit_matches_the_numpy_reference_for_every_input_form(n, p_max, commands):
+    gate = SafetyGate(n, p_max, safe_pressure=0.0, command_timeout=1e9)
+    accepted = refused = clamped_channels = 0
+    previous = np.zeros(n)
+    for t, (extra, numbers, form) in enumerate(commands):
+        values = _forms(numbers[:max(0, n + extra)])
+        values = values[form % len(values)]
+        ok, reason, clamped, expected = _reference_submit(values, n, p_max)
+        verdict = gate.submit(float(t), values)
+        assert (verdict.accepted, verdict.reason, verdict.clamped) == (ok, reason, clamped)
+        out, state = gate.output(float(t))
+        if ok:
+            accepted += 1
+            clamped_channels += len(clamped)
+            previous = np.minimum(np.maximum(expected, 0.0), p_max)
+            assert state is GateState.ACTIVE
+        else:
+            refused += 1
+        assert out.dtype == np.float64 and out.tobytes() == previous.tobytes()
+    counters = gate.counters
+    assert (counters.accepted, counters.refused, counters.clamped_channels) == (
+        accepted, refused, clamped_channels)
+
+
+def test_rclpy_array_command_is_accepted(gate):
+    verdict = gate.submit(0.0, array.array('d', [0.0, 0.05, 0.25, -0.01]))
+    assert verdict.accepted and verdict.clamped == (2, 3)
+    assert verdict.reason == 'clamped [2]=0.25, [3]=-0.01 into [0, 0.2] MPa'
+    out, _ = gate.output(0.0)
+    assert type(out) is np.ndarray and out.tolist() == [0.0, 0.05, P_MAX, 0.0]
+
+
+def test_finite_values_whose_sum_overflows_are_clamped_not_refused(gate):
+    verdict = gate.submit(0.0, [1e308, 1e308, 1e308, 0.1])
+    assert verdict.accepted and verdict.clamped == (0, 1, 2)
+    assert gate.output(0.0)[0].tolist() == [P_MAX, P_MAX, P_MAX, 0.1]
+    verdict = gate.submit(0.0, array.array('d', [1e308, -1e308, math.nan, math.inf]))
+    assert not verdict.accepted and verdict.reason == 'value[2] = nan is not finite (and 1 more)'
+
+
+def test_negative_zero_is_not_clamped_and_comes_out_as_zero():
+    gate = SafetyGate(2, P_MAX, safe_pressure=-0.0, command_timeout=TIMEOUT)
+    out, _ = gate.output(0.0)
+    assert not np.signbit(out).any()
+    verdict = gate.submit(0.0, [-0.0, 0.1])
+    assert verdict.accepted and verdict.reason == 'ok' and verdict.clamped == ()
+    out, _ = gate.output(0.0)
+    assert out.tolist() == [0.0, 0.1] and not np.signbit(out).any()
+
+
+def test_odd_number_types_keep_the_numpy_conversion(gate):
+    assert gate.submit(0.0, [True, False, np.float32(0.125), 0]).clamped == (0,)
+    assert gate.output(0.0)[0].tolist() == [P_MAX, 0.0, 0.125, 0.0]
+    assert gate.submit(0.0, ('0.1', '0.2', '0', '0.05')).accepted   # numpy parses strings
+    assert gate.output(0.0)[0].tolist() == [0.1, 0.2, 0.0, 0.05]

@@ -15,9 +15,12 @@ Nothing here clamps: encoding refuses values outside ``[0, full_scale_mpa]``. Cl
 watchdog belong to :mod:`agonist_ros.devices.valve_safety`, which runs before encoding.
 """
 
+import array
 from dataclasses import dataclass, field
 import enum
 import math
+from operator import itemgetter
+import struct
 import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -31,6 +34,8 @@ DEFAULT_FULL_SCALE_MPA = 0.2
 COUNTS_MAX = 0xFFFF
 #: Bytes per channel on the wire (unsigned 16 bit).
 BYTES_PER_CHANNEL = 2
+#: struct code of one channel (BYTES_PER_CHANNEL bytes, unsigned, 0..COUNTS_MAX).
+_COUNT_CODE = 'H'
 #: Classic CAN carries 8 data bytes, so at most four 16-bit channels fit in one frame.
 MAX_CHANNELS_PER_FRAME = 4
 STANDARD_ID_MAX = 0x7FF
@@ -225,6 +230,20 @@ class RawCodec:
         for actuator, slot in enumerate(self._slots):
             self._frame_channels[slot // cpf].append((slot % cpf, actuator))
         self._scale = COUNTS_MAX / layout.full_scale_mpa
+        # Encoding without numpy: the counts of all frames, wire slot by wire slot, are picked
+        # from [count of actuator 0, ..., count of actuator n-1, 0] (index n = an unmapped
+        # slot, 0 counts) and packed at once; frame k is bytes [k*bpf, (k+1)*bpf).
+        n_wire = self.n_frames * cpf
+        wire = [self.n_channels] * n_wire
+        for actuator, slot in enumerate(self._slots):
+            wire[slot] = actuator
+        if n_wire > 1:
+            self._pick_wire: Callable[[List[int]], Tuple[int, ...]] = itemgetter(*wire)
+        else:   # itemgetter of one index returns the item, not a 1-tuple
+            self._pick_wire = lambda counts: (counts[wire[0]],)
+        order = '<' if layout.byte_order == 'little' else '>'
+        self._pack = struct.Struct(order + _COUNT_CODE * n_wire).pack
+        self._bytes_per_frame = layout.bytes_per_frame
 
     # -- ids ---------------------------------------------------------------------------------
     def command_id(self, frame_index: int) -> int:
@@ -240,6 +259,35 @@ class RawCodec:
     # -- values <-> counts -------------------------------------------------------------------
     def to_counts(self, pressures: Sequence[float]) -> np.ndarray:
         """Validate ``pressures`` (MPa, one per actuator) and quantise them to counts."""
+        return np.array(self._counts(pressures), dtype=np.int64)
+
+    def _counts(self, pressures: Sequence[float]) -> List[int]:
+        # Fast path without numpy for 1-D float64 arrays, array('d') and lists/tuples of
+        # floats; anything else, and any value that fails validation, goes through
+        # _counts_numpy (which raises the error).
+        kind = type(pressures)
+        p: Optional[Sequence[float]] = None
+        if kind is np.ndarray:
+            if pressures.ndim == 1 and pressures.dtype == np.float64:
+                p = pressures.tolist()
+        elif kind is list or kind is tuple:
+            if set(map(type, pressures)) == {float}:
+                p = pressures
+        elif kind is array.array and pressures.typecode == 'd':
+            p = pressures.tolist()
+        if p is None or len(p) != self.n_channels or not math.isfinite(sum(p)):
+            return self._counts_numpy(pressures).tolist()
+        hi = max(p)
+        if min(p) < 0.0 or hi > self.layout.full_scale_mpa:
+            return self._counts_numpy(pressures).tolist()
+        # round() is half-to-even like np.rint; x * scale is the same IEEE product. The
+        # largest value gives the largest count, so the cap is needed only if that one is over.
+        scale = self._scale
+        if round(hi * scale) > COUNTS_MAX:
+            return [min(round(x * scale), COUNTS_MAX) for x in p]
+        return [round(x * scale) for x in p]
+
+    def _counts_numpy(self, pressures: Sequence[float]) -> np.ndarray:
         p = np.asarray(pressures, dtype=float)
         if p.shape != (self.n_channels,):
             raise ValueError(f'expected {self.n_channels} pressures, got shape {p.shape}')
@@ -258,18 +306,14 @@ class RawCodec:
 
     # -- encode ------------------------------------------------------------------------------
     def _encode(self, pressures: Sequence[float], base_id: int) -> List[can.Message]:
-        counts = self.to_counts(pressures)
-        cpf = self.layout.channels_per_frame
-        order = self.layout.byte_order
-        frames = []
-        for k in range(self.n_frames):
-            slots = [0] * cpf  # unmapped slots carry 0 counts (vent)
-            for pos, actuator in self._frame_channels[k]:
-                slots[pos] = int(counts[actuator])
-            data = b''.join(c.to_bytes(BYTES_PER_CHANNEL, order) for c in slots)
-            frames.append(can.Message(arbitration_id=base_id + k, data=data,
-                                      is_extended_id=self.layout.is_extended_id))
-        return frames
+        counts = self._counts(pressures)
+        counts.append(0)  # unmapped slots carry 0 counts (vent)
+        data = self._pack(*self._pick_wire(counts))
+        bpf = self._bytes_per_frame
+        extended = self.layout.is_extended_id
+        return [can.Message(arbitration_id=base_id + k, data=data[k * bpf:(k + 1) * bpf],
+                            is_extended_id=extended)
+                for k in range(self.n_frames)]
 
     def encode_commands(self, pressures: Sequence[float]) -> List[can.Message]:
         """Setpoints (MPa per actuator) -> one command frame per frame index, in order."""

@@ -9,11 +9,12 @@ passed in (``now``, seconds of the caller's clock), so tests need no sleeps and
 ``[0, p_max]``.
 """
 
+import array
 from dataclasses import dataclass
 import enum
 import math
 import threading
-from typing import Any, Sequence, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 from agonist_ros.devices.can_valves import DEFAULT_FULL_SCALE_MPA
 import numpy as np
@@ -58,6 +59,44 @@ def _finite_number(name: str, value: Any) -> float:
     return float(value)
 
 
+_PLAIN_NUMBER_TYPES = frozenset((float, int))
+
+
+def _plain_floats(values: Any) -> Optional[List[float]]:
+    """
+    Return ``values`` as a new list of Python floats, or None if it needs the numpy path.
+
+    Handles what rclpy delivers (``array.array('d')``), 1-D float64 arrays and lists/tuples
+    of plain floats and ints (bools and other scalar types take the numpy path), giving the
+    same numbers as ``np.asarray(values, dtype=float)``.
+    """
+    kind = type(values)
+    if kind is array.array:
+        return values.tolist() if values.typecode == 'd' else None
+    if kind is list or kind is tuple:
+        types = set(map(type, values))
+        if types == {float}:
+            return list(values)
+        if types <= _PLAIN_NUMBER_TYPES:
+            try:
+                return [float(x) for x in values]
+            except OverflowError:   # an int beyond float range: let numpy raise as before
+                return None
+        return None
+    if kind is np.ndarray and values.ndim == 1 and values.dtype == np.float64:
+        return values.tolist()
+    return None
+
+
+def _guard(x: float, safe: float, p_max: float) -> float:
+    # Output guard for a value outside [0, p_max]: non-finite -> safe, then clamp (as
+    # np.minimum(np.maximum(x, 0.0), p_max), which also turns -0.0 into 0.0).
+    if not math.isfinite(x):
+        x = safe
+    x = x if x > 0.0 else 0.0
+    return x if x < p_max else p_max
+
+
 class SafetyGate:
     """
     Validate, clamp and watchdog pressure commands for ``n_channels`` valves.
@@ -94,8 +133,9 @@ class SafetyGate:
         self.command_timeout = command_timeout
         self.full_scale = full_scale
         self._lock = threading.Lock()
-        self._safe = np.full(self.n_channels, safe_pressure)
-        self._command = self._safe.copy()
+        # Commands are kept as tuples of Python floats (immutable: never aliased or copied).
+        self._safe: Tuple[float, ...] = (safe_pressure,) * self.n_channels
+        self._command = self._safe
         self._state = GateState.WAITING
         self._reason = 'no command received yet'
         self._t_last: float = math.nan
@@ -118,23 +158,35 @@ class SafetyGate:
         self._update(now)
         if self._state is GateState.STOPPED:
             return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
-        try:
-            v = np.asarray(values, dtype=float)
-        except (TypeError, ValueError) as exc:
-            return self._refuse(f'command is not a list of numbers: {exc}')
-        if v.ndim != 1 or v.shape[0] != self.n_channels:
-            got = v.shape[0] if v.ndim == 1 else f'shape {v.shape}'
-            return self._refuse(f'expected {self.n_channels} values, got {got}')
-        finite = np.isfinite(v)
-        if not finite.all():
-            bad = np.flatnonzero(~finite)
-            i = int(bad[0])
-            more = f' (and {bad.size - 1} more)' if bad.size > 1 else ''
-            return self._refuse(f'value[{i}] = {v[i]} is not finite{more}')
-        clamped_v = np.minimum(np.maximum(v, 0.0), self.p_max)   # a new array: never aliases
-        changed = clamped_v != v
-        clamped = tuple(int(i) for i in np.flatnonzero(changed)) if changed.any() else ()
-        self._command = clamped_v
+        v = _plain_floats(values)
+        if v is None:
+            try:
+                a = np.asarray(values, dtype=float)
+            except (TypeError, ValueError) as exc:
+                return self._refuse(f'command is not a list of numbers: {exc}')
+            if a.ndim != 1 or a.shape[0] != self.n_channels:
+                got = a.shape[0] if a.ndim == 1 else f'shape {a.shape}'
+                return self._refuse(f'expected {self.n_channels} values, got {got}')
+            v = a.tolist()
+        elif len(v) != self.n_channels:
+            return self._refuse(f'expected {self.n_channels} values, got {len(v)}')
+        if not math.isfinite(sum(v)):
+            # NaN/Inf somewhere, or only a sum of large finite values that overflowed
+            bad = [i for i, x in enumerate(v) if not math.isfinite(x)]
+            if bad:
+                i = bad[0]
+                more = f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''
+                return self._refuse(f'value[{i}] = {v[i]} is not finite{more}')
+        p_max = self.p_max
+        clamped: Tuple[int, ...] = ()
+        lo, hi = min(v), max(v)
+        if lo >= 0.0 and hi <= p_max:
+            command = tuple(v)   # may hold -0.0: output() returns it as 0.0
+        else:
+            if lo < 0.0 or hi > p_max:
+                clamped = tuple(i for i, x in enumerate(v) if x < 0.0 or x > p_max)
+            command = tuple(p_max if x > p_max else (x if x > 0.0 else 0.0) for x in v)
+        self._command = command
         self._t_last = now
         self._accepted += 1
         if self._state is not GateState.ACTIVE:
@@ -158,7 +210,7 @@ class SafetyGate:
         self._state = GateState.STOPPED
         self._stop_reason = str(reason) or 'stop requested'
         self._reason = f'stopped: {self._stop_reason}'
-        self._command = self._safe.copy()
+        self._command = self._safe
 
     def reset(self) -> None:
         """Release a stop (or a watchdog latch): back to WAITING until a new valid command."""
@@ -169,7 +221,7 @@ class SafetyGate:
         self._state = GateState.WAITING
         self._reason = 'reset; waiting for a command'
         self._stop_reason = ''
-        self._command = self._safe.copy()
+        self._command = self._safe
         self._t_last = math.nan
 
     # -- output ------------------------------------------------------------------------------
@@ -179,12 +231,12 @@ class SafetyGate:
         with self._lock:
             self._update(now)
             state = self._state
-            out = (self._command if state is GateState.ACTIVE else self._safe).copy()
-        # Belt and braces: never let anything outside [0, p_max] through.
-        finite = np.isfinite(out)
-        if not finite.all():
-            out[~finite] = self.safe_pressure
-        np.minimum(np.maximum(out, 0.0, out=out), self.p_max, out=out)
+            values = self._command if state is GateState.ACTIVE else self._safe
+        # Belt and braces: never let anything outside [0, p_max] through (non-finite -> safe
+        # pressure, then clamped); ``+ 0.0`` turns -0.0 into 0.0.
+        p_max, safe = self.p_max, self.safe_pressure
+        out = np.array([x + 0.0 if 0.0 <= x <= p_max else _guard(x, safe, p_max)
+                        for x in values])
         return out, state
 
     @property
@@ -233,4 +285,4 @@ class SafetyGate:
             self._trips += 1
             self._reason = (f'watchdog: no valid command for {elapsed:.3f} s '
                             f'(timeout {self.command_timeout} s)')
-            self._command = self._safe.copy()
+            self._command = self._safe

@@ -324,3 +324,13 @@ def test_odd_number_types_keep_the_numpy_conversion(gate):
     assert gate.output(0.0)[0].tolist() == [P_MAX, 0.0, 0.125, 0.0]
     assert gate.submit(0.0, ('0.1', '0.2', '0', '0.05')).accepted   # numpy parses strings
     assert gate.output(0.0)[0].tolist() == [0.1, 0.2, 0.0, 0.05]
+
+
+def test_output_values_is_output_as_a_tuple(gate):
+    gate.submit(0.0, [0.1, -0.0, 0.3, 0.05])
+    values, state = gate.output_values(0.0)
+    out, state_array = gate.output(0.0)
+    assert type(values) is tuple and all(type(v) is float for v in values)
+    assert list(values) == out.tolist() == [0.1, 0.0, P_MAX, 0.05]
+    assert state is state_array is GateState.ACTIVE
+    assert gate.output_values(10.0)[0] == (0.0,) * 4      # watchdog: the safe pressure

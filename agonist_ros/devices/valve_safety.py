@@ -227,6 +227,11 @@ class SafetyGate:
     # -- output ------------------------------------------------------------------------------
     def output(self, now: float) -> Tuple[np.ndarray, GateState]:
         """Pressures to apply at time ``now`` (a fresh array, finite, in [0, p_max])."""
+        values, state = self.output_values(now)
+        return np.array(values), state
+
+    def output_values(self, now: float) -> Tuple[Tuple[float, ...], GateState]:
+        """Do :meth:`output`, with the pressures as a tuple of floats (no array built)."""
         now = _finite_number('now', now)
         with self._lock:
             self._update(now)
@@ -235,9 +240,8 @@ class SafetyGate:
         # Belt and braces: never let anything outside [0, p_max] through (non-finite -> safe
         # pressure, then clamped); ``+ 0.0`` turns -0.0 into 0.0.
         p_max, safe = self.p_max, self.safe_pressure
-        out = np.array([x + 0.0 if 0.0 <= x <= p_max else _guard(x, safe, p_max)
-                        for x in values])
-        return out, state
+        return tuple([x + 0.0 if 0.0 <= x <= p_max else _guard(x, safe, p_max)
+                      for x in values]), state
 
     @property
     def state(self) -> GateState:

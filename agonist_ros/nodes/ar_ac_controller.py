@@ -51,6 +51,15 @@ ANGLE_LIMIT = 2.0 * math.pi
 WARN_PERIOD = 2.0   # s between repeated warnings of one kind
 
 
+def _put(values: list, index, new) -> None:
+    """Write ``new`` into ``values`` at ``index`` (a slice or a list of positions)."""
+    if type(index) is slice:
+        values[index] = new
+    else:
+        for k, v in zip(index, new):
+            values[k] = v
+
+
 def _stamp(msg_stamp) -> Optional[float]:
     t = msg_stamp.sec + msg_stamp.nanosec * 1e-9
     return t if t > 0.0 else None
@@ -69,12 +78,12 @@ class ArAcControllerNode(Node):
         n, m = len(model.joints), len(model.actuators)
         self._index = {name: k for k, name in enumerate(model.joints)}
         self._last_names = {'targets': (None, None), 'measurements': (None, None)}
-        self._targets = np.array([s.target if s.target is not None
-                                  else min(max(0.0, s.theta_min), s.theta_max)
-                                  for s in model.specs])
+        # Joint-order state as lists of floats (the core takes lists without conversion).
+        self._targets = [float(s.target) if s.target is not None
+                         else min(max(0.0, s.theta_min), s.theta_max) for s in model.specs]
         self._have_target = any(s.target is not None for s in model.specs)
-        self._measured = np.full(n, np.nan)
-        self._measured_stamp = np.full(n, -math.inf)
+        self._measured = [math.nan] * n
+        self._measured_stamp = [-math.inf] * n
         self._counts: Dict[str, int] = dict.fromkeys((
             'cycles', 'measurements', 'targets', 'refused_measurements', 'refused_targets',
             'stale_cycles', 'saturated_cycles', 'core_errors'), 0)
@@ -258,7 +267,7 @@ class ArAcControllerNode(Node):
         if index == list(range(len(self._index))):
             index = slice(None)
         self._last_names[kind] = (names, index)
-        return index, np.array(pos, dtype=float)
+        return index, [float(v) for v in pos]
 
     def _on_target(self, msg: JointState) -> None:
         parsed = self._parse(msg, 'targets')
@@ -266,7 +275,7 @@ class ArAcControllerNode(Node):
             return
         idx, pos = parsed
         with self._lock:
-            self._targets[idx] = pos
+            _put(self._targets, idx, pos)
             self._have_target = True
         self._counts['targets'] += 1
         if self._ctl.config.mode == 'feedforward':
@@ -281,10 +290,10 @@ class ArAcControllerNode(Node):
         if stamp is None:
             stamp = self._now()
         with self._lock:
-            self._measured[idx] = pos
-            self._measured_stamp[idx] = stamp
+            _put(self._measured, idx, pos)
+            _put(self._measured_stamp, idx, [stamp] * len(pos))
             if not self._measured_complete:
-                self._measured_complete = bool(np.isfinite(self._measured).all())
+                self._measured_complete = math.isfinite(sum(self._measured))
         self._counts['measurements'] += 1
         self._cycle(measurement_stamp=stamp)
 
@@ -299,12 +308,12 @@ class ArAcControllerNode(Node):
             if not self._have_target:
                 targets = None
             else:
-                targets = self._targets.copy()
+                targets = list(self._targets)
             measured = None
             stamp = None
             if self._measured_complete:
-                measured = self._measured.copy()
-                stamp = float(self._measured_stamp.min())
+                measured = list(self._measured)
+                stamp = min(self._measured_stamp)
             try:
                 r = self._ctl.step(t, targets, measured, stamp)
             except ValueError as exc:

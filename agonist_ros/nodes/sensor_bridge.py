@@ -30,7 +30,6 @@ from typing import Any, Callable, Dict, Optional
 from agonist_ros.devices.glove_stream import (
     ChannelMap, GloveReceiver, JumpGuard, MappingError, SensorBackend)
 from agonist_ros.nodes import common
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import rclpy
@@ -76,11 +75,6 @@ BACKENDS: Dict[str, tuple] = {
 }
 
 
-def _stamp(seconds: float) -> Time:
-    ns = int(round(seconds * 1e9))
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-
-
 class SensorBridgeNode(Node):
     """The sensor bridge lifecycle node (see the module docstring)."""
 
@@ -95,6 +89,7 @@ class SensorBridgeNode(Node):
         self._stale_timer = None
         self._guard: Optional[JumpGuard] = None
         self._handoff = deque(maxlen=64)
+        self._msg = JointState()        # the receive thread's reused message
         self._handoff_gc = None
         self._stale = False
         self._t_activated = 0.0
@@ -182,6 +177,7 @@ class SensorBridgeNode(Node):
             self._handoff_gc = self.create_guard_condition(self._drain)
             self._backend.device.start(self._on_sample_handoff)
         else:
+            self._msg = JointState(name=self._joints)
             self._backend.device.start(self._on_sample)
         return super().on_activate(state)
 
@@ -241,7 +237,9 @@ class SensorBridgeNode(Node):
         return self._backend.hardware_id if self._backend is not None else ''
 
     # -- samples (receive thread) ------------------------------------------------------------
-    def _to_message(self, sample, receive_time: float) -> Optional[JointState]:
+    def _to_message(self, sample, receive_time: float,
+                    msg: Optional[JointState] = None) -> Optional[JointState]:
+        """Map, guard and stamp one sample into ``msg`` (a new one if None); None if dropped."""
         try:
             angles = self._backend.to_angles(sample)
         except MappingError as exc:
@@ -259,14 +257,18 @@ class SensorBridgeNode(Node):
         device_time = getattr(sample, 'device_time', None)
         if device_time is not None:
             self._offsets.append(receive_time - device_time)
-        msg = JointState()
-        msg.header.stamp = _stamp(receive_time)
-        msg.name = self._joints
+        if msg is None:
+            msg = JointState(name=self._joints)
+        ns = int(round(receive_time * 1e9))
+        stamp = msg.header.stamp
+        stamp.sec, stamp.nanosec = divmod(ns, 1_000_000_000)
         msg.position = angles if isinstance(angles, list) else angles.tolist()
         return msg
 
     def _on_sample(self, sample, receive_time: float) -> None:
-        msg = self._to_message(sample, receive_time)
+        # One message, reused: publish() has serialised it when it returns, and only the
+        # receive thread calls this.
+        msg = self._to_message(sample, receive_time, self._msg)
         pub = self._pub
         if msg is not None and pub is not None:
             pub.publish(msg)

@@ -21,7 +21,7 @@ setpoints stay fed), runs the watchdog whether or not commands arrive, publishes
 import math
 import sys
 import threading
-from typing import Dict, Optional
+from typing import Dict, Optional, Sequence
 
 from agonist_ros.devices.can_valves import (
     BusHealth, DEFAULT_FULL_SCALE_MPA, RawLayout, ValveBus, ValveBusError)
@@ -69,7 +69,7 @@ class ValveDriverNode(Node):
         self._timer = None
         self._diag_timer = None
         self._pub_diag = None
-        self._applied: Optional[np.ndarray] = None
+        self._applied: Optional[Sequence[float]] = None   # MPa per actuator, as sent
         self._last_state: Optional[GateState] = None
         self._last_health: Optional[BusHealth] = None
         self._last_bus_error = ''
@@ -289,7 +289,7 @@ class ValveDriverNode(Node):
             gate, valves = self._gate, self._valves
         if gate is None or valves is None:
             return None
-        out, state = gate.output(self._now() if now is None else now)
+        out, state = gate.output_values(self._now() if now is None else now)
         ok = valves.send(out)
         with self._lock:
             self._applied = out

@@ -550,3 +550,14 @@ def test_hand_sized_layout_end_to_end():
         assert wait_until(lambda: valves.status().feedback_frames >= 7)
         np.testing.assert_allclose(valves.latest_feedback().pressures, target[::-1],
                                    atol=FS / COUNTS_MAX)
+
+
+def test_iter_commands_gives_the_encoded_frames_and_refuses_before_the_first():
+    codec = RawCodec(RawLayout(), 25)
+    values = [k / 200.0 for k in range(25)]
+    lazy = list(codec.iter_commands(values))
+    eager = codec.encode_commands(values)
+    assert [(f.arbitration_id, bytes(f.data)) for f in lazy] == \
+        [(f.arbitration_id, bytes(f.data)) for f in eager]
+    with pytest.raises(ValueError, match='not finite'):
+        codec.iter_commands(values[:-1] + [math.nan])    # raises in the call, not on next()

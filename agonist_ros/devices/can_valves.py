@@ -23,7 +23,7 @@ from operator import itemgetter
 import struct
 import threading
 import time
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import can
 import numpy as np
@@ -306,18 +306,31 @@ class RawCodec:
 
     # -- encode ------------------------------------------------------------------------------
     def _encode(self, pressures: Sequence[float], base_id: int) -> List[can.Message]:
+        return list(self._frames(pressures, base_id))
+
+    def _frames(self, pressures: Sequence[float], base_id: int) -> Iterator[can.Message]:
+        """Validate and pack now (raising before any frame exists), build the frames lazily."""
         counts = self._counts(pressures)
         counts.append(0)  # unmapped slots carry 0 counts (vent)
         data = self._pack(*self._pick_wire(counts))
         bpf = self._bytes_per_frame
         extended = self.layout.is_extended_id
-        return [can.Message(arbitration_id=base_id + k, data=data[k * bpf:(k + 1) * bpf],
+        return (can.Message(arbitration_id=base_id + k, data=data[k * bpf:(k + 1) * bpf],
                             is_extended_id=extended)
-                for k in range(self.n_frames)]
+                for k in range(self.n_frames))
 
     def encode_commands(self, pressures: Sequence[float]) -> List[can.Message]:
         """Setpoints (MPa per actuator) -> one command frame per frame index, in order."""
         return self._encode(pressures, self.layout.command_base_id)
+
+    def iter_commands(self, pressures: Sequence[float]) -> Iterator[can.Message]:
+        """
+        Do :meth:`encode_commands`, each frame built when the iterator reaches it.
+
+        Validation and quantisation happen in this call (a bad value raises before any frame
+        exists); a sender can put frame 0 on the bus before frames 1.. are built.
+        """
+        return self._frames(pressures, self.layout.command_base_id)
 
     def encode_feedback(self, pressures: Sequence[float]) -> List[can.Message]:
         """Measured pressures -> feedback frames (the regulator side; emulators use it)."""
@@ -565,7 +578,7 @@ class ValveBus:
         without sending when the bus is CLOSED or in ERROR, and False (health -> ERROR, reason
         in :meth:`status`) when python-can raises ``CanError`` / ``CanOperationError``.
         """
-        frames = self.codec.encode_commands(pressures)
+        frames = self.codec.iter_commands(pressures)   # raises here if it cannot encode
         with self._io_lock:
             bus = self._bus
             with self._lock:
@@ -582,7 +595,7 @@ class ValveBus:
                                     f'{type(exc).__name__}: {exc}')
                     return False
             with self._lock:
-                self._frames_sent += len(frames)
+                self._frames_sent += self.codec.n_frames
             return True
 
     # -- recovery ----------------------------------------------------------------------------

@@ -93,7 +93,8 @@ class ArAcControllerNode(Node):
         self._latency = deque(maxlen=500)   # s, measurement stamp -> command published
         self._n_act = m
         self._measured_complete = False   # every joint measured once (then always finite)
-        self._cmd_dim = [MultiArrayDimension(label='actuators', size=m, stride=m)]
+        self._cmd_msg = Float64MultiArray()
+        self._cmd_msg.layout.dim = [MultiArrayDimension(label='actuators', size=m, stride=m)]
         f = len(STATE_FIELDS)
         self._state_dim = [MultiArrayDimension(label='joints', size=n, stride=n * f),
                            MultiArrayDimension(label=','.join(STATE_FIELDS), size=f, stride=f)]
@@ -321,8 +322,7 @@ class ArAcControllerNode(Node):
                 self.get_logger().error(f'control cycle refused: {exc}',
                                         throttle_duration_sec=WARN_PERIOD)
                 return
-        msg = Float64MultiArray()
-        msg.layout.dim = self._cmd_dim
+        msg = self._cmd_msg   # reused: publish() has serialised it when it returns
         msg.data = array.array('d', r.pressure_values)
         self._pub_cmd.publish(msg)
         if measurement_stamp is not None:

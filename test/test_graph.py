@@ -305,6 +305,11 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
     assert wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, 25.0), procs.logs()
     # feedforward for -30 deg at Ac 0.15: Ar = 1/3 -> Pf = 0.1, Pe = 0.05 (eq. 3-5)
     feedforward = [0.1, 0.05]
+    # The observer's /pressure_commands subscription may match the controller's publisher
+    # later than the plant settles: wait until commands flow to it, so the timing below
+    # measures the controller, not discovery.
+    assert wait_for(lambda: len(since(obs.commands, time.monotonic() - 0.5)) >= 20, 10.0), \
+        f'{len(obs.commands)} commands seen by the observer'
     recent = [v for t, v in obs.commands[-20:]]
     assert all(v != pytest.approx(feedforward, abs=1e-3) for v in recent)  # PID at work
     t_freeze = time.monotonic()

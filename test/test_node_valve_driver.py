@@ -203,6 +203,30 @@ def test_a_command_is_sent_at_once_not_at_the_next_tick(rig):
     assert delays[-1] < 0.1, delays
 
 
+def test_resends_only_when_commands_do_not_feed_the_regulators(rig):
+    """Commands faster than rate_hz: one frame set per command; then resends at rate_hz."""
+    period = 0.05
+    r = rig(**{'rate_hz': 1.0 / period, 'command_timeout': 5.0})
+    values = [0.1] * N
+    t0 = time.monotonic()
+    for _ in range(200):                       # 200 Hz for about 1 s
+        r.send(values)
+        time.sleep(0.005)
+    t1 = time.monotonic()
+    assert r.wait_for(values)
+    time.sleep(0.6)                            # no commands: the timer alone
+    t2 = time.monotonic()
+    frames = [t for t, k, v in r.recorder.snapshot(t0) if k == 0]
+    during = [t for t in frames if t < t1 + 0.01]
+    # 200 commands, plus a resend wherever this thread paused for half a period (a few at
+    # most on a loaded machine); the unconditional resend added one per period (20 here).
+    assert len(during) <= 205, len(during)
+    after = [t for t in frames if t1 + 0.1 <= t < t2]
+    gaps = [b - a for a, b in zip(after, after[1:])]
+    assert 8 <= len(after) <= 12, after        # 0.5 s at 20 Hz
+    assert max(gaps) < 1.5 * period + 0.02, gaps
+
+
 @pytest.mark.parametrize('bad', [
     [math.nan] + [0.1] * (N - 1),
     [0.1] * (N - 1) + [math.inf],

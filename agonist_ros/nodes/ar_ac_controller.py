@@ -9,7 +9,9 @@ Topics: subscribes ``/joint_states`` (best effort) and ``/joint_targets``; publi
 ``/pressure_commands``, ``~/state`` (see :data:`STATE_FIELDS`) and ``/diagnostics``.
 A control cycle runs on every valid measurement (lowest latency) and, as a fallback, from a
 timer at ``rate_hz`` whenever no measurement-driven cycle ran within the last period, so
-feedforward also runs with no sensor at all.
+feedforward also runs with no sensor at all. Every cycle that is not the timer's restarts
+the timer, so while measurements come faster than ``rate_hz`` it does not fire at all (no
+idle wake-ups competing with the measurement callbacks).
 
 Latency: a cycle publishes ``/pressure_commands`` first, from preallocated layouts with the
 data as ``array.array`` (no per-element conversion); ``~/state`` follows, at most at
@@ -112,7 +114,7 @@ class ArAcControllerNode(Node):
         self.create_subscription(JointState, '/joint_targets', self._on_target,
                                  common.COMMAND_QOS)
         self._period = 1.0 / self.get_parameter('rate_hz').value
-        self.create_timer(self._period, self._on_timer)
+        self._fallback_timer = self.create_timer(self._period, self._on_timer)
         self.create_timer(1.0, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -300,10 +302,10 @@ class ArAcControllerNode(Node):
 
     def _on_timer(self) -> None:
         if time.monotonic() - self._last_cycle >= 0.9 * self._period:
-            self._cycle()
+            self._cycle(from_timer=True)
 
     # -- the control cycle -------------------------------------------------------------------
-    def _cycle(self, measurement_stamp: Optional[float] = None) -> None:
+    def _cycle(self, measurement_stamp: Optional[float] = None, from_timer: bool = False) -> None:
         t = self._now()
         with self._lock:
             if not self._have_target:
@@ -325,6 +327,8 @@ class ArAcControllerNode(Node):
         msg = self._cmd_msg   # reused: publish() has serialised it when it returns
         msg.data = array.array('d', r.pressure_values)
         self._pub_cmd.publish(msg)
+        if not from_timer:
+            self._fallback_timer.reset()   # the fallback waits a full period from here
         if measurement_stamp is not None:
             self._latency.append(self._now() - measurement_stamp)
         now = time.monotonic()

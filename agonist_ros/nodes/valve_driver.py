@@ -13,9 +13,11 @@ Lifecycle: ``on_configure`` opens the bus (FAILURE with the reason if it cannot)
 With ``autostart`` (default) the node configures and activates itself.
 
 Latency: a valid command is sent on the bus at once, in its subscription callback; the timer
-at ``rate_hz`` only resends the gate's current output (regulators that expect cyclic
-setpoints stay fed), runs the watchdog whether or not commands arrive, publishes
-``/pressure_states`` and drives the bus reconnect with backoff.
+at ``rate_hz`` resends the gate's current output (regulators that expect cyclic setpoints
+stay fed) unless a frame set went out less than half a period before (commands faster than
+``rate_hz`` feed the regulators themselves, so a frame set still goes out at least every 1.5
+periods), runs the watchdog whether or not commands arrive (a watchdog or stop change is
+sent at once), publishes ``/pressure_states`` and drives the bus reconnect with backoff.
 """
 
 import math
@@ -71,6 +73,8 @@ class ValveDriverNode(Node):
         self._pub_diag = None
         self._applied: Optional[Sequence[float]] = None   # MPa per actuator, as sent
         self._last_state: Optional[GateState] = None
+        self._period = 0.01              # s, 1 / rate_hz (set at activation)
+        self._last_sent = -math.inf      # node time of the last frame set _send put out
         self._last_health: Optional[BusHealth] = None
         self._last_bus_error = ''
         self._counts: Dict[str, int] = dict.fromkeys(
@@ -174,8 +178,8 @@ class ValveDriverNode(Node):
         self._active = True
         self._sub = self.create_subscription(Float64MultiArray, '/pressure_commands',
                                              self._on_command, common.COMMAND_QOS)
-        self._timer = self.create_timer(1.0 / self.get_parameter('rate_hz').value,
-                                        self._on_tick)
+        self._period = 1.0 / self.get_parameter('rate_hz').value
+        self._timer = self.create_timer(self._period, self._on_tick)
         self._send()   # the safe output (or the latch) at once
         return super().on_activate(state)
 
@@ -277,7 +281,14 @@ class ValveDriverNode(Node):
         now = self._now()
         if valves.health is BusHealth.ERROR and valves.maybe_reconnect(now):
             self.get_logger().info(f'CAN bus back after: {self._last_bus_error}')
-        state = self._send(now)
+        gate = self._gate
+        if gate is not None and now - self._last_sent < 0.5 * self._period:
+            # A command went out just now: only the watchdog's view, sent if it changed.
+            state = gate.output_values(now)[1]
+            if state is not self._last_state:
+                state = self._send(now)
+        else:
+            state = self._send(now)
         if state is not self._last_state:
             if state is GateState.WATCHDOG:
                 self.get_logger().warning(f'{self._gate.reason}: valves at the safe pressure')
@@ -289,8 +300,11 @@ class ValveDriverNode(Node):
             gate, valves = self._gate, self._valves
         if gate is None or valves is None:
             return None
-        out, state = gate.output_values(self._now() if now is None else now)
+        now = self._now() if now is None else now
+        out, state = gate.output_values(now)
         ok = valves.send(out)
+        if ok:
+            self._last_sent = now
         with self._lock:
             self._applied = out
             self._counts['cycles_sent' if ok else 'cycles_not_sent'] += 1

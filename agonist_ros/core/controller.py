@@ -352,20 +352,22 @@ class ArAcController:
         """Eq. 7 -> eq. 11-17 -> delay -> saturation, one pass over the joints."""
         ar = []
         ar_limited = []
+        add_ar, add_limited = ar.append, ar_limited.append
         for uk, (theta_min, span, floor) in zip(u, self._ar_rows):
             raw = (uk - theta_min) / span
             a = floor if raw < floor else (1.0 if raw > 1.0 else raw)
-            ar.append(a)
-            ar_limited.append(a != raw)
+            add_ar(a)
+            add_limited(a != raw)
         rows = self._joint_rows
         active = self._active(t)
         pressures = [0.0] * self._n_act
         ac = []
+        add_ac = ac.append
         for (master, ac_own, ac_master, flexor, extensor), a, on in zip(rows, ar, active):
             pe = ar[master] * ac_master          # the group's shared extensor (eq. 11)
             # Non-masters are always in shared groups, so their Ar >= AR_FLOOR > 0.
             ac_k = ac_own if ac_own is not None else pe / a      # eq. 14-15
-            ac.append(ac_k)
+            add_ac(ac_k)
             if on:
                 pressures[flexor] = (1.0 - a) * ac_k               # eq. 12, 16-17
                 if ac_own is not None:

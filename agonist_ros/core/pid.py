@@ -548,14 +548,20 @@ class PidBank:
         has_previous = self._has_previous
         errors, p_terms, d_terms, i_terms, u_unsats, us, integ, d_meases = \
             [], [], [], [], [], [], [], []
-        for k, (c, s, m, d_prev, m_prev, i_prev) in enumerate(zip(
-                self._consts, sp, meas, self._d_meas, self._prev_measurement, self._i_term)):
+        # bound once: this loop is the controller's inner loop
+        add_e, add_p, add_d, add_i = errors.append, p_terms.append, d_terms.append, \
+            i_terms.append
+        add_uu, add_u, add_g, add_dm = u_unsats.append, us.append, integ.append, \
+            d_meases.append
+        ffs = sp if ff is None else ff     # only read when ff is given
+        for c, s, m, d_prev, m_prev, i_prev, f in zip(
+                self._consts, sp, meas, self._d_meas, self._prev_measurement, self._i_term, ffs):
             p, i, neg_d, tau, u_min, u_max, i_min, i_max, clamp_i, mode, t_t = c
             error = s - m
             p_term = p * error
             d_meas = (tau * d_prev + (m - m_prev)) / (tau + dt) if has_previous else 0.0
             d_term = neg_d * d_meas
-            base = p_term + d_term if ff is None else ff[k] + p_term + d_term
+            base = p_term + d_term if ff is None else f + p_term + d_term
             increment = i * error * dt
             i_term = i_prev + increment     # the plain integral (the candidate)
             integrating = True
@@ -575,14 +581,16 @@ class PidBank:
             if clamp_i:
                 i_term = _clamp(i_term, i_min, i_max)
             u_unsat = base + i_term
-            errors.append(error)
-            p_terms.append(p_term)
-            d_terms.append(d_term)
-            i_terms.append(i_term)
-            u_unsats.append(u_unsat)
-            us.append(_clamp(u_unsat, u_min, u_max))
-            integ.append(integrating)
-            d_meases.append(d_meas)
+            # _clamp(u_unsat, u_min, u_max) inline, with min/max's exact semantics
+            u = u_min if u_min > u_unsat else u_unsat
+            add_u(u_max if u_max < u else u)
+            add_e(error)
+            add_p(p_term)
+            add_d(d_term)
+            add_i(i_term)
+            add_uu(u_unsat)
+            add_g(integrating)
+            add_dm(d_meas)
         # Any non-finite input, d_term or i_term makes u_unsat, so its sum, non-finite; the
         # sum can also overflow with finite terms, hence the full diagnosis before refusing.
         if not math.isfinite(sum(u_unsats)):

@@ -488,6 +488,10 @@ class ValveBus:
         self._feedback_frames = 0
         self._malformed = 0
         self._foreign = 0
+        fb0 = self.codec.layout.feedback_base_id
+        #: arbitration IDs the feedback decoder accepts (empty: feedback disabled)
+        self._feedback_ids = frozenset(() if fb0 is None else
+                                       range(fb0, fb0 + self.codec.n_frames))
         self._malformed_by_kind: Dict[str, int] = {}
         self._receive_errors = 0
         self._reconnects = 0
@@ -673,6 +677,12 @@ class ValveBus:
 
     # -- Notifier thread ---------------------------------------------------------------------
     def _on_frame(self, msg: can.Message) -> None:
+        # Most frames here are not feedback (on udp_multicast every command frame this
+        # driver sends comes back): count those without building a ProtocolError.
+        if not msg.is_error_frame and msg.arbitration_id not in self._feedback_ids:
+            with self._lock:
+                self._foreign += 1
+            return
         try:
             frame = self.codec.decode_feedback(msg)
         except ProtocolError as exc:

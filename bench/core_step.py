@@ -69,6 +69,13 @@ class ScalarPidLoop:
         return np.array([p.update(sp, m, dt, ff) for p, sp, m, ff in
                          zip(self._pids, setpoints, measurements, u_ff)])
 
+    def update_lists(self, setpoints, measurements, dt, u_ff=None):
+        """Do :meth:`update` on lists and return a list (the call ``step`` makes now)."""
+        if u_ff is None:
+            u_ff = [0.0] * len(self._pids)
+        return [p.update(sp, m, dt, ff) for p, sp, m, ff in
+                zip(self._pids, setpoints, measurements, u_ff)]
+
 
 def _inputs(model, steps, seed=1):
     """Return targets and measurements per step: 0.5 Hz sines, 10 ms lag, 0.01 rad noise."""

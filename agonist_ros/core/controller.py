@@ -317,7 +317,7 @@ class ArAcController:
         """Return ``values`` as a list of n finite floats, or raise ControllerError."""
         try:
             v = values.tolist() if isinstance(values, (np.ndarray, array.array)) else \
-                [float(x) for x in values]
+                list(map(float, values))
         except (TypeError, ValueError):
             v = None
         if v is None or len(v) != self._n or (v and type(v[0]) is not float):

@@ -432,6 +432,9 @@ class JumpGuard:
             return _ACCEPTED
         max_step = self.max_step_rad
         cand, cand_n = self._cand, self._cand_n
+        if not any(cand_n) and all(abs(v - r) <= max_step for v, r in zip(a, ref)):
+            ref[:] = a       # the common case: no candidate pending, every joint within a step
+            return _ACCEPTED
         rejected: List[int] = []
         reacquired: List[int] = []
         steps = {}
@@ -608,8 +611,9 @@ class GloveReceiver(SensorBackend):
                 last_sample_time=self._last_sample_time,
                 running=self._thread is not None and self._thread.is_alive())
 
-    def _count_malformed(self, kind: str, detail: str) -> None:
+    def _count_malformed(self, kind: str, detail: str, received: bool = False) -> None:
         with self._lock:
+            self._received += received
             self._malformed += 1
             self._by_kind[kind] = self._by_kind.get(kind, 0) + 1
             self._last_error = detail
@@ -628,18 +632,17 @@ class GloveReceiver(SensorBackend):
                 self._stop_event.wait(0.05)
                 continue
             now = self._clock()
-            with self._lock:
-                self._received += 1
             try:
                 sample = decode_packet(data)
             except PacketError as exc:
-                self._count_malformed(exc.kind, str(exc))
+                self._count_malformed(exc.kind, str(exc), received=True)
                 continue
             if self._expected is not None and len(sample.values) != self._expected:
                 self._count_malformed(KIND_COUNT, f'{len(sample.values)} channels, expected '
-                                      f'{self._expected}')
+                                      f'{self._expected}', received=True)
                 continue
-            with self._lock:
+            with self._lock:            # one lock per packet: count, filter, stamp
+                self._received += 1
                 verdict = self._filter.accept(sample.sequence, now)
                 if verdict.accepted:
                     self._last_sample_time = now

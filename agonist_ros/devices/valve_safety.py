@@ -51,7 +51,13 @@ class GateCounters:
     stops: int
 
 
+#: The verdict of every accepted, unclamped command (immutable, so one object serves all).
+_ACCEPTED = Verdict(True, 'ok')
+
+
 def _finite_number(name: str, value: Any) -> float:
+    if type(value) is float and math.isfinite(value):   # the common case, checked first
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f'{name} must be a number, got {value!r}')
     if not math.isfinite(value):
@@ -197,7 +203,7 @@ class SafetyGate:
             self._clamped_channels += len(clamped)
             detail = ', '.join(f'[{i}]={v[i]:g}' for i in clamped)
             return Verdict(True, f'clamped {detail} into [0, {self.p_max}] MPa', clamped)
-        return Verdict(True, 'ok')
+        return _ACCEPTED
 
     def stop(self, reason: str = 'stop requested') -> None:
         """Command the safe pressure and latch until :meth:`reset`."""

@@ -248,7 +248,8 @@ class SensorBridgeNode(Node):
             return None
         if self._guard is not None:
             verdict = self._guard.check(angles)
-            self._counts['jump_reacquired'] += len(verdict.reacquired)
+            if verdict.reacquired:
+                self._counts['jump_reacquired'] += len(verdict.reacquired)
             if not verdict.accepted:
                 self._counts['jump_rejected'] += 1
                 self.get_logger().warning(f'jump guard: {verdict.reason}',

@@ -140,21 +140,45 @@ class Config:
 class Recorder:
     """The bench's own python-can bus: kernel timestamp and payload of every 0x200 frame."""
 
-    def __init__(self, group: str, port: int):
+    def __init__(self, group: str, port: int, poll: float = 0.0):
         self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
                            receive_own_messages=False)
+        self.poll = poll
         self._frames: List[Tuple[float, bytes]] = []
         self._lock = threading.Lock()
         self._run = True
-        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread = threading.Thread(target=self._drain if poll > 0 else self._loop,
+                                        daemon=True)
         self._thread.start()
 
+    def _keep(self, msg):
+        if msg.arbitration_id == COMMAND_ID:
+            with self._lock:
+                self._frames.append((msg.timestamp, bytes(msg.data)))
+
     def _loop(self):
+        """Wake for every frame (--recorder-poll 0)."""
         while self._run:
             msg = self.bus.recv(timeout=0.05)
-            if msg is not None and msg.arbitration_id == COMMAND_ID:
-                with self._lock:
-                    self._frames.append((msg.timestamp, bytes(msg.data)))
+            if msg is not None:
+                self._keep(msg)
+
+    def _drain(self):
+        """
+        Read whatever arrived every ``poll`` seconds.
+
+        A frame's time is the kernel's receive stamp, whenever it is read, so reading late
+        changes no number; the bench then wakes ``1 / poll`` times a second whatever the number
+        of frames per packet (7 for the hand's frame sets, 1 for the floor's) instead of once per
+        frame, and disturbs the graph it measures less, and the same for both chains.
+        """
+        while self._run:
+            time.sleep(self.poll)
+            while True:
+                msg = self.bus.recv(timeout=0.0)
+                if msg is None:
+                    break
+                self._keep(msg)
 
     def frames(self) -> List[Tuple[float, bytes]]:
         with self._lock:
@@ -280,12 +304,12 @@ class Session:
     """One running graph and the bench's sender and bus; sends packets, times the frames."""
 
     def __init__(self, chain: str, config: Config, executor: str, logdir: str,
-                 timeout: float):
+                 timeout: float, recorder_poll: float = 0.0):
         benchlib.use_checkout()
         from agonist_ros.devices.glove_stream import GloveSender
         self.chain, self.config, self.timeout = chain, config, timeout
         self.graph = Graph(chain, config, executor, logdir)
-        self.recorder = Recorder(self.graph.group, self.graph.port)
+        self.recorder = Recorder(self.graph.group, self.graph.port, recorder_poll)
         self.sender = GloveSender('127.0.0.1', self.graph.glove_port)
         self.k = 0      # next sequence number (the sweep index)
         if chain == 'floor':
@@ -331,9 +355,9 @@ class Session:
 
 def run_chain(chain: str, config: Config, rates: Sequence[float], executor: str,
               samples: Dict[float, int], warmup: float, timeout: float,
-              logdir: str) -> Dict[float, Dict[str, object]]:
+              logdir: str, recorder_poll: float = 0.0) -> Dict[float, Dict[str, object]]:
     """Start one graph, measure every rate, stop it; return results per rate."""
-    session = Session(chain, config, executor, logdir, timeout)
+    session = Session(chain, config, executor, logdir, timeout, recorder_poll)
     out: Dict[float, Dict[str, object]] = {}
     killed: List[str] = []
     try:
@@ -387,6 +411,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help='seconds sent at each rate before counting (default 1)')
     parser.add_argument('--timeout', type=float, default=0.05,
                         help='s after which a packet without its frame is missed')
+    parser.add_argument('--recorder-poll', type=float, default=0.0,
+                        help='s between reads of the bench bus (0, default: a read per frame); '
+                             'the frames keep their kernel receive stamps either way')
     parser.add_argument('--markdown', action='store_true',
                         help='print the machine and a markdown table (docs/benchmarks.md)')
     parser.add_argument('--logs', default=None,
@@ -408,14 +435,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               f'{os.environ["ROS_DOMAIN_ID"]}, localhost discovery')
         print(f'- per rate: {args.warmup:g} s warm-up not counted, then '
               + ', '.join(f'{samples[r]} packets at {r:g} Hz' for r in rates)
-              + f'; timeout {args.timeout * 1e3:g} ms')
+              + f'; timeout {args.timeout * 1e3:g} ms; bench bus read '
+              + (f'every {args.recorder_poll * 1e3:g} ms' if args.recorder_poll > 0
+                 else 'per frame'))
         print()
     results = {}
     for name, config_rates in plan.items():
         config = Config(name)
         for chain in ('floor', 'nodes'):
             res = run_chain(chain, config, config_rates, args.executor, samples,
-                            args.warmup, args.timeout, logdir)
+                            args.warmup, args.timeout, logdir, args.recorder_poll)
             for rate, r in res.items():
                 results[(name, rate, chain)] = r
     print('| config | rate Hz | chain | samples | missed | p50 ms | p99 ms | max ms | '

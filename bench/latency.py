@@ -31,13 +31,17 @@ float64, matched exactly.
 Latency = ``time.time()`` just before the packet's ``sendto`` -> the kernel receive timestamp
 (SO_TIMESTAMPNS, same clock) of that frame on the bench's python-can bus. The packet reaches
 sensor_bridge's socket some tens of microseconds after the send time on loopback; that is in
-both chains alike. A packet with no matching frame within ``--timeout`` is missed. The first
+both chains alike. The bench's bus is read in a process of its own, every ``--recorder-poll``
+seconds (2 ms; the kernel stamps do not depend on when a frame is read), so the instrument
+wakes as often for the nodes' 7-frame sets as for the floor's single frame and shares no GIL
+with the sender. A packet with no matching frame within ``--timeout`` is missed. The first
 ``--warmup`` seconds of each rate are sent but not counted; the graph is first sent packets
 until it answers (discovery).
 """
 
 import argparse
 import math
+import multiprocessing
 import os
 import random
 import signal
@@ -137,57 +141,89 @@ class Config:
         return np.array(struct.unpack_from('<f', data, HEADER_SIZE), dtype=float)
 
 
-class Recorder:
-    """The bench's own python-can bus: kernel timestamp and payload of every 0x200 frame."""
+def _record(group: str, port: int, poll: float, conn) -> None:
+    """
+    Read the bench bus in a process of its own: keep every 0x200 frame (stamp, payload).
 
-    def __init__(self, group: str, port: int, poll: float = 0.0):
-        self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
-                           receive_own_messages=False)
-        self.poll = poll
-        self._frames: List[Tuple[float, bytes]] = []
-        self._lock = threading.Lock()
-        self._run = True
-        self._thread = threading.Thread(target=self._drain if poll > 0 else self._loop,
-                                        daemon=True)
-        self._thread.start()
+    Answers ``'get'`` on ``conn`` with every frame so far and stops on anything else. With
+    ``poll`` > 0 it reads whatever arrived every ``poll`` seconds (a frame's time is the
+    kernel's receive stamp, whenever it is read), else it wakes for every frame.
+    """
+    bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
+                  receive_own_messages=False)
+    frames: List[Tuple[float, bytes]] = []
+    lock = threading.Lock()
+    running = threading.Event()
+    running.set()
 
-    def _keep(self, msg):
+    def keep(msg):
         if msg.arbitration_id == COMMAND_ID:
-            with self._lock:
-                self._frames.append((msg.timestamp, bytes(msg.data)))
+            with lock:
+                frames.append((msg.timestamp, bytes(msg.data)))
 
-    def _loop(self):
-        """Wake for every frame (--recorder-poll 0)."""
-        while self._run:
-            msg = self.bus.recv(timeout=0.05)
+    def per_frame():
+        while running.is_set():
+            msg = bus.recv(timeout=0.05)
             if msg is not None:
-                self._keep(msg)
+                keep(msg)
 
-    def _drain(self):
-        """
-        Read whatever arrived every ``poll`` seconds.
-
-        A frame's time is the kernel's receive stamp, whenever it is read, so reading late
-        changes no number; the bench then wakes ``1 / poll`` times a second whatever the number
-        of frames per packet (7 for the hand's frame sets, 1 for the floor's) instead of once per
-        frame, and disturbs the graph it measures less, and the same for both chains.
-        """
-        while self._run:
-            time.sleep(self.poll)
+    def drain():
+        while running.is_set():
+            time.sleep(poll)
             while True:
-                msg = self.bus.recv(timeout=0.0)
+                msg = bus.recv(timeout=0.0)
                 if msg is None:
                     break
-                self._keep(msg)
+                keep(msg)
+
+    thread = threading.Thread(target=drain if poll > 0 else per_frame, daemon=True)
+    thread.start()
+    conn.send('ready')
+    try:
+        while conn.recv() == 'get':
+            with lock:
+                conn.send(list(frames))
+    except EOFError:
+        pass
+    finally:
+        running.clear()
+        thread.join(timeout=2.0)
+        bus.shutdown()
+
+
+class Recorder:
+    """
+    The bench's own python-can bus, read in a process of its own (see :func:`_record`).
+
+    Its own process, so that reading the frames (7 per packet for the hand's nodes) never
+    holds the GIL the sender needs between its timestamp and its ``sendto``.
+    """
+
+    def __init__(self, group: str, port: int, poll: float = 0.0):
+        ctx = multiprocessing.get_context('spawn')
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_record, args=(group, port, poll, child), daemon=True)
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(30.0) or self._conn.recv() != 'ready':
+            self.close()
+            raise RuntimeError('the bench bus reader did not start')
 
     def frames(self) -> List[Tuple[float, bytes]]:
-        with self._lock:
-            return list(self._frames)
+        """Return every 0x200 frame received so far: (kernel receive time, payload)."""
+        self._conn.send('get')
+        return self._conn.recv()
 
     def close(self):
-        self._run = False
-        self._thread.join(timeout=2.0)
-        self.bus.shutdown()
+        """Stop the reader process."""
+        try:
+            self._conn.send('stop')
+        except OSError:
+            pass
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._conn.close()
 
 
 class Graph:
@@ -411,9 +447,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help='seconds sent at each rate before counting (default 1)')
     parser.add_argument('--timeout', type=float, default=0.05,
                         help='s after which a packet without its frame is missed')
-    parser.add_argument('--recorder-poll', type=float, default=0.0,
-                        help='s between reads of the bench bus (0, default: a read per frame); '
-                             'the frames keep their kernel receive stamps either way')
+    parser.add_argument('--recorder-poll', type=float, default=0.002,
+                        help='s between reads of the bench bus (default 0.002; 0 = a read per '
+                             'frame); the frames keep their kernel receive stamps either way')
     parser.add_argument('--markdown', action='store_true',
                         help='print the machine and a markdown table (docs/benchmarks.md)')
     parser.add_argument('--logs', default=None,

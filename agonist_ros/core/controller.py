@@ -31,12 +31,12 @@ Before the first target arrives the controller commands 0 MPa on every actuator 
 pressurised until somebody asks for an angle).
 """
 
-import array
 from dataclasses import dataclass, replace
 import math
 from typing import List, Optional, Sequence, Tuple
 
 from agonist_ros.core.coordination import AR_FLOOR
+from agonist_ros.core.floats import plain_floats
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.pid import PidBank, PidGains, PidState
 import numpy as np
@@ -85,9 +85,6 @@ class _Column:
     def __init__(self, index: int, dtype) -> None:
         self.index, self.dtype = index, dtype
 
-    def __set_name__(self, owner, name: str) -> None:
-        self.name = name
-
     def __get__(self, obj, owner=None):
         if obj is None:
             return self
@@ -134,8 +131,6 @@ class StepResult:
     target_clamped = _Column(8, bool)
     joint_saturated = _Column(9, bool)
     active = _Column(10, bool)
-    _NAMES = ('pressures', 'saturated', 'target', 'measured', 'error', 'u', 'ar', 'ac',
-              'target_clamped', 'joint_saturated', 'active')
 
     def __init__(self, t: float, pressures, saturated, target, measured, error, u, ar, ac,
                  target_clamped, joint_saturated, active, feedback: bool, stale: bool,
@@ -164,8 +159,9 @@ class StepResult:
         return any(self._columns[1])
 
     def __repr__(self) -> str:
-        columns = ', '.join(f'{name}={list(column)!r}'
-                            for name, column in zip(self._NAMES, self._columns))
+        names = sorted((c.index, name) for name, c in vars(StepResult).items()
+                       if isinstance(c, _Column))
+        columns = ', '.join(f'{name}={list(self._columns[k])!r}' for k, name in names)
         return (f'StepResult(t={self.t!r}, {columns}, feedback={self.feedback!r}, '
                 f'stale={self.stale!r}, waiting={self.waiting!r})')
 
@@ -315,13 +311,9 @@ class ArAcController:
     # -- internals -----------------------------------------------------------------------
     def _vector(self, name: str, values: Sequence[float]) -> List[float]:
         """Return ``values`` as a list of n finite floats, or raise ControllerError."""
-        try:
-            v = values.tolist() if isinstance(values, (np.ndarray, array.array)) else \
-                list(map(float, values))
-        except (TypeError, ValueError):
-            v = None
-        if v is None or len(v) != self._n or (v and type(v[0]) is not float):
-            # odd input (nested, wrong length, not numbers): numpy's view of it for the error
+        v = plain_floats(values)
+        if v is None or len(v) != self._n:
+            # other input types, wrong length: numpy's view of it (the numbers or the error)
             arr = np.asarray(values, dtype=float)
             if arr.shape != (self._n,):
                 raise ControllerError(f'{name}: expected {self._n} values (joints '

@@ -15,7 +15,6 @@ Nothing here clamps: encoding refuses values outside ``[0, full_scale_mpa]``. Cl
 watchdog belong to :mod:`agonist_ros.devices.valve_safety`, which runs before encoding.
 """
 
-import array
 from dataclasses import dataclass, field
 import enum
 import math
@@ -25,6 +24,7 @@ import threading
 import time
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
+from agonist_ros.core.floats import plain_floats
 import can
 import numpy as np
 
@@ -262,19 +262,9 @@ class RawCodec:
         return np.array(self._counts(pressures), dtype=np.int64)
 
     def _counts(self, pressures: Sequence[float]) -> List[int]:
-        # Fast path without numpy for 1-D float64 arrays, array('d') and lists/tuples of
-        # floats; anything else, and any value that fails validation, goes through
-        # _counts_numpy (which raises the error).
-        kind = type(pressures)
-        p: Optional[Sequence[float]] = None
-        if kind is np.ndarray:
-            if pressures.ndim == 1 and pressures.dtype == np.float64:
-                p = pressures.tolist()
-        elif kind is list or kind is tuple:
-            if set(map(type, pressures)) == {float}:
-                p = pressures
-        elif kind is array.array and pressures.typecode == 'd':
-            p = pressures.tolist()
+        # Fast path without numpy (see agonist_ros.core.floats); anything else, and any
+        # value that fails validation, goes through _counts_numpy (which raises the error).
+        p = plain_floats(pressures)
         if p is None or len(p) != self.n_channels or not math.isfinite(sum(p)):
             return self._counts_numpy(pressures).tolist()
         hi = max(p)

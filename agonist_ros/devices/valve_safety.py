@@ -9,13 +9,13 @@ passed in (``now``, seconds of the caller's clock), so tests need no sleeps and
 ``[0, p_max]``.
 """
 
-import array
 from dataclasses import dataclass
 import enum
 import math
 import threading
-from typing import Any, List, Optional, Sequence, Tuple
+from typing import Any, Sequence, Tuple
 
+from agonist_ros.core.floats import plain_floats
 from agonist_ros.devices.can_valves import DEFAULT_FULL_SCALE_MPA
 import numpy as np
 
@@ -63,35 +63,6 @@ def _finite_number(name: str, value: Any) -> float:
     if not math.isfinite(value):
         raise ValueError(f'{name} must be finite, got {value!r}')
     return float(value)
-
-
-_PLAIN_NUMBER_TYPES = frozenset((float, int))
-
-
-def _plain_floats(values: Any) -> Optional[List[float]]:
-    """
-    Return ``values`` as a new list of Python floats, or None if it needs the numpy path.
-
-    Handles what rclpy delivers (``array.array('d')``), 1-D float64 arrays and lists/tuples
-    of plain floats and ints (bools and other scalar types take the numpy path), giving the
-    same numbers as ``np.asarray(values, dtype=float)``.
-    """
-    kind = type(values)
-    if kind is array.array:
-        return values.tolist() if values.typecode == 'd' else None
-    if kind is list or kind is tuple:
-        types = set(map(type, values))
-        if types == {float}:
-            return list(values)
-        if types <= _PLAIN_NUMBER_TYPES:
-            try:
-                return [float(x) for x in values]
-            except OverflowError:   # an int beyond float range: let numpy raise as before
-                return None
-        return None
-    if kind is np.ndarray and values.ndim == 1 and values.dtype == np.float64:
-        return values.tolist()
-    return None
 
 
 def _guard(x: float, safe: float, p_max: float) -> float:
@@ -164,7 +135,7 @@ class SafetyGate:
         self._update(now)
         if self._state is GateState.STOPPED:
             return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
-        v = _plain_floats(values)
+        v = plain_floats(values)
         if v is None:
             try:
                 a = np.asarray(values, dtype=float)

@@ -384,10 +384,10 @@ def test_malformed_feedback_is_counted_not_fatal(rig):
     with can.Bus(interface='virtual', channel=channel) as other:
         other.send(_fb(data=bytes(3)))                       # wrong DLC
         other.send(_fb(arbitration_id=0x281, data=bytes(6)))
-        other.send(_fb(arbitration_id=0x123))                # foreign device
+        other.send(_fb(arbitration_id=0x123))                # foreign device: filtered
         other.send(_fb(is_extended_id=True))                 # wrong id type
         assert wait_until(lambda: valves.status().malformed_frames == 3
-                          and valves.status().foreign_frames == 1)
+                          and valves.status().foreign_frames == 0)
     status = valves.status()
     assert status.malformed_by_kind == {KIND_DLC: 2, KIND_ID_TYPE: 1}
     assert status.health is BusHealth.OK and valves.latest_feedback() is None

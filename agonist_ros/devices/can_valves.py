@@ -25,6 +25,7 @@ import time
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core.floats import plain_floats
+from agonist_ros.devices.receive_filter import apply_receive_filter
 import can
 import numpy as np
 
@@ -393,6 +394,8 @@ class BusStatus:
     reconnects: int = 0
     reconnect_attempts: int = 0
     next_retry: Optional[float] = None
+    #: where the bus drops frames other than feedback (receive_filter.apply_receive_filter)
+    receive_filter: str = ''
 
 
 @dataclass(frozen=True)
@@ -478,6 +481,7 @@ class ValveBus:
         self._feedback_frames = 0
         self._malformed = 0
         self._foreign = 0
+        self._receive_filter = ''
         fb0 = self.codec.layout.feedback_base_id
         #: arbitration IDs the feedback decoder accepts (empty: feedback disabled)
         self._feedback_ids = frozenset(() if fb0 is None else
@@ -533,9 +537,16 @@ class ValveBus:
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
                                 f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+        try:
+            receive_filter = apply_receive_filter(bus, self._feedback_ids)
+        except (can.CanError, OSError, ValueError) as exc:
+            bus.shutdown()
+            raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
         with self._lock:
             self._generation += 1
             generation = self._generation
+            self._receive_filter = receive_filter
         wake = threading.Event()
         try:
             notifier = can.Notifier(bus, [_Listener(self, generation, wake)],
@@ -647,7 +658,8 @@ class ValveBus:
                 feedback_frames=self._feedback_frames, malformed_frames=self._malformed,
                 foreign_frames=self._foreign, malformed_by_kind=dict(self._malformed_by_kind),
                 receive_errors=self._receive_errors, reconnects=self._reconnects,
-                reconnect_attempts=self._reconnect_attempts, next_retry=self._next_retry)
+                reconnect_attempts=self._reconnect_attempts, next_retry=self._next_retry,
+                receive_filter=self._receive_filter)
 
     def latest_feedback(self) -> Optional[FeedbackSnapshot]:
         """Latest reported pressures, or None if no feedback frame was ever decoded."""
@@ -667,8 +679,8 @@ class ValveBus:
 
     # -- Notifier thread ---------------------------------------------------------------------
     def _on_frame(self, msg: can.Message) -> None:
-        # Most frames here are not feedback (on udp_multicast every command frame this
-        # driver sends comes back): count those without building a ProtocolError.
+        # The receive filter passes feedback IDs only; what else arrives (a bus that cannot
+        # filter) is counted without building a ProtocolError.
         if not msg.is_error_frame and msg.arbitration_id not in self._feedback_ids:
             with self._lock:
                 self._foreign += 1

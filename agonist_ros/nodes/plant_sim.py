@@ -351,7 +351,8 @@ class PlantSimNode(Node):
                  ('real_time_factor', self._rtf), ('achieved_real_time_factor', achieved),
                  ('load', load), ('max_lag_ms', max_lag * 1e3), ('dropped_sim_time', dropped),
                  ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
-                 ('foreign_frames', reg['foreign'])] + list(c.items())
+                 ('foreign_frames', reg['foreign']),
+                 ('receive_filter', reg['receive_filter'])] + list(c.items())
         self._pub_diag.publish(common.diagnostic_array(
             self, [common.status(self, level, message, pairs)]))
 

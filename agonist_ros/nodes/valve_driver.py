@@ -393,6 +393,7 @@ class ValveDriverNode(Node):
                  ('feedback_frames', bus.feedback_frames),
                  ('malformed_frames', bus.malformed_frames),
                  ('foreign_frames', bus.foreign_frames),
+                 ('receive_filter', bus.receive_filter),
                  ('feedback_age_s', self._now() - fb.latest_stamp if fb else math.nan)]
         pairs += list(self._counts.items())
         pub.publish(common.diagnostic_array(self, [common.status(

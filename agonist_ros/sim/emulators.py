@@ -18,6 +18,7 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Unio
 
 from agonist_ros.devices.can_valves import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
 from agonist_ros.devices.glove_stream import GloveSender, SEQ_MOD, UNIT_CODES
+from agonist_ros.devices.receive_filter import apply_receive_filter
 import can
 import numpy as np
 
@@ -40,8 +41,12 @@ class RegulatorEmulator:
 
     ``bus_or_config`` is either an open ``can.BusABC`` (not owned: the caller shuts it down)
     or a mapping of :func:`can.Bus` keyword arguments (``{'interface': 'virtual',
-    'channel': 'x'}``; owned and shut down by :meth:`close`). Before the first frame the
-    commanded pressures are 0.0 (regulators vent at power-up). ``clock`` stamps frames.
+    'channel': 'x'}``; owned and shut down by :meth:`close`). On a bus it opens, the emulator
+    installs a receive filter for the command IDs (as the boards' acceptance filters do;
+    :mod:`agonist_ros.devices.receive_filter`), so its own feedback frames, which
+    ``udp_multicast`` loops back, do not wake it; a caller's bus is left as given. Before the
+    first frame the commanded pressures are 0.0 (regulators vent at power-up). ``clock``
+    stamps frames.
     """
 
     def __init__(self, bus_or_config: Union[can.BusABC, Mapping[str, Any]],
@@ -50,10 +55,19 @@ class RegulatorEmulator:
         self.codec = RawCodec(layout, n_channels)
         self.layout = layout
         self.n_channels = self.codec.n_channels
+        #: where the bus drops frames other than commands ('' on a caller's bus)
+        self.receive_filter = ''
         if isinstance(bus_or_config, can.BusABC):
             self.bus, self._owns_bus = bus_or_config, False
         elif isinstance(bus_or_config, Mapping):
             self.bus, self._owns_bus = can.Bus(**dict(bus_or_config)), True
+            first = layout.command_base_id
+            try:
+                self.receive_filter = apply_receive_filter(
+                    self.bus, range(first, first + self.codec.n_frames))
+            except BaseException:
+                self.bus.shutdown()
+                raise
         else:
             raise ValueError('bus_or_config must be a can.BusABC or a mapping of can.Bus '
                              f'arguments, got {type(bus_or_config).__name__}')
@@ -110,6 +124,7 @@ class RegulatorEmulator:
             return {'frames': self._frames, 'frames_by_index': list(self._frames_by_index),
                     'malformed': self._malformed, 'foreign': self._foreign,
                     'receive_errors': self._errors, 'last_error': self._last_error,
+                    'receive_filter': self.receive_filter,
                     'last_frame_time': self._last_frame_time}
 
     def wait_for_frames(self, count: int, timeout: float) -> bool:

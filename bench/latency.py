@@ -1,9 +1,8 @@
 """
 Glove packet -> CAN frame through the three-process graph, beside a bare two-hop floor.
 
-For each case (a config at a glove packet rate) two graphs run one after the other, each
-as three processes in its own ROS domain (localhost discovery) on its own ``udp_multicast``
-CAN bus (hop limit 0, a per-run group and port):
+For each config two graphs run, each as three processes in its own ROS domain (localhost
+discovery) on its own ``udp_multicast`` CAN bus (hop limit 0, a per-run group and port):
 
 * ``nodes``: ``python -m agonist_ros.nodes.<name> --ros-args --params-file
   config/<cfg>.yaml -p <node>:<param>:=<value>`` for sensor_bridge, ar_ac_controller and
@@ -34,9 +33,15 @@ sensor_bridge's socket some tens of microseconds after the send time on loopback
 both chains alike. The bench's bus is read in a process of its own, every ``--recorder-poll``
 seconds (2 ms; the kernel stamps do not depend on when a frame is read), so the instrument
 wakes as often for the nodes' 7-frame sets as for the floor's single frame and shares no GIL
-with the sender. A packet with no matching frame within ``--timeout`` is missed. The first
-``--warmup`` seconds of each rate are sent but not counted; the graph is first sent packets
-until it answers (discovery).
+with the sender. A packet with no matching frame within ``--timeout`` is missed.
+
+Interleaving. Both graphs are started and sent packets until they answer (discovery), then
+frozen with SIGSTOP. Each rate is measured in ``--blocks`` blocks (4) per chain, the chains
+taking turns (floor, nodes, nodes, floor, ...): a graph is thawed (SIGCONT), sent
+``--warmup`` s of packets that are not counted (its watchdog has tripped and its inputs went
+stale while it was frozen), then its share of the counted packets, and frozen again. So
+the floor and the nodes see the same minutes of a shared machine, and the one graph being
+measured never competes with the other for the CPUs; the percentiles pool the blocks.
 """
 
 import argparse
@@ -229,14 +234,15 @@ class Recorder:
 class Graph:
     """Three processes (the nodes or the floor) on a private bus; SIGINT, then kill."""
 
-    def __init__(self, chain: str, config: Config, executor: str, logdir: str):
+    def __init__(self, chain: str, config: Config, executor: str, logdir: str, domain: int):
         benchlib.use_checkout()
         from agonist_ros.nodes.bringup import free_udp_port
         self.chain, self.config, self.logdir = chain, config, logdir
         self.group = f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'
         self.port = random.randint(40000, 60000)
         self.glove_port = free_udp_port()
-        self.env = dict(os.environ, AGONIST_EXECUTOR=executor, PYTHONUNBUFFERED='1')
+        self.env = dict(os.environ, AGONIST_EXECUTOR=executor, PYTHONUNBUFFERED='1',
+                        ROS_DOMAIN_ID=str(domain))
         self.procs: Dict[str, Tuple[subprocess.Popen, object]] = {}
 
     def commands(self) -> Dict[str, List[str]]:
@@ -273,6 +279,19 @@ class Graph:
             self.procs[name] = (subprocess.Popen(args, cwd=benchlib.ROOT, env=self.env,
                                                  stdout=log, stderr=subprocess.STDOUT), log)
 
+    def freeze(self) -> None:
+        """SIGSTOP every process: a frozen graph takes no CPU and wakes nothing."""
+        self._signal(signal.SIGSTOP)
+
+    def thaw(self) -> None:
+        """SIGCONT every process."""
+        self._signal(signal.SIGCONT)
+
+    def _signal(self, sig: int) -> None:
+        for proc, _ in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(sig)
+
     def check_alive(self) -> None:
         for name, (proc, _) in self.procs.items():
             if proc.poll() is not None:
@@ -300,6 +319,7 @@ class Graph:
 
     def stop(self, timeout: float = 5.0) -> List[str]:
         """SIGINT every process, kill what is left after ``timeout``; return the killed."""
+        self.thaw()
         for proc, _ in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
@@ -340,11 +360,11 @@ class Session:
     """One running graph and the bench's sender and bus; sends packets, times the frames."""
 
     def __init__(self, chain: str, config: Config, executor: str, logdir: str,
-                 timeout: float, recorder_poll: float = 0.0):
+                 timeout: float, recorder_poll: float = 0.0, domain: int = 0):
         benchlib.use_checkout()
         from agonist_ros.devices.glove_stream import GloveSender
         self.chain, self.config, self.timeout = chain, config, timeout
-        self.graph = Graph(chain, config, executor, logdir)
+        self.graph = Graph(chain, config, executor, logdir, domain)
         self.recorder = Recorder(self.graph.group, self.graph.port, recorder_poll)
         self.sender = GloveSender('127.0.0.1', self.graph.glove_port)
         self.k = 0      # next sequence number (the sweep index)
@@ -389,29 +409,58 @@ class Session:
             self.sender.close()
 
 
-def run_chain(chain: str, config: Config, rates: Sequence[float], executor: str,
-              samples: Dict[float, int], warmup: float, timeout: float,
-              logdir: str, recorder_poll: float = 0.0) -> Dict[float, Dict[str, object]]:
-    """Start one graph, measure every rate, stop it; return results per rate."""
-    session = Session(chain, config, executor, logdir, timeout, recorder_poll)
-    out: Dict[float, Dict[str, object]] = {}
-    killed: List[str] = []
+def run_case(config: Config, rates: Sequence[float], executor: str,
+             samples: Dict[float, int], warmup: float, timeout: float, logdir: str,
+             recorder_poll: float = 0.0, blocks: int = 4,
+             domains: Tuple[int, int] = (0, 1)) -> Dict[Tuple[float, str], Dict[str, object]]:
+    """
+    Measure both chains of one config at every rate, in interleaved blocks.
+
+    Both graphs are started (each in its own ROS domain), answered once, and frozen
+    (SIGSTOP). Per rate, each of ``blocks`` blocks runs one chain then the other (the order
+    alternates: floor-nodes, nodes-floor, ...): the chain's graph is thawed, sent ``warmup``
+    s of packets not counted and its share of ``samples``, and frozen again. Slow drifts of a
+    shared machine so land on both chains alike. Returns results per (rate, chain).
+    """
+    chains = ('floor', 'nodes')
+    sessions = {}
+    out: Dict[Tuple[float, str], Dict[str, object]] = {}
+    killed: Dict[str, List[str]] = {chain: [] for chain in chains}
     try:
-        session.graph.start()
-        ready = session.wait_ready()
+        for chain, domain in zip(chains, domains):
+            session = sessions[chain] = Session(chain, config, executor, logdir, timeout,
+                                                recorder_poll, domain)
+            session.graph.start()
+            session.ready = session.wait_ready()
+            session.graph.freeze()
         for rate in rates:
             n_warm = int(round(warmup * rate))
-            cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
-            lat = session.send(rate, n_warm + samples[rate])[n_warm:]
-            cpu = (session.graph.cpu_seconds() - cpu0) / (time.monotonic() - wall0)
-            session.graph.check_alive()
-            got = lat[np.isfinite(lat)]
-            out[rate] = {'n': len(lat), 'missed': int(len(lat) - got.size), 'cpu': cpu,
-                         **benchlib.percentiles(got, 1e3), 'ready_s': ready}
+            shares = [samples[rate] // blocks + (b < samples[rate] % blocks)
+                      for b in range(blocks)]
+            lat = {chain: [] for chain in chains}
+            busy = {chain: [0.0, 0.0] for chain in chains}   # CPU s, wall s
+            for b, share in enumerate(shares):
+                for chain in (chains if b % 2 == 0 else chains[::-1]):
+                    session = sessions[chain]
+                    session.graph.thaw()
+                    cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
+                    lat[chain].append(session.send(rate, n_warm + share)[n_warm:])
+                    busy[chain][0] += session.graph.cpu_seconds() - cpu0
+                    busy[chain][1] += time.monotonic() - wall0
+                    session.graph.freeze()
+                    session.graph.check_alive()
+            for chain in chains:
+                values = np.concatenate(lat[chain])
+                got = values[np.isfinite(values)]
+                out[(rate, chain)] = {
+                    'n': len(values), 'missed': int(len(values) - got.size),
+                    'cpu': busy[chain][0] / busy[chain][1], 'ready_s': sessions[chain].ready,
+                    **benchlib.percentiles(got, 1e3)}
     finally:
-        killed = session.close()
-    for r in out.values():
-        r['killed'] = killed
+        for chain, session in sessions.items():
+            killed[chain] = session.close()
+    for (rate, chain), r in out.items():
+        r['killed'] = killed[chain]
     return out
 
 
@@ -435,16 +484,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--cases', nargs='+', default=list(DEFAULT_CASES),
                         metavar='CONFIG@RATE',
-                        help='cases to run (default: %(default)s); one graph per config '
-                             'runs its rates in turn')
+                        help='cases to run (default: %(default)s); the two graphs of a '
+                             'config run its rates in turn')
     parser.add_argument('--executor', choices=('single', 'events', 'multi'),
                         default='single', help='executor of every process, nodes and floor '
                         '(default single: what the nodes ship with)')
     parser.add_argument('--samples', type=int, default=None,
                         help='counted packets per rate (default 550 at 100 Hz, 2200 at 500 '
                              'Hz, 4.4 s worth otherwise)')
-    parser.add_argument('--warmup', type=float, default=1.0,
-                        help='seconds sent at each rate before counting (default 1)')
+    parser.add_argument('--warmup', type=float, default=0.5,
+                        help='seconds sent before each block, not counted (default 0.5)')
+    parser.add_argument('--blocks', type=int, default=4,
+                        help='blocks per rate and chain, the chains alternating (default 4); '
+                             'the counted packets are split among them')
     parser.add_argument('--timeout', type=float, default=0.05,
                         help='s after which a packet without its frame is missed')
     parser.add_argument('--recorder-poll', type=float, default=0.002,
@@ -455,6 +507,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--logs', default=None,
                         help='directory for the logs of the processes (default: a temporary one)')
     args = parser.parse_args(argv)
+    if args.blocks < 1:
+        parser.error(f'--blocks must be >= 1, got {args.blocks}')
     try:
         plan = parse_cases(args.cases)
     except ValueError as exc:
@@ -467,22 +521,25 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     t_start = time.monotonic()
     if args.markdown:
         print('\n'.join(benchlib.machine()))
+        base = int(os.environ['ROS_DOMAIN_ID'])
         print(f'- executor: {args.executor} in all six processes; ROS_DOMAIN_ID '
-              f'{os.environ["ROS_DOMAIN_ID"]}, localhost discovery')
-        print(f'- per rate: {args.warmup:g} s warm-up not counted, then '
+              f'{base} (floor) and {base + 1 if base < 232 else base - 1} (nodes), '
+              'localhost discovery')
+        print(f'- per rate and chain: {args.blocks} blocks, chains alternating, each after '
+              f'{args.warmup:g} s not counted; '
               + ', '.join(f'{samples[r]} packets at {r:g} Hz' for r in rates)
               + f'; timeout {args.timeout * 1e3:g} ms; bench bus read '
               + (f'every {args.recorder_poll * 1e3:g} ms' if args.recorder_poll > 0
                  else 'per frame'))
         print()
     results = {}
+    base = int(os.environ['ROS_DOMAIN_ID'])
+    domains = (base, base + 1 if base < 232 else base - 1)
     for name, config_rates in plan.items():
-        config = Config(name)
-        for chain in ('floor', 'nodes'):
-            res = run_chain(chain, config, config_rates, args.executor, samples,
-                            args.warmup, args.timeout, logdir, args.recorder_poll)
-            for rate, r in res.items():
-                results[(name, rate, chain)] = r
+        res = run_case(Config(name), config_rates, args.executor, samples, args.warmup,
+                       args.timeout, logdir, args.recorder_poll, args.blocks, domains)
+        for (rate, chain), r in res.items():
+            results[(name, rate, chain)] = r
     print('| config | rate Hz | chain | samples | missed | p50 ms | p99 ms | max ms | '
           'p50 / floor | CPU s/s |')
     print('|---|---:|---|---:|---:|---:|---:|---:|---:|---:|')

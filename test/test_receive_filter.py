@@ -154,3 +154,18 @@ def test_valve_bus_and_regulators_do_not_receive_their_own_frames(udp):
         assert valves.status().foreign_frames == 0
         assert regulators.stats()['foreign'] == 0
         assert regulators.stats()['frames'] == sets * frames
+
+
+def test_a_stray_datagram_on_the_group_leaves_the_valve_bus_ok(udp):
+    """Before the socket filter, python-can's recv raised on it and the bus went to ERROR."""
+    with ValveBus(RawLayout(), 4, 'udp_multicast', udp['channel'],
+                  bus_kwargs={'hop_limit': 0, 'port': udp['port']}) as valves, \
+            RegulatorEmulator(udp, RawLayout(), 4) as regulators:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            raw.sendto(b'not a CAN frame', (udp['channel'], udp['port']))
+        regulators.send_feedback([0.1] * 4)
+        assert wait_until(lambda: valves.status().feedback_frames == 1)
+        status = valves.status()
+        assert status.health.value == 'ok' and status.receive_errors == 0, status
+        assert regulators.stats()['receive_errors'] == 0

@@ -6,8 +6,10 @@ checks) and publishes a JointState on ``/joint_states`` from that thread (as sen
 does); ``b``: subscribes it and publishes a Float64MultiArray of ``--actuators`` values on
 ``/pressure_commands``; ``c``: subscribes that and sends one CAN frame (id 0x200, the first
 value as a little-endian float64) on a ``udp_multicast`` bus with hop limit 0. Same message
-types, QoS and spin loop (``common.spin_nodes``, executor from ``AGONIST_EXECUTOR``) as the
-nodes; none of their work (checks, mapping, control law, safety gate, encoding).
+types, QoS, QoS-event handlers (``b`` and ``c`` without rclpy's defaults, as the controller
+and the valve driver; ``a`` with them, as sensor_bridge) and spin loop (``common.spin_nodes``,
+executor from ``AGONIST_EXECUTOR``) as the nodes; none of their work (checks, mapping, control
+law, safety gate, encoding).
 
 Run: ``python bench/floor_relay.py a|b|c [options] [--ros-args ...]``.
 """
@@ -65,14 +67,16 @@ def hop_a(node: Node, args) -> Callable[[], None]:
 def hop_b(node: Node, args) -> Callable[[], None]:
     """Relay JointState -> Float64MultiArray of ``--actuators`` values (the angles, repeated)."""
     from agonist_ros.nodes import common
-    pub = node.create_publisher(Float64MultiArray, '/pressure_commands', common.COMMAND_QOS)
+    pub = node.create_publisher(Float64MultiArray, '/pressure_commands', common.COMMAND_QOS,
+                                event_callbacks=common.publisher_events())
     m = args.actuators
 
     def on_state(msg):
         pos = list(msg.position)
         pub.publish(common.multiarray((pos * (m // len(pos) + 1))[:m], 'actuators'))
 
-    node.create_subscription(JointState, '/joint_states', on_state, common.SENSOR_QOS)
+    node.create_subscription(JointState, '/joint_states', on_state, common.SENSOR_QOS,
+                             event_callbacks=common.subscription_events())
     return lambda: None
 
 
@@ -87,7 +91,7 @@ def hop_c(node: Node, args) -> Callable[[], None]:
                              data=struct.pack('<d', msg.data[0])))
 
     node.create_subscription(Float64MultiArray, '/pressure_commands', on_command,
-                             common.COMMAND_QOS)
+                             common.COMMAND_QOS, event_callbacks=common.subscription_events())
     return bus.shutdown
 
 

@@ -105,14 +105,17 @@ class ArAcControllerNode(Node):
         self._state_period = 1.0 / state_rate if state_rate > 0.0 else 0.0
         self._last_state = -math.inf
 
+        pub, sub = common.publisher_events, common.subscription_events
         self._pub_cmd = self.create_publisher(Float64MultiArray, '/pressure_commands',
-                                              common.COMMAND_QOS)
-        self._pub_state = self.create_publisher(Float64MultiArray, '~/state', 10)
-        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+                                              common.COMMAND_QOS, event_callbacks=pub())
+        self._pub_state = self.create_publisher(Float64MultiArray, '~/state', 10,
+                                                event_callbacks=pub())
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
+                                               event_callbacks=pub())
         self.create_subscription(JointState, '/joint_states', self._on_measurement,
-                                 common.SENSOR_QOS)
+                                 common.SENSOR_QOS, event_callbacks=sub())
         self.create_subscription(JointState, '/joint_targets', self._on_target,
-                                 common.COMMAND_QOS)
+                                 common.COMMAND_QOS, event_callbacks=sub())
         self._period = 1.0 / self.get_parameter('rate_hz').value
         self._fallback_timer = self.create_timer(self._period, self._on_timer)
         self.create_timer(1.0, self._publish_diagnostics)

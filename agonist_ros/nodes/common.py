@@ -17,6 +17,7 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -30,6 +31,27 @@ SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
 #: Commands: reliable, depth 10.
 COMMAND_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
+
+
+def publisher_events() -> PublisherEventCallbacks:
+    """
+    Return QoS-event callbacks for a publisher of a node woken every control cycle: none.
+
+    rclpy gives every publisher and subscription two default QoS-event handlers (incompatible
+    QoS, incompatible type), each a waitable that the SingleThreadedExecutor adds to its wait
+    set again on every wake, about 3 us each per wake here (bench: docs/benchmarks.md,
+    latency). The controller and the valve driver wake for every measurement, so their
+    publishers and subscriptions go without; a peer with incompatible QoS is still reported by
+    the peer's own default handler (``ros2 topic echo`` warns on its side). The sensor
+    bridge, whose executor only runs its timers, keeps rclpy's defaults.
+    """
+    return PublisherEventCallbacks(use_default_callbacks=False)
+
+
+def subscription_events() -> SubscriptionEventCallbacks:
+    """Return QoS-event callbacks for a per-cycle node's subscription: none (see above)."""
+    return SubscriptionEventCallbacks(use_default_callbacks=False)
+
 
 OK = DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN

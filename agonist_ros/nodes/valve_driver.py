@@ -163,7 +163,8 @@ class ValveDriverNode(Node):
             self._gate, self._valves = gate, valves
             self._applied = None
         self._actuators = actuators
-        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
+                                               event_callbacks=common.publisher_events())
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(
             f'{len(actuators)} actuators on {valves.interface} {valves.channel!r} '
@@ -174,10 +175,12 @@ class ValveDriverNode(Node):
     def on_activate(self, state: State) -> TransitionCallbackReturn:
         """Subscribe to commands and start the resend/watchdog timer."""
         self._pub_states = self.create_publisher(Float64MultiArray, '/pressure_states',
-                                                 common.SENSOR_QOS)
+                                                 common.SENSOR_QOS,
+                                                 event_callbacks=common.publisher_events())
         self._active = True
         self._sub = self.create_subscription(Float64MultiArray, '/pressure_commands',
-                                             self._on_command, common.COMMAND_QOS)
+                                             self._on_command, common.COMMAND_QOS,
+                                             event_callbacks=common.subscription_events())
         self._period = 1.0 / self.get_parameter('rate_hz').value
         self._timer = self.create_timer(self._period, self._on_tick)
         self._send()   # the safe output (or the latch) at once

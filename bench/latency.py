@@ -33,7 +33,8 @@ sensor_bridge's socket some tens of microseconds after the send time on loopback
 both chains alike. The bench's bus is read in a process of its own, every ``--recorder-poll``
 seconds (2 ms; the kernel stamps do not depend on when a frame is read), so the instrument
 wakes as often for the nodes' 7-frame sets as for the floor's single frame and shares no GIL
-with the sender. A packet with no matching frame within ``--timeout`` is missed.
+with the sender. A packet with no matching frame within ``--timeout`` is missed; it enters
+p50 and p99 as the timeout (50 ms), max is over the frames that came.
 
 Interleaving. Both graphs are started and sent packets until they answer (discovery), then
 frozen with SIGSTOP. Each rate is measured in ``--blocks`` blocks (4) per chain, the chains
@@ -452,10 +453,14 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
             for chain in chains:
                 values = np.concatenate(lat[chain])
                 got = values[np.isfinite(values)]
+                # A missed packet took longer than the timeout: it counts as the timeout in
+                # p50 / p99 (so they are not flattered by dropping it); max is of the frames.
+                stats = benchlib.percentiles(np.where(np.isfinite(values), values, timeout), 1e3)
+                stats['max'] = benchlib.percentiles(got, 1e3)['max']
                 out[(rate, chain)] = {
                     'n': len(values), 'missed': int(len(values) - got.size),
                     'cpu': busy[chain][0] / busy[chain][1], 'ready_s': sessions[chain].ready,
-                    **benchlib.percentiles(got, 1e3)}
+                    **stats}
     finally:
         for chain, session in sessions.items():
             killed[chain] = session.close()

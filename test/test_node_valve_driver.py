@@ -47,7 +47,13 @@ def context():
 
 
 class BusRecorder(can.Listener):
-    """Independent listener: (time, frame index, pressures of its 4 slots) per command frame."""
+    """
+    Independent listener: (time, frame index, pressures of its 4 slots) per command frame.
+
+    The time is when the frame went on the bus (the bus's stamp: send time on ``virtual``,
+    kernel receive time on ``udp_multicast``) on the ``time.monotonic()`` clock, not when this
+    thread got to it: a loaded machine may run this thread late.
+    """
 
     def __init__(self, bus):
         self.bus = bus
@@ -57,6 +63,8 @@ class BusRecorder(can.Listener):
 
     def on_message_received(self, msg):
         t = time.monotonic()
+        if msg.timestamp:
+            t -= time.time() - msg.timestamp
         if not 0x200 <= msg.arbitration_id < 0x210 or msg.is_extended_id:
             return
         counts = struct.unpack('<4H', bytes(msg.data))
@@ -324,7 +332,7 @@ def test_stop_vents_within_one_cycle_and_holds_until_reset(rig):
         response = r.graph.call(r.stop, Trigger.Request())
         t_resp = time.monotonic()
         assert response.success and 'latched' in response.message
-        t_vent = r.recorder.first_vent_after(t_req)
+        t_vent = wait_until(lambda: r.recorder.first_vent_after(t_req), 1.0)
         assert t_vent is not None and t_vent <= t_resp, 'not vented before the answer'
         assert t_vent - t_req <= 0.01 + 0.05, f'vent {t_vent - t_req:.3f} s after the request'
         time.sleep(0.3)   # commands keep coming: the latch must hold

@@ -151,12 +151,19 @@ def _record(group: str, port: int, poll: float, conn) -> None:
     """
     Read the bench bus in a process of its own: keep every 0x200 frame (stamp, payload).
 
+    A kernel receive filter (``agonist_ros.devices.receive_filter``) passes frame 0x200 only.
+
     Answers ``'get'`` on ``conn`` with every frame so far and stops on anything else. With
     ``poll`` > 0 it reads whatever arrived every ``poll`` seconds (a frame's time is the
     kernel's receive stamp, whenever it is read), else it wakes for every frame.
     """
     bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
                   receive_own_messages=False)
+    # Only frame 0x200 is timed: the kernel drops the others (the hand's nodes send 7 frames
+    # per packet, the floor 1), so the reader does the same work in both chains.
+    benchlib.use_checkout()
+    from agonist_ros.devices.receive_filter import apply_receive_filter
+    apply_receive_filter(bus, [COMMAND_ID])
     frames: List[Tuple[float, bytes]] = []
     lock = threading.Lock()
     running = threading.Event()

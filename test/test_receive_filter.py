@@ -47,7 +47,7 @@ def _drain(bus, settle=0.3):
 def test_id_ranges_merge_and_validate():
     assert id_ranges({7, 1, 3, 2}) == [(1, 3), (7, 7)]
     assert id_ranges([]) == []
-    for bad in (-1, 0x20000000, '5', 1.0):
+    for bad in (-1, 0x20000000, '5', 1.0, True):
         with pytest.raises(ValueError, match='arbitration ID') as err:
             id_ranges([bad])
         assert repr(bad) in str(err.value)

@@ -64,7 +64,7 @@ def id_ranges(ids: Iterable[int]) -> List[Tuple[int, int]]:
     """Sort ``ids`` into inclusive contiguous ranges: {1, 2, 3, 7} -> [(1, 3), (7, 7)]."""
     ranges: List[Tuple[int, int]] = []
     for value in sorted(set(ids)):
-        if not (isinstance(value, int) and 0 <= value <= _ID_MASK):
+        if isinstance(value, bool) or not (isinstance(value, int) and 0 <= value <= _ID_MASK):
             raise ValueError(f'arbitration ID {value!r} is outside 0 .. 0x{_ID_MASK:X}')
         if ranges and value == ranges[-1][1] + 1:
             ranges[-1] = (ranges[-1][0], value)

@@ -8,6 +8,7 @@ import uuid
 from agonist_ros.devices.can_valves import RawLayout, ValveBus
 from agonist_ros.devices.receive_filter import (
     apply_receive_filter, attach_socket_filter, id_ranges, udp_multicast_program)
+from agonist_ros.nodes.bringup import free_udp_port
 from agonist_ros.sim.emulators import RegulatorEmulator
 import can
 import msgpack
@@ -17,16 +18,10 @@ from waiting import wait_until
 BPF = 'kernel (BPF) + python-can'
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def udp():
     """``can.Bus`` arguments of a fresh udp_multicast bus that never leaves the host."""
-    return {'interface': 'udp_multicast', 'hop_limit': 0, 'port': _free_udp_port(),
+    return {'interface': 'udp_multicast', 'hop_limit': 0, 'port': free_udp_port(),
             'channel': f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'}
 
 

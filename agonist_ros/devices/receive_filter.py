@@ -153,7 +153,7 @@ def attach_socket_filter(fd: int, program: Sequence[Tuple[int, int, int, int]]) 
 
 def can_filters(ids: Iterable[int]) -> List[dict]:
     """python-can ``set_filters`` entries matching exactly ``ids`` (either ID type)."""
-    return [{'can_id': value, 'can_mask': _ID_MASK} for value in sorted(set(ids))]
+    return [{'can_id': value, 'can_mask': _ID_MASK} for value in ids]
 
 
 def apply_receive_filter(bus: can.BusABC, ids: Iterable[int]) -> str:
@@ -169,7 +169,7 @@ def apply_receive_filter(bus: can.BusABC, ids: Iterable[int]) -> str:
     Raises ``ValueError`` for an ID outside 0..0x1FFFFFFF.
     """
     ids = sorted(set(ids))
-    id_ranges(ids)   # validates
+    id_ranges(ids)   # validates, naming the bad ID
     if ids:
         bus.set_filters(can_filters(ids))
     if _is_udp_multicast(bus):

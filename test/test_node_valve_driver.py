@@ -212,27 +212,36 @@ def test_a_command_is_sent_at_once_not_at_the_next_tick(rig):
 
 
 def test_resends_only_when_commands_do_not_feed_the_regulators(rig):
-    """Commands faster than rate_hz: one frame set per command; then resends at rate_hz."""
+    """
+    Commands faster than rate_hz: one frame set per command; then resends at rate_hz.
+
+    /pressure_states keeps coming at rate_hz either way (while commands arrive, from the
+    command callback once per period; after them, from the timer).
+    """
     period = 0.05
     r = rig(**{'rate_hz': 1.0 / period, 'command_timeout': 5.0})
     values = [0.1] * N
     t0 = time.monotonic()
+    states_before = len(r.states)
     for _ in range(200):                       # 200 Hz for about 1 s
         r.send(values)
         time.sleep(0.005)
     t1 = time.monotonic()
+    states_during = len(r.states) - states_before
     assert r.wait_for(values)
     time.sleep(0.6)                            # no commands: the timer alone
     t2 = time.monotonic()
     frames = [t for t, k, v in r.recorder.snapshot(t0) if k == 0]
     during = [t for t in frames if t < t1 + 0.01]
-    # 200 commands, plus a resend wherever this thread paused for half a period (a few at
-    # most on a loaded machine); the unconditional resend added one per period (20 here).
+    # 200 commands, plus a resend wherever this thread paused for a whole period (a few at
+    # most on a loaded machine); an unconditional resend would add one per period (20 here).
     assert len(during) <= 205, len(during)
     after = [t for t in frames if t1 + 0.1 <= t < t2]
     gaps = [b - a for a, b in zip(after, after[1:])]
     assert 8 <= len(after) <= 12, after        # 0.5 s at 20 Hz
-    assert max(gaps) < 1.5 * period + 0.02, gaps
+    assert max(gaps) < period + 0.03, gaps     # a frame set at least every period
+    rate = states_during / (t1 - t0)
+    assert 0.7 / period <= rate <= 1.3 / period, (states_during, t1 - t0)
 
 
 @pytest.mark.parametrize('bad', [

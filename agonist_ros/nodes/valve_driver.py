@@ -12,12 +12,15 @@ Lifecycle: ``on_configure`` opens the bus (FAILURE with the reason if it cannot)
 ``on_deactivate``, ``on_shutdown`` and process exit send the safe pressure (vent).
 With ``autostart`` (default) the node configures and activates itself.
 
-Latency: a valid command is sent on the bus at once, in its subscription callback; the timer
-at ``rate_hz`` resends the gate's current output (regulators that expect cyclic setpoints
-stay fed) unless a frame set went out less than half a period before (commands faster than
-``rate_hz`` feed the regulators themselves, so a frame set still goes out at least every 1.5
-periods), runs the watchdog whether or not commands arrive (a watchdog or stop change is
-sent at once), publishes ``/pressure_states`` and drives the bus reconnect with backoff.
+Latency: a valid command is sent on the bus at once, in its subscription callback. The
+periodic work at ``rate_hz`` (watchdog, ``/pressure_states``, bus reconnect with backoff) runs
+in that same callback right after the frames went out, once per period on a fixed schedule,
+and the timer restarts from every frame set sent: while commands come at least every period
+the timer never fires, so no wake-up at a random phase can delay the next command. When
+commands are slower or stop, the timer fires one period after the last frame set: it resends
+the gate's current output (regulators that expect cyclic setpoints stay fed, a frame set goes
+out at least every period), runs the watchdog (a watchdog or stop change is sent at once) and
+publishes ``/pressure_states``.
 """
 
 import math
@@ -75,6 +78,7 @@ class ValveDriverNode(Node):
         self._last_state: Optional[GateState] = None
         self._period = 0.01              # s, 1 / rate_hz (set at activation)
         self._last_sent = -math.inf      # node time of the last frame set _send put out
+        self._next_periodic = -math.inf  # node time the next periodic work is due
         self._last_health: Optional[BusHealth] = None
         self._last_bus_error = ''
         self._counts: Dict[str, int] = dict.fromkeys(
@@ -275,13 +279,23 @@ class ValveDriverNode(Node):
         if verdict.clamped:
             self.get_logger().warning(f'/pressure_commands {verdict.reason}',
                                       throttle_duration_sec=WARN_PERIOD)
-        self._send(now)   # at once (same time as the submit); the timer only resends
+        self._send(now)   # at once (same time as the submit)
+        if now >= self._next_periodic:
+            self._periodic(now)   # after the frames, the furthest from the next command
+        timer = self._timer
+        if timer is not None:
+            timer.reset()   # fires only if no frame set goes out for a whole period
 
     def _on_tick(self) -> None:
+        self._periodic(self._now())
+
+    def _periodic(self, now: float) -> None:
+        """Run the work due once per period: reconnect, resend or watchdog, states."""
         valves = self._valves
         if valves is None:
             return
-        now = self._now()
+        due = self._next_periodic + self._period
+        self._next_periodic = due if due > now else now + self._period
         if valves.health is BusHealth.ERROR and valves.maybe_reconnect(now):
             self.get_logger().info(f'CAN bus back after: {self._last_bus_error}')
         gate = self._gate

@@ -37,7 +37,16 @@ def isolate_ros_graph(env: Dict[str, str] = os.environ) -> Dict[str, str]:
 
 def pace(send: Callable[[int], None], rate: float, count: int,
          clock: Callable[[], float] = time.monotonic) -> List[float]:
-    """Call ``send(k)`` for k = 0 .. count-1 at ``rate`` Hz; return ``clock()`` before each."""
+    """
+    Call ``send(k)`` for k = 0 .. count-1 at ``rate`` Hz; return ``clock()`` before each.
+
+    A periodic source, not a catch-up one: if this process was held up for more than a
+    period (a stall of the machine), the schedule restarts from now instead of sending the
+    late calls back to back. A burst of tens of packets within a millisecond is not what a
+    sensor at ``rate`` sends; a graph with a depth-5 best-effort queue rightly drops most of
+    it, which would then be counted against the graph. :func:`stalls` counts these restarts
+    from the returned times.
+    """
     sends = []
     period = 1.0 / rate
     t = time.monotonic()
@@ -45,10 +54,17 @@ def pace(send: Callable[[int], None], rate: float, count: int,
         delay = t - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+        elif delay < -period:
+            t -= delay          # held up: the next call one period after this one
         sends.append(clock())
         send(k)
         t += period
     return sends
+
+
+def stalls(sends: Sequence[float], rate: float) -> int:
+    """Count the gaps of more than two periods in the times :func:`pace` returned."""
+    return int((np.diff(np.asarray(sends, dtype=float)) > 2.0 / rate).sum())
 
 
 def _version(dist: str) -> str:

@@ -34,7 +34,11 @@ both chains alike. The bench's bus is read in a process of its own, every ``--re
 seconds (2 ms; the kernel stamps do not depend on when a frame is read), so the instrument
 wakes as often for the nodes' 7-frame sets as for the floor's single frame and shares no GIL
 with the sender. A packet with no matching frame within ``--timeout`` is missed; it enters
-p50 and p99 as the timeout (50 ms), max is over the frames that came.
+p50 and p99 as the timeout (50 ms), max is over the frames that came. The packets are paced
+as a sensor sends them (``benchlib.pace``): when the machine holds the bench itself up for more
+than a period, sending resumes at the rate from then on rather than in a catch-up burst
+(which the graphs' best-effort queues would rightly drop); such stalls are counted per chain
+and printed with the results.
 
 Interleaving. Both graphs are started and sent packets until they answer (discovery), then
 frozen with SIGSTOP. Each rate is measured in ``--blocks`` blocks (4) per chain, the chains
@@ -447,12 +451,14 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
                       for b in range(blocks)]
             lat = {chain: [] for chain in chains}
             busy = {chain: [0.0, 0.0] for chain in chains}   # CPU s, wall s
+            stalls = dict.fromkeys(chains, 0)   # bench sender held up > 2 periods
             for b, share in enumerate(shares):
                 for chain in (chains if b % 2 == 0 else chains[::-1]):
                     session = sessions[chain]
                     session.graph.thaw()
                     cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
                     lat[chain].append(session.send(rate, n_warm + share)[n_warm:])
+                    stalls[chain] += benchlib.stalls(session.sends[n_warm:], rate)
                     busy[chain][0] += session.graph.cpu_seconds() - cpu0
                     busy[chain][1] += time.monotonic() - wall0
                     session.graph.freeze()
@@ -467,6 +473,7 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
                 out[(rate, chain)] = {
                     'n': len(values), 'missed': int(len(values) - got.size),
                     'cpu': busy[chain][0] / busy[chain][1], 'ready_s': sessions[chain].ready,
+                    'stalls': stalls[chain],
                     **stats}
     finally:
         for chain, session in sessions.items():
@@ -577,6 +584,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     killed = sorted({f'{k[2]}:{n}' for k, r in results.items() for n in r['killed']})
     print()
     print('\n'.join(verdicts))
+    held = [f'{name}@{rate:g} {chain} {r["stalls"]}'
+            for (name, rate, chain), r in results.items() if r['stalls']]
+    print('- bench sender held up for more than two periods (then paced on, no burst): '
+          + (', '.join(held) if held else 'never'))
     print(f'- total run time {time.monotonic() - t_start:.0f} s; processes killed after the '
           f'SIGINT timeout: {", ".join(killed) if killed else "none"}; logs in {logdir}')
     return 0

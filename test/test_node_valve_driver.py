@@ -164,11 +164,13 @@ class Commander(threading.Thread):
         self.rig, self.values, self.period = rig, values, 1.0 / rate
         self.halt = threading.Event()
         self.last_publish = None
+        self.count = 0
 
     def run(self):
         while not self.halt.is_set():
             self.last_publish = time.monotonic()
             self.rig.send(self.values)
+            self.count += 1
             self.halt.wait(self.period)
 
     def __enter__(self):
@@ -233,15 +235,36 @@ def test_resends_only_when_commands_do_not_feed_the_regulators(rig):
     t2 = time.monotonic()
     frames = [t for t, k, v in r.recorder.snapshot(t0) if k == 0]
     during = [t for t in frames if t < t1 + 0.01]
-    # 200 commands, plus a resend wherever this thread paused for a whole period (a few at
-    # most on a loaded machine); an unconditional resend would add one per period (20 here).
+    # 200 commands, plus a resend wherever this thread paused for 1.5 periods (a few at most
+    # on a loaded machine); an unconditional resend would add one per period (20 here).
     assert len(during) <= 205, len(during)
     after = [t for t in frames if t1 + 0.1 <= t < t2]
     gaps = [b - a for a, b in zip(after, after[1:])]
     assert 8 <= len(after) <= 12, after        # 0.5 s at 20 Hz
-    assert max(gaps) < period + 0.03, gaps     # a frame set at least every period
+    assert max(gaps) < period + 0.03, gaps     # then a frame set every period
     rate = states_during / (t1 - t0)
     assert 0.7 / period <= rate <= 1.3 / period, (states_during, t1 - t0)
+
+
+def test_commands_at_rate_hz_are_not_doubled_by_resends(rig):
+    """
+    Commands at rate_hz (with a thread's jitter): one frame set each, no resend between.
+
+    A timer at the command rate would fire just before or between commands and add frame sets
+    (and wake-ups) the regulators do not need.
+    """
+    rate = 50.0
+    r = rig(**{'rate_hz': rate, 'command_timeout': 5.0})
+    values = [0.1] * N
+    with Commander(r, values, rate=rate) as c:
+        assert r.wait_for(values)
+        t0, n0 = time.monotonic(), c.count
+        time.sleep(1.0)
+        t1, n1 = time.monotonic(), c.count
+    frames = [t for t, k, v in r.recorder.snapshot(t0) if k == 0 and t < t1]
+    commands = n1 - n0
+    assert commands >= 0.8 * rate, commands
+    assert len(frames) <= commands + 3, (len(frames), commands)
 
 
 @pytest.mark.parametrize('bad', [

@@ -14,13 +14,14 @@ With ``autostart`` (default) the node configures and activates itself.
 
 Latency: a valid command is sent on the bus at once, in its subscription callback. The
 periodic work at ``rate_hz`` (watchdog, ``/pressure_states``, bus reconnect with backoff) runs
-in that same callback right after the frames went out, once per period on a fixed schedule,
-and the timer restarts from every frame set sent: while commands come at least every period
-the timer never fires, so no wake-up at a random phase can delay the next command. When
-commands are slower or stop, the timer fires one period after the last frame set: it resends
-the gate's current output (regulators that expect cyclic setpoints stay fed, a frame set goes
-out at least every period), runs the watchdog (a watchdog or stop change is sent at once) and
-publishes ``/pressure_states``.
+in that same callback right after the frames went out, once per period on a fixed schedule.
+The timer restarts from every command's frame set with 1.5 periods to go: while commands come
+at least every period (with up to half a period of jitter) it never fires, so no wake-up at a
+random moment, or just before the next command, can delay that command. When commands are
+slower or stop, it fires 1.5 periods after the last frame set and then every period: it
+resends the gate's current output (regulators that expect cyclic setpoints stay fed; a frame
+set goes out at least every 1.5 periods), runs the watchdog (a watchdog or stop change is
+sent at once) and publishes ``/pressure_states``.
 """
 
 import math
@@ -77,6 +78,7 @@ class ValveDriverNode(Node):
         self._applied: Optional[Sequence[float]] = None   # MPa per actuator, as sent
         self._last_state: Optional[GateState] = None
         self._period = 0.01              # s, 1 / rate_hz (set at activation)
+        self._slack = False              # the timer runs with 1.5 periods (commands feed)
         self._last_sent = -math.inf      # node time of the last frame set _send put out
         self._next_periodic = -math.inf  # node time the next periodic work is due
         self._last_health: Optional[BusHealth] = None
@@ -187,6 +189,7 @@ class ValveDriverNode(Node):
                                              event_callbacks=common.subscription_events())
         self._period = 1.0 / self.get_parameter('rate_hz').value
         self._timer = self.create_timer(self._period, self._on_tick)
+        self._slack = False
         self._send()   # the safe output (or the latch) at once
         return super().on_activate(state)
 
@@ -280,13 +283,20 @@ class ValveDriverNode(Node):
             self.get_logger().warning(f'/pressure_commands {verdict.reason}',
                                       throttle_duration_sec=WARN_PERIOD)
         self._send(now)   # at once (same time as the submit)
-        if now >= self._next_periodic:
+        if now >= self._next_periodic - 0.25 * self._period:
             self._periodic(now)   # after the frames, the furthest from the next command
         timer = self._timer
         if timer is not None:
-            timer.reset()   # fires only if no frame set goes out for a whole period
+            if not self._slack:
+                timer.timer_period_ns = int(1.5e9 * self._period)
+                self._slack = True
+            timer.reset()   # fires only if no command comes for 1.5 periods
 
     def _on_tick(self) -> None:
+        if self._slack:   # the first tick after commands stopped: every period from here
+            self._timer.timer_period_ns = int(1e9 * self._period)
+            self._timer.reset()
+            self._slack = False
         self._periodic(self._now())
 
     def _periodic(self, now: float) -> None:

@@ -54,8 +54,9 @@ def pace(send: Callable[[int], None], rate: float, count: int,
         delay = t - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-        elif delay < -period:
-            t -= delay          # held up: the next call one period after this one
+        late = time.monotonic() - t
+        if late > period:       # held up (before or in the sleep): restart from this call
+            t += late
         sends.append(clock())
         send(k)
         t += period

@@ -6,10 +6,10 @@ checks) and publishes a JointState on ``/joint_states`` from that thread (as sen
 does); ``b``: subscribes it and publishes a Float64MultiArray of ``--actuators`` values on
 ``/pressure_commands``; ``c``: subscribes that and sends one CAN frame (id 0x200, the first
 value as a little-endian float64) on a ``udp_multicast`` bus with hop limit 0. Same message
-types, QoS, QoS-event handlers (``b`` and ``c`` without rclpy's defaults, as the controller
-and the valve driver; ``a`` with them, as sensor_bridge) and spin loop (``common.spin_nodes``,
-executor from ``AGONIST_EXECUTOR``) as the nodes; none of their work (checks, mapping, control
-law, safety gate, encoding).
+types, QoS, QoS-event handlers (none of rclpy's defaults on the hops' own publishers and
+subscriptions, as in the nodes) and spin loop (``common.spin_nodes``, executor from
+``AGONIST_EXECUTOR``) as the nodes; none of their work (checks, mapping, control law, safety
+gate, encoding) and none of their timers.
 
 Run: ``python bench/floor_relay.py a|b|c [options] [--ros-args ...]``.
 """
@@ -33,7 +33,8 @@ def hop_a(node: Node, args) -> Callable[[], None]:
     """Relay UDP -> JointState, published from the receive thread; return the closer."""
     from agonist_ros.devices.glove_stream import HEADER_SIZE
     from agonist_ros.nodes import common
-    pub = node.create_publisher(JointState, '/joint_states', common.SENSOR_QOS)
+    pub = node.create_publisher(JointState, '/joint_states', common.SENSOR_QOS,
+                                event_callbacks=common.publisher_events())
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(('127.0.0.1', args.glove_port))
     sock.settimeout(0.05)

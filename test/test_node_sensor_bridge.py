@@ -193,6 +193,22 @@ def test_stale_stream_is_a_diagnostics_error_and_recovers(rig):
     assert ok, [s.message for s in r.diag()]
 
 
+def test_stale_is_reported_when_the_newest_sample_turns_stale(rig):
+    """The check is timed for the last sample's deadline, not polled (3 stream stops)."""
+    r = rig(**{'stale_timeout': 0.1})
+    for _ in range(3):
+        n = len(r.diag())
+        for _ in range(20):                      # 200 Hz for 0.1 s
+            r.glove.send_angles([0.1] * N_CHANNELS)
+            time.sleep(0.005)
+        err = wait_until(lambda: [s for s in r.diag()[n:]
+                                  if s.level == DiagnosticStatus.ERROR], 1.0)
+        assert err and 'stale' in err[0].message
+        age = float(values_of(err[0])['age_s'])
+        # a poll every 50 ms would report 0.10-0.15 s; margin for a loaded machine
+        assert 0.1 < age <= 0.1 + 0.02, age
+
+
 def test_no_sample_after_activation_is_stale(rig):
     r = rig(**{'stale_timeout': 0.05})
     err = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.ERROR], 1.0)

@@ -198,6 +198,10 @@ EXECUTORS: Dict[str, Callable] = {
     'multi': lambda context: MultiThreadedExecutor(context=context),
     'events': events_executor,
 }
+#: s: the longest one ``spin_once`` of :func:`spin_nodes` waits when no callback is ready, so
+#: the longest a SIGINT/SIGTERM waits to be acted on (every node's own timers fire sooner). An
+#: executor wake-up holds the GIL, which sensor_bridge's receive thread needs for each packet.
+SPIN_TIMEOUT = 0.25
 #: Environment variable naming the executor of the single-node processes (default single).
 EXECUTOR_ENV = 'AGONIST_EXECUTOR'
 
@@ -232,7 +236,7 @@ def spin_nodes(nodes: Sequence, executor=None,
         signal.signal(sig, _request_stop)
     try:
         while not STOP.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -19,6 +19,12 @@ publishers are thread-safe), so no executor wake-up lies between the packet and
 condition instead. Measured (bench/bridge_publish.py, UDP send -> subscriber in another
 process): receive_thread is at the floor of a bare UDP->rclpy relay, the hand-off adds about
 0.15-0.25 ms at the median and has longer tails (docs/benchmarks.md).
+
+The executor thread shares the GIL with the receive thread, so it wakes as seldom as it can:
+while samples flow, the staleness check is timed for the moment the newest sample would turn
+stale (``stale_timeout`` after it, once per ``stale_timeout``); only while the stream is stale
+does it poll every half ``stale_timeout`` (at most 50 ms) for samples coming back. The
+publishers go without rclpy's default QoS-event handlers (fewer waitables per wake).
 """
 
 from collections import deque
@@ -38,6 +44,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 PUBLISH_FROM = ('receive_thread', 'executor')
+#: s after the newest sample would turn stale at which the staleness check runs
+STALE_CHECK_MARGIN = 0.001
 
 
 @dataclass
@@ -160,7 +168,8 @@ class SensorBridgeNode(Node):
         self._guard = JumpGuard(max_step) if max_step > 0 else None
         self._backend = backend
         self._stale_timeout = self.get_parameter('stale_timeout').value
-        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
+                                               event_callbacks=common.publisher_events())
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f'{backend_name} on {backend.hardware_id}: '
                                f'{len(self._joints)} joints {self._joints}')
@@ -168,10 +177,12 @@ class SensorBridgeNode(Node):
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
         """Start publishing and receiving."""
-        self._pub = self.create_publisher(JointState, '/joint_states', common.SENSOR_QOS)
+        self._pub = self.create_publisher(JointState, '/joint_states', common.SENSOR_QOS,
+                                          event_callbacks=common.publisher_events())
         self._t_activated = self._now()
         self._stale = False
-        self._stale_timer = self.create_timer(min(self._stale_timeout / 2, 0.05),
+        # no sample yet: stale when stale_timeout has passed since now (then re-armed)
+        self._stale_timer = self.create_timer(self._stale_timeout + STALE_CHECK_MARGIN,
                                               self._check_stale)
         if self.get_parameter('publish_from').value == 'executor':
             self._handoff_gc = self.create_guard_condition(self._drain)
@@ -302,15 +313,24 @@ class SensorBridgeNode(Node):
         return self._now() - last
 
     def _check_stale(self) -> None:
-        stale = self._age() > self._stale_timeout
+        age = self._age()
+        stale = age > self._stale_timeout
         if stale != self._stale:
             self._stale = stale
             if stale:
-                self.get_logger().error(f'no sample for {self._age():.3f} s (stale_timeout '
+                self.get_logger().error(f'no sample for {age:.3f} s (stale_timeout '
                                         f'{self._stale_timeout} s)')
             else:
                 self.get_logger().info('samples flowing again')
             self._publish_diagnostics()   # report the change at once
+        timer = self._stale_timer
+        if timer is not None:
+            # Next check: when the newest sample turns stale (samples flowing), or the next
+            # poll for samples coming back (stale).
+            wait = (min(self._stale_timeout / 2, 0.05) if stale
+                    else self._stale_timeout - age + STALE_CHECK_MARGIN)
+            timer.timer_period_ns = max(int(wait * 1e9), 1_000_000)
+            timer.reset()
 
     def _publish_diagnostics(self) -> None:
         pub, backend = self._pub_diag, self._backend

@@ -41,12 +41,19 @@ than a period, sending resumes at the rate from then on rather than in a catch-u
 and printed with the results.
 
 Interleaving. Both graphs are started and sent packets until they answer (discovery), then
-frozen with SIGSTOP. Each rate is measured in ``--blocks`` blocks (4) per chain, the chains
+frozen with SIGSTOP. Each rate is measured in ``--blocks`` blocks (10) per chain, the chains
 taking turns (floor, nodes, nodes, floor, ...): a graph is thawed (SIGCONT), sent
 ``--warmup`` s of packets that are not counted (its watchdog has tripped and its inputs went
 stale while it was frozen), then its share of the counted packets, and frozen again. So
 the floor and the nodes see the same minutes of a shared machine, and the one graph being
 measured never competes with the other for the CPUs; the percentiles pool the blocks.
+
+Sample size. At 500 Hz 10000 packets per chain are counted by default (20 s, 10 blocks), so
+the p99 is the 100th slowest packet. On a shared machine a stall makes 20-40 consecutive
+packets late in whichever chain is running; with 2200 packets (the default until 2026-12-15)
+one such burst set the p99 on its own. The results say how many packets took longer than
+2 ms and in how many bursts; ``--save DIR`` writes every packet's latency and plots it
+against time, where a stall shows as a column and a spread tail as a band.
 """
 
 import argparse
@@ -70,8 +77,12 @@ import numpy as np
 CONFIGS = ('one_dof', 'squse_hand')
 RATES = (100.0, 500.0)
 DEFAULT_CASES = tuple(f'{c}@{r:g}' for c in CONFIGS for r in RATES)
-#: samples counted per rate (after the warm-up): >= 2000 at 500 Hz, >= 500 at 100 Hz
-DEFAULT_SAMPLES = {100.0: 550, 500.0: 2200}
+#: samples counted per rate (after the warm-up). At 500 Hz 10000, so that the p99 rests on
+#: the 100 slowest packets: with 2200 it was the 22nd slowest, and one stall of a shared
+#: machine (20-40 packets late in a row) set it on its own (docs/benchmarks.md, latency).
+DEFAULT_SAMPLES = {100.0: 550, 500.0: 10000}
+#: slow packets less than this apart (s) count as one burst (a stall of the machine)
+BURST_GAP = 0.02
 NODES = ('valve_driver', 'ar_ac_controller', 'sensor_bridge')
 SWEEP_AMPLITUDE = 0.2    # rad
 SWEEP_STEPS = 400        # packets per ramp (1 mrad steps)
@@ -450,6 +461,7 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
             shares = [samples[rate] // blocks + (b < samples[rate] % blocks)
                       for b in range(blocks)]
             lat = {chain: [] for chain in chains}
+            sent = {chain: [] for chain in chains}   # send times (s, time.time) per block
             busy = {chain: [0.0, 0.0] for chain in chains}   # CPU s, wall s
             stalls = dict.fromkeys(chains, 0)   # bench sender held up > 2 periods
             for b, share in enumerate(shares):
@@ -458,6 +470,7 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
                     session.graph.thaw()
                     cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
                     lat[chain].append(session.send(rate, n_warm + share)[n_warm:])
+                    sent[chain].append(session.sends[n_warm:])
                     stalls[chain] += benchlib.stalls(session.sends[n_warm:], rate)
                     busy[chain][0] += session.graph.cpu_seconds() - cpu0
                     busy[chain][1] += time.monotonic() - wall0
@@ -474,6 +487,7 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
                     'n': len(values), 'missed': int(len(values) - got.size),
                     'cpu': busy[chain][0] / busy[chain][1], 'ready_s': sessions[chain].ready,
                     'stalls': stalls[chain],
+                    'sends': np.concatenate(sent[chain]), 'latencies': values,
                     **stats}
     finally:
         for chain, session in sessions.items():
@@ -481,6 +495,77 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
     for (rate, chain), r in out.items():
         r['killed'] = killed[chain]
     return out
+
+
+def bursts(sends: np.ndarray, latencies: np.ndarray, limit: float,
+           gap: float = BURST_GAP) -> Tuple[int, int, int]:
+    """
+    Return (slow packets, bursts, packets in the largest burst) for latencies over ``limit``.
+
+    A missed packet (NaN) is slow. Slow packets sent less than ``gap`` s apart are one burst:
+    a stall of the machine makes a run of consecutive packets late, a tail spread over the
+    run makes many bursts of one.
+    """
+    slow = np.flatnonzero(~(latencies <= limit))
+    if not slow.size:
+        return 0, 0, 0
+    groups = np.split(slow, np.flatnonzero(np.diff(sends[slow]) >= gap) + 1)
+    return int(slow.size), len(groups), max(len(g) for g in groups)
+
+
+def save(directory: str, results: Dict[Tuple[str, float, str], Dict[str, object]],
+         timeout: float) -> List[str]:
+    """
+    Write every packet's send time and latency, and a plot of them; return the paths.
+
+    ``latency.npz``: per case and chain, ``<config>@<rate>/<chain>/sends`` (s, ``time.time``
+    just before the packet's send) and ``.../latency`` (s, NaN = no frame within the
+    timeout), in send order over all blocks. ``latency.png``: one panel per case, latency
+    against time since the case's first packet for both chains (missed packets drawn at the
+    timeout), the goal's 2 ms line: a burst of slow packets (a stall of the machine) shows
+    as a column, a tail spread over the run as a band.
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    os.makedirs(directory, exist_ok=True)
+    arrays = {}
+    for (name, rate, chain), r in results.items():
+        arrays[f'{name}@{rate:g}/{chain}/sends'] = r['sends']
+        arrays[f'{name}@{rate:g}/{chain}/latency'] = r['latencies']
+    npz = os.path.join(directory, 'latency.npz')
+    np.savez_compressed(npz, **arrays)
+    cases = sorted({(name, rate) for name, rate, _ in results}, key=lambda c: (c[1], c[0]))
+    fig, axes = plt.subplots(len(cases), 1, figsize=(9, 2.8 * len(cases)), squeeze=False)
+    for ax, (name, rate) in zip(axes[:, 0], cases):
+        t0 = min(float(results[(name, rate, c)]['sends'][0]) for c in ('floor', 'nodes'))
+        for chain, color in (('floor', 'tab:gray'), ('nodes', 'tab:blue')):
+            r = results[(name, rate, chain)]
+            t, lat = r['sends'] - t0, r['latencies'] * 1e3
+            ok = np.isfinite(lat)
+            ax.plot(t[ok], lat[ok], '.', ms=2, color=color, alpha=0.5,
+                    label=f'{chain}: p50 {r["p50"]:.3f}, p99 {r["p99"]:.3f} ms'
+                          + (f', {int((~ok).sum())} missed' if (~ok).any() else ''))
+            if (~ok).any():
+                ax.plot(t[~ok], np.full((~ok).sum(), timeout * 1e3), 'x', color=color)
+        ax.axhline(GOAL_P99_MS, color='tab:red', lw=0.8, ls='--', label='goal: p99 2 ms')
+        ax.set_yscale('log')
+        lo, hi = ax.get_ylim()
+        ax.set_yticks([v for v in (0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0) if lo <= v <= hi])
+        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_ylabel('latency ms')
+        ax.set_title(f'{name} at {rate:g} Hz: glove packet -> CAN frame 0x200', fontsize=9)
+        ax.legend(fontsize=7, loc='upper right')
+        ax.grid(alpha=0.3, which='both')
+    axes[-1, 0].set_xlabel('s since the first counted packet (blocks alternate floor / nodes)')
+    fig.tight_layout()
+    png = os.path.join(directory, 'latency.png')
+    fig.savefig(png, dpi=80)
+    plt.close(fig)
+    return [npz, png]
 
 
 def parse_cases(names: Sequence[str]) -> Dict[str, List[float]]:
@@ -509,12 +594,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         default='single', help='executor of every process, nodes and floor '
                         '(default single: what the nodes ship with)')
     parser.add_argument('--samples', type=int, default=None,
-                        help='counted packets per rate (default 550 at 100 Hz, 2200 at 500 '
+                        help='counted packets per rate (default 550 at 100 Hz, 10000 at 500 '
                              'Hz, 4.4 s worth otherwise)')
     parser.add_argument('--warmup', type=float, default=0.5,
                         help='seconds sent before each block, not counted (default 0.5)')
-    parser.add_argument('--blocks', type=int, default=4,
-                        help='blocks per rate and chain, the chains alternating (default 4); '
+    parser.add_argument('--blocks', type=int, default=10,
+                        help='blocks per rate and chain, the chains alternating (default 10); '
                              'the counted packets are split among them')
     parser.add_argument('--timeout', type=float, default=0.05,
                         help='s after which a packet without its frame is missed')
@@ -525,6 +610,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help='print the machine and a markdown table (docs/benchmarks.md)')
     parser.add_argument('--logs', default=None,
                         help='directory for the logs of the processes (default: a temporary one)')
+    parser.add_argument('--save', default=None, metavar='DIR',
+                        help="write every packet's send time and latency (latency.npz) and a "
+                             'plot of latency against time per case (latency.png) into DIR')
     args = parser.parse_args(argv)
     if args.blocks < 1:
         parser.error(f'--blocks must be >= 1, got {args.blocks}')
@@ -584,10 +672,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     killed = sorted({f'{k[2]}:{n}' for k, r in results.items() for n in r['killed']})
     print()
     print('\n'.join(verdicts))
+    slow = []
+    for (name, rate, chain), r in results.items():
+        if rate == 500.0:
+            n, k, largest = bursts(r['sends'], r['latencies'], GOAL_P99_MS * 1e-3)
+            slow.append(f'{name} {chain} {n} ({100.0 * n / r["n"]:.2f} %)'
+                        + (f' in {k} burst{"s" if k > 1 else ""}, largest {largest}' if n else ''))
+    if slow:
+        print(f'- packets over {GOAL_P99_MS:g} ms at 500 Hz (missed ones included; the p99 '
+              'is over 2 ms once they pass 1 %; a burst = slow packets sent less than '
+              f'{BURST_GAP * 1e3:g} ms apart): ' + '; '.join(slow))
     held = [f'{name}@{rate:g} {chain} {r["stalls"]}'
             for (name, rate, chain), r in results.items() if r['stalls']]
     print('- bench sender held up for more than two periods (then paced on, no burst): '
           + (', '.join(held) if held else 'never'))
+    if args.save:
+        print('- per-packet latencies and their plot: '
+              + ', '.join(save(args.save, results, args.timeout)))
     print(f'- total run time {time.monotonic() - t_start:.0f} s; processes killed after the '
           f'SIGINT timeout: {", ".join(killed) if killed else "none"}; logs in {logdir}')
     return 0

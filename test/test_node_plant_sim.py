@@ -118,8 +118,12 @@ def test_setpoints_move_the_joint_both_ways_in_glove_stream_and_ground_truth(one
     assert wait_for(lambda: rig.last_sample().values[0] < start - 0.5, 3.0), \
         f'glove stream did not flex: {rig.last_sample().values}'
     assert wait_for(lambda: rig.truth[-1].position[0] < -0.5, 1.0)
-    fb = feedback_pressures(rig)
-    assert fb is not None and fb[0] > 0.1 and fb[1] < 0.01, fb
+    # The feedback frames report the simulated pressures, which follow the setpoint with the
+    # plant's first-order lag (pressure_tau 0.15 s: 0.15 MPa about 0.2 s after the command).
+    seen = []
+    assert wait_for(lambda: seen.append(feedback_pressures(rig)) or (
+        seen[-1] is not None and seen[-1][0] > 0.15), 2.0), seen[-3:]
+    assert all(fb is not None and fb[1] < 0.01 for fb in seen), seen
     # extensor up, flexor vented -> extension (positive)
     rig.command([0.0, 0.2])
     assert wait_for(lambda: rig.last_sample().values[0] > 0.5, 3.0), \

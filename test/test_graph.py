@@ -56,7 +56,8 @@ class BusListener:
         self.codec = RawCodec(RawLayout(), n_actuators)
         self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
                            receive_own_messages=False)
-        self.frames = []   # (monotonic time, pressures of the actuators in that frame)
+        # (monotonic time the frame reached this socket, pressures of the actuators in it)
+        self.frames = []
         self._lock = threading.Lock()
         self._run = True
         self._thread = threading.Thread(target=self._loop, daemon=True)
@@ -68,8 +69,14 @@ class BusListener:
             if msg is None or msg.arbitration_id != self.codec.command_id(0):
                 continue
             values = [v for _, v in self.codec.decode_command(msg).channels]
+            # The kernel's receive stamp (wall clock), moved onto the monotonic clock by the
+            # frame's age: its time does not depend on when this thread got to read it (the
+            # test process's other threads and garbage collections hold the GIL at times).
+            t = time.monotonic() - (time.time() - msg.timestamp)
             with self._lock:
-                self.frames.append((time.monotonic(), values))
+                if self.frames:
+                    t = max(t, self.frames[-1][0])   # stays sorted for since()
+                self.frames.append((t, values))
 
     def since(self, t0: float):
         with self._lock:

@@ -49,6 +49,18 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def _clock_offset(reads: int = 20) -> float:
+    """Return time.time() - time.monotonic(), from the tightest of ``reads`` bracketed reads."""
+    best = None
+    for _ in range(reads):
+        m0 = time.monotonic()
+        w = time.time()
+        m1 = time.monotonic()
+        if best is None or m1 - m0 < best[0]:
+            best = (m1 - m0, w - 0.5 * (m0 + m1))
+    return best[1]
+
+
 class BusListener:
     """An independent observer of the CAN bus: every command frame, decoded, with its time."""
 
@@ -58,6 +70,7 @@ class BusListener:
                            receive_own_messages=False)
         # (monotonic time the frame reached this socket, pressures of the actuators in it)
         self.frames = []
+        self._wall_minus_monotonic = _clock_offset()
         self._lock = threading.Lock()
         self._run = True
         self._thread = threading.Thread(target=self._loop, daemon=True)
@@ -69,13 +82,12 @@ class BusListener:
             if msg is None or msg.arbitration_id != self.codec.command_id(0):
                 continue
             values = [v for _, v in self.codec.decode_command(msg).channels]
-            # The kernel's receive stamp (wall clock), moved onto the monotonic clock by the
-            # frame's age: its time does not depend on when this thread got to read it (the
-            # test process's other threads and garbage collections hold the GIL at times).
-            t = time.monotonic() - (time.time() - msg.timestamp)
+            # The kernel's receive stamp (wall clock) on the monotonic clock: a frame's time
+            # does not depend on when this thread got to read it (the test process's other
+            # threads and garbage collections hold the GIL at times). One socket's stamps
+            # come in order, so the list stays sorted for since().
+            t = msg.timestamp - self._wall_minus_monotonic
             with self._lock:
-                if self.frames:
-                    t = max(t, self.frames[-1][0])   # stays sorted for since()
                 self.frames.append((t, values))
 
     def since(self, t0: float):

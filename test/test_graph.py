@@ -160,9 +160,9 @@ class Processes:
 class Observer:
     """Test-side ROS node: topics of the graph, a command publisher, service clients."""
 
-    def __init__(self):
+    def __init__(self, domain_id: int):
         self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx)
+        rclpy.init(context=self.ctx, domain_id=domain_id)
         self.graph = Graph(self.ctx)
         self.node = self.graph.helper
         self.truth, self.commands, self.diags = [], [], []
@@ -203,11 +203,23 @@ def wait_for(predicate, timeout):
     return bool(wait_until(predicate, timeout, period=0.01))
 
 
+def graph_domain() -> int:
+    """
+    Return the ROS domain of this run's graph tests: not the one of the other tests.
+
+    conftest gives the run ``1 + pid % 100``; nodes that other tests of the run leave behind
+    in it (or their late messages) then never reach these graphs' valve drivers.
+    """
+    return 101 + (int(os.environ['ROS_DOMAIN_ID']) % 100)
+
+
 @pytest.fixture
 def graph(colcon_install, installed_env, tmp_path):
-    procs = Processes(colcon_install, installed_env, tmp_path)
+    domain = graph_domain()
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain))
+    procs = Processes(colcon_install, env, tmp_path)
     listener = BusListener(procs.group, procs.port, 2)
-    obs = Observer()
+    obs = Observer(domain)
     yield procs, listener, obs
     obs.close()
     procs.stop()

@@ -471,7 +471,7 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
                     cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
                     lat[chain].append(session.send(rate, n_warm + share)[n_warm:])
                     sent[chain].append(session.sends[n_warm:])
-                    stalls[chain] += benchlib.stalls(session.sends[n_warm:], rate)
+                    stalls[chain] += benchlib.stalls(sent[chain][-1], rate)
                     busy[chain][0] += session.graph.cpu_seconds() - cpu0
                     busy[chain][1] += time.monotonic() - wall0
                     session.graph.freeze()

@@ -207,8 +207,8 @@ def graph_domain() -> int:
     """
     Return the ROS domain of this run's graph tests: not the one of the other tests.
 
-    conftest gives the run ``1 + pid % 100``; nodes that other tests of the run leave behind
-    in it (or their late messages) then never reach these graphs' valve drivers.
+    conftest gives the run ``1 + pid % 100``; in a domain of their own, no node another test
+    of the run leaves behind can reach these graphs' valve drivers.
     """
     return 101 + (int(os.environ['ROS_DOMAIN_ID']) % 100)
 

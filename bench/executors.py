@@ -64,7 +64,7 @@ def measure(executor_name: str, config: str, rate_hz: float, packets: int,
     # P only, measurements alternating around the target: no windup, no saturation, so
     # every packet changes the command
     plan['ar_ac_controller'].update({f'gains.{j}.i': 0.0 for j in joints})
-    nodes = bringup.create_nodes(plan, context=ctx)
+    nodes = bringup.create_nodes(plan, context=ctx, executor=executor_name)
     n_frames = nodes[0].regulators.codec.n_frames
     last_id = 0x200 + n_frames - 1
     executor = bringup.EXECUTORS[executor_name](ctx)

@@ -25,6 +25,7 @@ valve_driver:
     layout.is_extended_id: false
     safe_pressure: 0.0              # MPa on watchdog / ~/stop / deactivate / exit (vent)
     command_timeout: 0.1            # s without a valid /pressure_commands -> safe pressure
+    reject_stale_commands: true     # refuse a command published >= command_timeout ago
     rate_hz: 100.0                  # setpoints resent at this rate (a command goes out at once)
 
 sensor_bridge:

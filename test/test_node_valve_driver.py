@@ -18,6 +18,7 @@ import time
 import uuid
 
 from agonist_ros.devices.can_valves import BusHealth, RawLayout
+from agonist_ros.devices.valve_safety import GateState
 from agonist_ros.nodes.valve_driver import ValveDriverNode
 from agonist_ros.sim.emulators import RegulatorEmulator
 import can
@@ -353,6 +354,49 @@ def test_watchdog_vents_within_command_timeout_plus_50ms(rig):
     warn = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.WARN
                                and 'watchdog' in s.message], 3.0)
     assert warn
+
+
+@pytest.mark.parametrize('reject', [True, False])
+def test_a_command_delivered_late_cannot_end_a_watchdog_vent(rig, reject):
+    """
+    A command that waited in the driver's queue longer than command_timeout is refused.
+
+    The late delivery is real: a callback of the driver's own executor publishes a command
+    and then holds the executor for 0.3 s (a stalled process), so the command sits in the
+    subscription's queue while the watchdog's time runs out. With ``reject_stale_commands``
+    off, the same command re-pressurises the valves after the vent: the check is what stops it.
+    """
+    r = rig(reject_stale_commands=reject)
+    late = [0.15] * N
+    with Commander(r, [0.1] * N):
+        assert r.wait_for([0.1] * N)
+    stalled = threading.Event()
+
+    def stall():
+        timer.cancel()
+        r.send(late)
+        time.sleep(0.3)
+        stalled.set()
+
+    timer = r.graph.helper.create_timer(0.001, stall)
+    assert stalled.wait(2.0)
+    t_stall_end = time.monotonic()
+    assert wait_until(lambda: r.recorder.first_vent_after(t_stall_end - 0.05), 1.0)
+    time.sleep(0.2)
+    late_frames = [f for f in r.recorder.snapshot(t_stall_end - 0.05)
+                   if f[1] == 0 and f[2] == pytest.approx([0.15] * 4, abs=COUNT)]
+    gate = r.node._gate
+    if reject:
+        assert not late_frames, 'the late command reached the valves'
+        assert r.recorder.latest() == [0.0] * N
+        assert gate.state is GateState.WATCHDOG and gate.counters.refused == 1
+        assert r.node._counts['stale_commands'] == 1
+        d = wait_until(lambda: [values_of(s) for s in r.diag()
+                                if float(values_of(s)['oldest_command_age_s']) >= 0.25], 2.0)
+        assert d and d[-1]['stale_commands'] == '1', d
+    else:
+        assert late_frames, 'without the check the late command is applied (test premise)'
+        assert r.node._counts['stale_commands'] == 0
 
 
 def test_stop_vents_within_one_cycle_and_holds_until_reset(rig):

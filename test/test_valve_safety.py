@@ -146,6 +146,54 @@ def test_watchdog_trip_counted_when_a_late_command_arrives(gate):
     assert gate.output(5.0)[1] is GateState.ACTIVE
 
 
+def test_a_late_delivered_command_cannot_end_a_watchdog_vent(gate):
+    """A command published >= command_timeout ago is refused as stale; the vent holds."""
+    gate.submit(0.0, [0.1] * 4)
+    assert gate.output(TIMEOUT)[1] is GateState.WATCHDOG
+    # published before the watchdog tripped, delivered 0.3 s after the trip
+    verdict = gate.submit(TIMEOUT + 0.3, [0.15] * 4, age=0.6)
+    assert not verdict.accepted
+    assert 'stale' in verdict.reason and 'published 0.600 s ago' in verdict.reason
+    assert f'command_timeout {TIMEOUT} s' in verdict.reason
+    out, state = gate.output(TIMEOUT + 0.3)
+    assert state is GateState.WATCHDOG and out.tolist() == [0.0] * 4
+    assert gate.counters.refused == 1 and gate.counters.accepted == 1
+    # exactly command_timeout old is already stale; a fresh one resumes
+    assert not gate.submit(TIMEOUT + 0.4, [0.15] * 4, age=TIMEOUT).accepted
+    assert gate.submit(TIMEOUT + 0.5, [0.15] * 4, age=0.01).accepted
+    assert gate.output(TIMEOUT + 0.5)[1] is GateState.ACTIVE
+
+
+def test_the_watchdog_counts_from_the_publication_of_a_command(gate):
+    gate.submit(0.0, [0.1] * 4, age=0.2)     # published at -0.2
+    assert gate.output(TIMEOUT - 0.21)[1] is GateState.ACTIVE
+    out, state = gate.output(TIMEOUT - 0.2)
+    assert state is GateState.WATCHDOG and out.tolist() == [0.0] * 4
+    assert 'no valid command for 0.500 s' in gate.reason
+
+
+def test_an_older_command_does_not_move_the_watchdog_back(gate):
+    gate.submit(1.0, [0.1] * 4)
+    assert gate.submit(1.1, [0.12] * 4, age=0.3).accepted   # published at 0.8, before 1.0
+    assert gate.output(1.0 + TIMEOUT - 0.01)[1] is GateState.ACTIVE
+    assert gate.output(1.0 + TIMEOUT)[1] is GateState.WATCHDOG
+
+
+@pytest.mark.parametrize('age', [-0.3, -1e9])
+def test_a_publisher_clock_ahead_counts_as_age_zero(gate, age):
+    assert gate.submit(2.0, [0.1] * 4, age=age).accepted
+    assert gate.output(2.0 + TIMEOUT - 0.01)[1] is GateState.ACTIVE
+    assert gate.output(2.0 + TIMEOUT)[1] is GateState.WATCHDOG
+
+
+@pytest.mark.parametrize('age', [math.nan, math.inf, -math.inf])
+def test_a_non_finite_age_is_refused(gate, age):
+    gate.submit(0.0, [0.1] * 4)
+    verdict = gate.submit(0.1, [0.2] * 4, age=age)
+    assert not verdict.accepted and 'age' in verdict.reason and 'not finite' in verdict.reason
+    assert gate.output(0.1)[0].tolist() == [0.1] * 4
+
+
 def test_clock_jumping_back_restarts_the_timeout_window(gate):
     gate.submit(1000.0, [0.1] * 4)
     assert gate.output(5.0)[1] is GateState.ACTIVE       # sim time restarted

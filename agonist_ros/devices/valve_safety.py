@@ -5,8 +5,11 @@ The gate is the only path from a command to the regulators. It refuses malformed
 whole (wrong length, NaN/Inf), clamps the rest into ``[0, p_max]``, falls back to the safe
 pressure when commands stop (watchdog) and latches a stop until ``reset()``. Time is always
 passed in (``now``, seconds of the caller's clock), so tests need no sleeps and
-``use_sim_time`` works. Whatever happens, :meth:`SafetyGate.output` returns finite values in
-``[0, p_max]``.
+``use_sim_time`` works. A command may carry its ``age`` (how long ago it was published): one
+older than ``command_timeout`` is refused as stale, so a command that was delayed on its way
+(a transport retry, a stalled executor) cannot revive the valves after its publisher died,
+and the watchdog counts from the publication, not from the late arrival. Whatever happens,
+:meth:`SafetyGate.output` returns finite values in ``[0, p_max]``.
 """
 
 from dataclasses import dataclass
@@ -125,16 +128,33 @@ class SafetyGate:
         self._stops = 0
 
     # -- inputs ------------------------------------------------------------------------------
-    def submit(self, now: float, values: Sequence[float]) -> Verdict:
-        """Offer a command at time ``now``; refused whole if malformed, else clamped and used."""
+    def submit(self, now: float, values: Sequence[float], age: float = 0.0) -> Verdict:
+        """
+        Offer a command at time ``now``; refused whole if malformed, else clamped and used.
+
+        ``age`` (s): how long before ``now`` the command was published, if known. A command
+        with ``age >= command_timeout`` is refused as stale; an accepted one counts for the
+        watchdog from ``now - age``. A negative age (the publisher's clock runs ahead of
+        ours) counts as 0; a non-finite one is refused.
+        """
         now = _finite_number('now', now)
         with self._lock:
-            return self._submit(now, values)
+            return self._submit(now, values, age)
 
-    def _submit(self, now: float, values: Sequence[float]) -> Verdict:
+    def _submit(self, now: float, values: Sequence[float], age: float = 0.0) -> Verdict:
         self._update(now)
         if self._state is GateState.STOPPED:
             return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
+        if age != 0.0:
+            if not math.isfinite(age):
+                return self._refuse(f'command age {age} s is not finite')
+            if age >= self.command_timeout:
+                return self._refuse(f'stale command: published {age:.3f} s ago >= '
+                                    f'command_timeout {self.command_timeout} s')
+            if age > 0.0:
+                # the watchdog counts from the publication (never back before the last one)
+                t_pub = now - age
+                now = t_pub if not t_pub < self._t_last else self._t_last
         v = plain_floats(values)
         if v is None:
             try:

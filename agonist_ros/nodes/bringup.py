@@ -81,8 +81,14 @@ def wiring(path: str, sim: bool, channel: Optional[str] = None,
             'ar_ac_controller': {}}
 
 
-def create_nodes(plan: Dict[str, Dict[str, object]], context=None) -> List:
-    """Construct the nodes of ``plan`` (name -> overrides) in :data:`NODE_ORDER`."""
+def create_nodes(plan: Dict[str, Dict[str, object]], context=None,
+                 executor: str = DEFAULT_EXECUTOR) -> List:
+    """
+    Construct the nodes of ``plan`` (name -> overrides) in :data:`NODE_ORDER`.
+
+    ``executor``: the name of the executor (:data:`EXECUTORS`) that will spin them; it decides
+    whether valve_driver gets message info (:data:`common.PASSES_MESSAGE_INFO`).
+    """
     from agonist_ros.nodes.ar_ac_controller import ArAcControllerNode
     from agonist_ros.nodes.plant_sim import PlantSimNode
     from agonist_ros.nodes.sensor_bridge import SensorBridgeNode
@@ -94,7 +100,10 @@ def create_nodes(plan: Dict[str, Dict[str, object]], context=None) -> List:
         for name in NODE_ORDER:
             if name in plan:
                 overrides = [Parameter(k, value=v) for k, v in plan[name].items()]
-                nodes.append(classes[name](context=context, parameter_overrides=overrides))
+                extra = ({'message_info': common.PASSES_MESSAGE_INFO[executor]}
+                         if name == 'valve_driver' else {})
+                nodes.append(classes[name](context=context, parameter_overrides=overrides,
+                                           **extra))
     except BaseException:
         shutdown_nodes(nodes)
         raise
@@ -188,7 +197,7 @@ def main(args=None) -> int:
     executor = None
     nodes: List = []
     try:
-        nodes = create_nodes(wiring(path, opts.sim))
+        nodes = create_nodes(wiring(path, opts.sim), executor=opts.executor)
         executor = EXECUTORS[opts.executor](None)
         names = ', '.join(n.get_name() for n in nodes)
         print(f'bringup: {opts.config} ({"sim" if opts.sim else "hardware"}): {names} on the '

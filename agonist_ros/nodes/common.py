@@ -206,12 +206,24 @@ SPIN_TIMEOUT = 0.25
 EXECUTOR_ENV = 'AGONIST_EXECUTOR'
 
 
-def executor_from_env(context=None):
-    """Return the executor :data:`EXECUTOR_ENV` names (SingleThreadedExecutor if unset)."""
+#: Executors that pass a subscription callback taking two arguments its rmw message info
+#: (source timestamp, sequence numbers). rclpy's EventsExecutor (Jazzy 7.1.5) fails on such a
+#: callback ("SystemError: null argument to internal routine"), so nodes that use the message
+#: info (valve_driver's stale-command check) are told whether they may.
+PASSES_MESSAGE_INFO: Dict[str, bool] = {'single': True, 'multi': True, 'events': False}
+
+
+def executor_name_from_env() -> str:
+    """Return the executor name :data:`EXECUTOR_ENV` gives (``single`` if unset)."""
     name = os.environ.get(EXECUTOR_ENV, '') or 'single'
     if name not in EXECUTORS:
         raise ValueError(f'{EXECUTOR_ENV}={name!r} is not one of {sorted(EXECUTORS)}')
-    return EXECUTORS[name](context)
+    return name
+
+
+def executor_from_env(context=None):
+    """Return the executor :data:`EXECUTOR_ENV` names (SingleThreadedExecutor if unset)."""
+    return EXECUTORS[executor_name_from_env()](context)
 
 
 def spin_nodes(nodes: Sequence, executor=None,

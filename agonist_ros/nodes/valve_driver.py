@@ -27,6 +27,7 @@ sent at once) and publishes ``/pressure_states``.
 import math
 import sys
 import threading
+import time
 from typing import Dict, Optional, Sequence
 
 from agonist_ros.devices.can_valves import (
@@ -56,13 +57,23 @@ LAYOUT_DEFAULTS = {
     'is_extended_id': False,
 }
 WARN_PERIOD = 2.0   # s between repeated warnings of one kind
+#: The message info of a command whose executor passes none: no source timestamp, no age.
+_NO_INFO = {'source_timestamp': 0, 'publication_sequence_number': 0}
 
 
 class ValveDriverNode(Node):
     """The valve driver lifecycle node (see the module docstring)."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, message_info: bool = True, **kwargs):
+        """
+        Create (and with ``autostart`` configure and activate) the node.
+
+        ``message_info``: the executor that will spin this node passes rmw message info to
+        subscription callbacks (:data:`common.PASSES_MESSAGE_INFO`); without it, commands
+        carry no source timestamp and ``reject_stale_commands`` cannot act.
+        """
         super().__init__('valve_driver', **kwargs)
+        self._message_info = bool(message_info)
         self._now = common.clock_seconds(self)   # node clock, s
         self._lock = threading.Lock()
         self._declare_parameters()
@@ -84,7 +95,9 @@ class ValveDriverNode(Node):
         self._last_health: Optional[BusHealth] = None
         self._last_bus_error = ''
         self._counts: Dict[str, int] = dict.fromkeys(
-            ('commands', 'cycles_sent', 'cycles_not_sent', 'vents'), 0)
+            ('commands', 'stale_commands', 'cycles_sent', 'cycles_not_sent', 'vents'), 0)
+        self._check_age = True           # reject_stale_commands (read at configure)
+        self._max_age_seen = 0.0         # s, oldest command seen (diagnostics)
         self.create_service(Trigger, '~/stop', self._on_stop)
         self.create_service(Trigger, '~/reset', self._on_reset)
         if self.get_parameter('autostart').value:
@@ -127,6 +140,10 @@ class ValveDriverNode(Node):
           0.001, 10.0, read_only=True)
         d(self, 'rate_hz', 100.0, 'Resend / watchdog / /pressure_states rate, Hz', 1.0,
           1000.0, read_only=True)
+        d(self, 'reject_stale_commands', True, 'Refuse a command published command_timeout or '
+          'more before it reaches this node (its DDS source timestamp against the clock of '
+          'this host), so a late-delivered command cannot end a watchdog vent; a publisher on '
+          'another host needs its clock in sync with this one (chrony)', read_only=True)
 
     def _bus_from_parameters(self, n: int) -> ValveBus:
         p = {name: self.get_parameter(name).value for name in (
@@ -169,13 +186,21 @@ class ValveDriverNode(Node):
             self._gate, self._valves = gate, valves
             self._applied = None
         self._actuators = actuators
+        self._check_age = bool(self.get_parameter('reject_stale_commands').value)
+        if self._check_age and not self._message_info:
+            self._check_age = False
+            self.get_logger().info(
+                'reject_stale_commands cannot act: this executor passes no message info '
+                '(source timestamps) to callbacks; use the single or multi executor for a '
+                'valve_driver whose commands come from another process')
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
                                                event_callbacks=common.publisher_events())
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(
             f'{len(actuators)} actuators on {valves.interface} {valves.channel!r} '
             f'({valves.codec.n_frames} frames from 0x{valves.layout.command_base_id:X}), '
-            f'p_max {gate.p_max} MPa, watchdog {gate.command_timeout} s')
+            f'p_max {gate.p_max} MPa, watchdog {gate.command_timeout} s'
+            + ('' if self._check_age else ', stale commands NOT refused'))
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
@@ -184,8 +209,9 @@ class ValveDriverNode(Node):
                                                  common.SENSOR_QOS,
                                                  event_callbacks=common.publisher_events())
         self._active = True
+        callback = self._on_command if self._message_info else self._on_command_only
         self._sub = self.create_subscription(Float64MultiArray, '/pressure_commands',
-                                             self._on_command, common.COMMAND_QOS,
+                                             callback, common.COMMAND_QOS,
                                              event_callbacks=common.subscription_events())
         self._period = 1.0 / self.get_parameter('rate_hz').value
         self._timer = self.create_timer(self._period, self._on_tick)
@@ -267,18 +293,34 @@ class ValveDriverNode(Node):
         self._close('shutdown')
 
     # -- commands, timer ---------------------------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
+    def _on_command_only(self, msg: Float64MultiArray) -> None:
+        self._on_command(msg, _NO_INFO)
+
+    def _on_command(self, msg: Float64MultiArray, info: dict) -> None:
         gate = self._gate
         if gate is None or not self._active:
             return
         self._counts['commands'] += 1
         now = self._now()
-        verdict = gate.submit(now, msg.data)
+        age = 0.0
+        stamp = info['source_timestamp']   # ns, the publisher's system clock; 0 = unknown
+        if self._check_age and stamp > 0:
+            age = (time.time_ns() - stamp) * 1e-9
+            if age > self._max_age_seen:
+                self._max_age_seen = age
+        before = gate.state
+        verdict = gate.submit(now, msg.data, age)
         if not verdict.accepted:
+            if verdict.reason.startswith('stale'):
+                self._counts['stale_commands'] += 1
             self.get_logger().warning(
                 f'refused /pressure_commands: {verdict.reason} (previous output kept; '
                 f'{gate.counters.refused} refused so far)', throttle_duration_sec=WARN_PERIOD)
             return
+        if before is GateState.WATCHDOG:
+            self.get_logger().info(f'commands resumed after the watchdog (published '
+                                   f'{age * 1e3:.1f} ms ago, publication '
+                                   f'#{info["publication_sequence_number"]})')
         if verdict.clamped:
             self.get_logger().warning(f'/pressure_commands {verdict.reason}',
                                       throttle_duration_sec=WARN_PERIOD)
@@ -421,7 +463,9 @@ class ValveDriverNode(Node):
                  ('malformed_frames', bus.malformed_frames),
                  ('foreign_frames', bus.foreign_frames),
                  ('receive_filter', bus.receive_filter),
-                 ('feedback_age_s', self._now() - fb.latest_stamp if fb else math.nan)]
+                 ('feedback_age_s', self._now() - fb.latest_stamp if fb else math.nan),
+                 ('stale_check', self._check_age),
+                 ('oldest_command_age_s', self._max_age_seen)]
         pairs += list(self._counts.items())
         pub.publish(common.diagnostic_array(self, [common.status(
             self, level, message, pairs, hardware_id=f'{valves.interface}:{valves.channel}')]))
@@ -431,11 +475,13 @@ def main(args=None) -> int:
     """Run the node (``ros2 run agonist_ros valve_driver``)."""
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
         'Parameters: can.interface, can.channel, can.bitrate, can.port, layout.*, actuators, '
-        'p_max, safe_pressure, command_timeout, rate_hz, autostart. Topics: '
+        'p_max, safe_pressure, command_timeout, reject_stale_commands, rate_hz, autostart. '
+        'Topics: '
         '/pressure_commands -> CAN; /pressure_states, /diagnostics. Services: ~/stop, '
         '~/reset (std_srvs/Trigger).'), epilog=common.PARAMS_EPILOG)
     common.init(args)
-    node = ValveDriverNode()
+    node = ValveDriverNode(
+        message_info=common.PASSES_MESSAGE_INFO[common.executor_name_from_env()])
     try:
         return common.spin_nodes([node], on_shutdown=node.vent_and_close)
     finally:

@@ -260,7 +260,10 @@ def test_kill_9_of_the_controller_vents_within_the_command_timeout(graph):
     # latched: everything after the first vent frame stays vented
     time.sleep(0.5)
     after = [v for t, v in listener.since(t_vent)]
-    assert len(after) > 20 and all(max(v) == 0.0 for v in after)
+    assert len(after) > 20, f'{len(after)} frames in 0.5 s after the vent\n' + procs.logs()
+    revived = [(t - t_kill, v) for t, v in listener.since(t_vent) if max(v) > 0.0]
+    assert not revived, (f'pressure after the vent (s after the kill, MPa): {revived[:5]}\n'
+                         + procs.logs())
 
 
 def test_malformed_commands_never_reach_a_valve(graph):

@@ -164,6 +164,31 @@ def test_a_late_delivered_command_cannot_end_a_watchdog_vent(gate):
     assert gate.output(TIMEOUT + 0.5)[1] is GateState.ACTIVE
 
 
+def test_after_a_watchdog_vent_only_a_newer_command_ends_it(gate):
+    """A command published before the vent was due, delivered after it, is refused."""
+    gate.submit(0.0, [0.1] * 4, age=0.0)
+    assert gate.output(TIMEOUT + 0.02)[1] is GateState.WATCHDOG   # vent due at TIMEOUT
+    # published 0.01 s before the vent was due (age under the timeout), arriving 0.03 s late
+    verdict = gate.submit(TIMEOUT + 0.02, [0.15] * 4, age=0.03)
+    assert not verdict.accepted
+    assert verdict.reason.startswith('stale command') and '0.010 s before' in verdict.reason
+    out, state = gate.output(TIMEOUT + 0.02)
+    assert state is GateState.WATCHDOG and out.tolist() == [0.0] * 4
+    # published after the vent was due: the controller is alive, commands resume
+    assert gate.submit(TIMEOUT + 0.03, [0.15] * 4, age=0.02).accepted
+    assert gate.output(TIMEOUT + 0.03)[0].tolist() == [0.15] * 4
+    # an unknown age (no source timestamp) counts as published on arrival, as before
+    assert gate.output(2 * TIMEOUT + 0.01)[1] is GateState.WATCHDOG
+    assert gate.submit(2 * TIMEOUT + 0.02, [0.12] * 4).accepted
+
+
+def test_a_clock_jumping_back_after_a_vent_does_not_refuse_every_command(gate):
+    gate.submit(1000.0, [0.1] * 4, age=0.0)
+    assert gate.output(1000.0 + TIMEOUT)[1] is GateState.WATCHDOG
+    assert gate.submit(5.0, [0.12] * 4, age=0.001).accepted     # sim time restarted
+    assert gate.output(5.0)[0].tolist() == [0.12] * 4
+
+
 def test_the_watchdog_counts_from_the_publication_of_a_command(gate):
     gate.submit(0.0, [0.1] * 4, age=0.2)     # published at -0.2
     assert gate.output(TIMEOUT - 0.21)[1] is GateState.ACTIVE
@@ -277,6 +302,37 @@ def test_output_always_finite_and_within_bounds(p_max, safe_frac, timeout, ops):
         assert (out >= 0.0).all() and (out <= p_max).all()
         if state is not GateState.ACTIVE:
             assert (out == gate.safe_pressure).all()
+
+
+_timed_ops = st.lists(st.tuples(
+    st.sampled_from(['submit', 'output']), st.floats(0.0, 0.3),
+    st.one_of(st.none(), st.floats(-0.2, 0.6))), max_size=60)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(0.01, 0.5), _timed_ops)
+def test_valves_never_held_on_a_command_older_than_the_timeout(timeout, ops):
+    """
+    Apply pressure only on a command published less than command_timeout ago.
+
+    Whatever the arrival times and ages; and after a vent, no command published before the
+    vent was due is accepted.
+    """
+    gate = SafetyGate(4, P_MAX, command_timeout=timeout)
+    now, newest, vent_due = 0.0, -math.inf, -math.inf
+    for op, dt, age in ops:
+        now += dt
+        if op == 'submit':
+            was_vented = gate.output(now)[1] is GateState.WATCHDOG
+            if was_vented:
+                vent_due = newest + timeout
+            if gate.submit(now, [0.1] * 4, age).accepted:
+                published = now - max(age or 0.0, 0.0)
+                assert age is None or age < timeout
+                assert not (was_vented and age is not None and published < vent_due)
+                newest = max(newest, published)
+        if gate.output(now)[1] is GateState.ACTIVE:
+            assert now - newest < timeout
 
 
 def _reference_submit(values, n, p_max):

@@ -6,9 +6,10 @@ whole (wrong length, NaN/Inf), clamps the rest into ``[0, p_max]``, falls back t
 pressure when commands stop (watchdog) and latches a stop until ``reset()``. Time is always
 passed in (``now``, seconds of the caller's clock), so tests need no sleeps and
 ``use_sim_time`` works. A command may carry its ``age`` (how long ago it was published): one
-older than ``command_timeout`` is refused as stale, so a command that was delayed on its way
-(a transport retry, a stalled executor) cannot revive the valves after its publisher died,
-and the watchdog counts from the publication, not from the late arrival. Whatever happens,
+older than ``command_timeout`` is refused as stale, and after a watchdog vent only a command
+published after the vent became due ends it. So a command that was delayed on its way (a
+transport retry, a stalled executor) cannot revive the valves after its publisher died, and
+the watchdog counts from the publication, not from the late arrival. Whatever happens,
 :meth:`SafetyGate.output` returns finite values in ``[0, p_max]``.
 """
 
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 import enum
 import math
 import threading
-from typing import Any, Sequence, Tuple
+from typing import Any, Optional, Sequence, Tuple
 
 from agonist_ros.core.floats import plain_floats
 from agonist_ros.devices.can_valves import DEFAULT_FULL_SCALE_MPA
@@ -119,6 +120,7 @@ class SafetyGate:
         self._state = GateState.WAITING
         self._reason = 'no command received yet'
         self._t_last: float = math.nan
+        self._t_deadline: float = math.nan   # when the last watchdog vent became due
         self._stop_reason = ''
         self._accepted = 0
         self._refused = 0
@@ -128,33 +130,43 @@ class SafetyGate:
         self._stops = 0
 
     # -- inputs ------------------------------------------------------------------------------
-    def submit(self, now: float, values: Sequence[float], age: float = 0.0) -> Verdict:
+    def submit(self, now: float, values: Sequence[float],
+               age: Optional[float] = None) -> Verdict:
         """
         Offer a command at time ``now``; refused whole if malformed, else clamped and used.
 
-        ``age`` (s): how long before ``now`` the command was published, if known. A command
-        with ``age >= command_timeout`` is refused as stale; an accepted one counts for the
-        watchdog from ``now - age``. A negative age (the publisher's clock runs ahead of
-        ours) counts as 0; a non-finite one is refused.
+        ``age`` (s): how long before ``now`` the command was published, if known (None:
+        unknown, the command counts as published at ``now``). A command with
+        ``age >= command_timeout`` is refused as stale, and so is one published before the
+        watchdog's deadline passed when the watchdog has vented (only a newer command ends a
+        vent). An accepted command counts for the watchdog from ``now - age``. A negative age
+        (the publisher's clock runs ahead of ours) counts as 0; a non-finite one is refused.
         """
         now = _finite_number('now', now)
         with self._lock:
             return self._submit(now, values, age)
 
-    def _submit(self, now: float, values: Sequence[float], age: float = 0.0) -> Verdict:
+    def _submit(self, now: float, values: Sequence[float],
+                age: Optional[float] = None) -> Verdict:
         self._update(now)
         if self._state is GateState.STOPPED:
             return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
-        if age != 0.0:
+        t_pub = now
+        if age is not None:
             if not math.isfinite(age):
                 return self._refuse(f'command age {age} s is not finite')
             if age >= self.command_timeout:
                 return self._refuse(f'stale command: published {age:.3f} s ago >= '
                                     f'command_timeout {self.command_timeout} s')
             if age > 0.0:
-                # the watchdog counts from the publication (never back before the last one)
                 t_pub = now - age
-                now = t_pub if not t_pub < self._t_last else self._t_last
+            if self._state is GateState.WATCHDOG and t_pub < self._t_deadline <= now:
+                # (a deadline after now: the clock jumped back, e.g. sim time restarted)
+                return self._refuse(
+                    f'stale command: published {self._t_deadline - t_pub:.3f} s before the '
+                    'watchdog vented (a vent ends only with a command published after it)')
+            if t_pub < self._t_last:   # never moves the watchdog back (False while NaN)
+                t_pub = self._t_last
         v = plain_floats(values)
         if v is None:
             try:
@@ -184,7 +196,7 @@ class SafetyGate:
                 clamped = tuple(i for i, x in enumerate(v) if x < 0.0 or x > p_max)
             command = tuple(p_max if x > p_max else (x if x > 0.0 else 0.0) for x in v)
         self._command = command
-        self._t_last = now
+        self._t_last = t_pub
         self._accepted += 1
         if self._state is not GateState.ACTIVE:
             self._reason = 'commands flowing'
@@ -282,6 +294,7 @@ class SafetyGate:
             return
         elapsed = now - self._t_last
         if elapsed >= self.command_timeout:
+            self._t_deadline = self._t_last + self.command_timeout
             self._state = GateState.WATCHDOG
             self._trips += 1
             self._reason = (f'watchdog: no valid command for {elapsed:.3f} s '

@@ -302,7 +302,7 @@ class ValveDriverNode(Node):
             return
         self._counts['commands'] += 1
         now = self._now()
-        age = 0.0
+        age = None
         stamp = info['source_timestamp']   # ns, the publisher's system clock; 0 = unknown
         if self._check_age and stamp > 0:
             age = (time.time_ns() - stamp) * 1e-9
@@ -318,8 +318,9 @@ class ValveDriverNode(Node):
                 f'{gate.counters.refused} refused so far)', throttle_duration_sec=WARN_PERIOD)
             return
         if before is GateState.WATCHDOG:
+            published = 'at an unknown time' if age is None else f'{age * 1e3:.1f} ms ago'
             self.get_logger().info(f'commands resumed after the watchdog (published '
-                                   f'{age * 1e3:.1f} ms ago, publication '
+                                   f'{published}, publication '
                                    f'#{info["publication_sequence_number"]})')
         if verdict.clamped:
             self.get_logger().warning(f'/pressure_commands {verdict.reason}',

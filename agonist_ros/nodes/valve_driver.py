@@ -2,7 +2,7 @@
 valve_driver: pressure commands -> CAN frames to the regulators (lifecycle node).
 
 A thin shell over :mod:`agonist_ros.devices`: every command passes
-:class:`~agonist_ros.devices.valve_safety.SafetyGate` (refuse malformed, clamp to
+:class:`~agonist_ros.devices.valve_safety.SafetyGate` (refuse malformed or stale, clamp to
 ``[0, p_max]``, watchdog, stop latch) and goes out through
 :class:`~agonist_ros.devices.can_valves.ValveBus` (the ``raw`` layout of
 ``docs/can_protocol.md``, feedback decoded in python-can's Notifier thread).
@@ -11,6 +11,11 @@ Lifecycle: ``on_configure`` opens the bus (FAILURE with the reason if it cannot)
 ``on_activate`` subscribes ``/pressure_commands`` and starts the resend timer;
 ``on_deactivate``, ``on_shutdown`` and process exit send the safe pressure (vent).
 With ``autostart`` (default) the node configures and activates itself.
+
+Stale commands (``reject_stale_commands``): the command callback takes rmw's message info, and
+a command whose source timestamp is ``command_timeout`` or more old, or that was published
+before a watchdog vent became due, is refused, so a command delivered late (after its
+publisher died, or while this process stalled) cannot end a vent.
 
 Latency: a valid command is sent on the bus at once, in its subscription callback. The
 periodic work at ``rate_hz`` (watchdog, ``/pressure_states``, bus reconnect with backoff) runs

@@ -41,6 +41,8 @@ class Verdict:
     reason: str
     #: indices of channels that were clamped into [0, p_max] (empty if none, or refused)
     clamped: Tuple[int, ...] = ()
+    #: refused as stale: published command_timeout or more ago, or before a watchdog vent
+    stale: bool = False
 
 
 @dataclass(frozen=True)
@@ -157,14 +159,15 @@ class SafetyGate:
                 return self._refuse(f'command age {age} s is not finite')
             if age >= self.command_timeout:
                 return self._refuse(f'stale command: published {age:.3f} s ago >= '
-                                    f'command_timeout {self.command_timeout} s')
+                                    f'command_timeout {self.command_timeout} s', stale=True)
             if age > 0.0:
                 t_pub = now - age
             if self._state is GateState.WATCHDOG and t_pub < self._t_deadline <= now:
                 # (a deadline after now: the clock jumped back, e.g. sim time restarted)
                 return self._refuse(
                     f'stale command: published {self._t_deadline - t_pub:.3f} s before the '
-                    'watchdog vented (a vent ends only with a command published after it)')
+                    'watchdog vented (a vent ends only with a command published after it)',
+                    stale=True)
             if t_pub < self._t_last:   # never moves the watchdog back (False while NaN)
                 t_pub = self._t_last
         v = plain_floats(values)
@@ -280,9 +283,9 @@ class SafetyGate:
                             watchdog_trips=self._trips, stops=self._stops)
 
     # -- internals ---------------------------------------------------------------------------
-    def _refuse(self, reason: str) -> Verdict:
+    def _refuse(self, reason: str, stale: bool = False) -> Verdict:
         self._refused += 1
-        return Verdict(False, reason)
+        return Verdict(False, reason, stale=stale)
 
     def _update(self, now: float) -> None:
         if self._state is not GateState.ACTIVE:

@@ -316,7 +316,7 @@ class ValveDriverNode(Node):
         before = gate.state
         verdict = gate.submit(now, msg.data, age)
         if not verdict.accepted:
-            if verdict.reason.startswith('stale'):
+            if verdict.stale:
                 self._counts['stale_commands'] += 1
             self.get_logger().warning(
                 f'refused /pressure_commands: {verdict.reason} (previous output kept; '

@@ -35,7 +35,6 @@ from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -72,6 +71,7 @@ class ArAcControllerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('ar_ac_controller', **kwargs)
+        common.harden(self)   # undeclared/batch parameter sets refused with the reason
         self._now = common.clock_seconds(self)   # node clock, s
         self._lock = threading.Lock()
         model, config = self._declare_parameters()
@@ -393,13 +393,8 @@ def main(args=None) -> int:
         'p_max, mode, rate_hz, stale_timeout, stale_policy, joint.<j>.{flexor, extensor, '
         'theta_min, theta_max, ac, delay, target}, gains.<j>.{p, i, d}.'),
         epilog=common.PARAMS_EPILOG)
-    common.init(args)
-    try:
-        node = ArAcControllerNode()
-    except ValueError as exc:
-        print(f'ar_ac_controller: {exc}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
+    common.init_or_exit('ar_ac_controller', args)
+    node = common.build_or_exit('ar_ac_controller', ArAcControllerNode)
     return common.spin_nodes([node], on_shutdown=node.publish_safe_output)
 
 

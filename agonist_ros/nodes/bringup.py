@@ -137,13 +137,17 @@ def spin(nodes: Sequence, executor, stop: threading.Event,
         executor.add_node(n)
     deadline = None if duration is None else time.monotonic() + duration
     context = nodes[0].context
+    orphaned = common.watch_parent()
     try:
-        while not stop.is_set() and context.ok():
+        while not stop.is_set() and context.ok() and not orphaned():
             if deadline is not None and time.monotonic() >= deadline:
                 break
             executor.spin_once(timeout_sec=0.05)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    if orphaned():
+        print('bringup: parent process is gone: shutting down (safe state first)',
+              file=sys.stderr, flush=True)
 
 
 def _report(nodes: Sequence) -> None:
@@ -190,7 +194,7 @@ def main(args=None) -> int:
         print(f'bringup: {exc}', file=sys.stderr)
         return 2
     user_ros = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
-    common.init([argv[0], '--ros-args', '--params-file', path, *user_ros])
+    common.init_or_exit('bringup', [argv[0], '--ros-args', '--params-file', path, *user_ros])
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda signum, frame: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}

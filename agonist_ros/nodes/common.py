@@ -5,25 +5,35 @@ Nothing here knows about muscles or protocols; it only keeps the nodes short and
 """
 
 import argparse
+import ctypes
 import gc
 import math
 import os
+import re
 import signal
 import sys
 import threading
 import time
-from typing import Callable, Dict, Iterable, List, Optional, Sequence
+from typing import Callable, Dict, Iterable, List, NoReturn, Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from lifecycle_msgs.srv import GetAvailableTransitions, GetState
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
 import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              ParameterAlreadyDeclaredException, ParameterException,
+                              ParameterUninitializedException)
 from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+import yaml
 
 #: Sensor data: best effort, shallow (a best-effort subscriber accepts either publisher).
 SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -143,12 +153,18 @@ def parse_cli(argv: Optional[Sequence[str]], description: str,
               epilog: str = '') -> argparse.Namespace:
     """Parse our own options (``--help`` and friends); ROS arguments are left to rclpy."""
     argv = list(sys.argv if argv is None else argv)
+    prog = argv[0].rsplit('/', 1)[-1] if argv else None
     parser = argparse.ArgumentParser(
-        prog=argv[0].rsplit('/', 1)[-1] if argv else None, description=description,
+        prog=prog, description=description,
         epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
     if add_arguments is not None:
         add_arguments(parser)
-    return parser.parse_args(remove_ros_args(argv)[1:])
+    check_params_files(prog or 'agonist_ros', argv)
+    try:
+        own = remove_ros_args(argv)
+    except _rclpy.RCLError as exc:
+        _fatal(prog or 'agonist_ros', config_error_text(exc))
+    return parser.parse_args(own[1:])
 
 
 PARAMS_EPILOG = (
@@ -234,6 +250,9 @@ def spin_nodes(nodes: Sequence, executor=None,
     Without ``executor``: the one named by the environment variable :data:`EXECUTOR_ENV`
     (``single``, the default, ``events`` or ``multi``).
 
+    The process shuts down the same way when its parent dies (:func:`watch_parent`), so a
+    node whose ``ros2 launch`` was killed does not keep its outputs on.
+
     Before spinning, everything built at start-up is collected once and frozen
     (:func:`gc.freeze`): the garbage collector's full passes then no longer walk the
     nodes, messages types and modules, which shortens the pauses they put into the tail
@@ -246,9 +265,13 @@ def spin_nodes(nodes: Sequence, executor=None,
     gc.freeze()
     for sig in (signal.SIGINT, signal.SIGTERM):   # in case init() was not ours
         signal.signal(sig, _request_stop)
+    orphaned = watch_parent()
     try:
-        while not STOP.is_set() and rclpy.ok():
+        while not STOP.is_set() and rclpy.ok() and not orphaned():
             executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+        if orphaned():
+            rclpy.logging.get_logger(nodes[0].get_name() if nodes else 'agonist_ros').warning(
+                'parent process is gone: shutting down (safe state first)')
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -261,3 +284,255 @@ def spin_nodes(nodes: Sequence, executor=None,
             executor.shutdown()
             rclpy.try_shutdown()
     return 0
+
+
+# -- configuration errors at start -----------------------------------------------------------
+class ConfigError(ValueError):
+    """A configuration that a node cannot start with: the message names parameter, value, rule."""
+
+
+_RANGE_RE = re.compile(r'Parameter (?P<name>\S+) out of range\.? Min: (?P<lo>[^,]+), '
+                       r'Max: (?P<hi>[^,]+), value: (?P<value>[^:]+)')
+_TYPE_RE = re.compile(r"Trying to set parameter '(?P<name>[^']+)' to '(?P<value>.*)' of type "
+                      r"'(?P<got>\w+)', expecting type '(?P<want>\w+)'")
+
+
+def config_error_text(exc: BaseException) -> str:
+    """
+    Return one line that names the parameter, the value and the rule of a start-up error.
+
+    rclpy's own messages for a parameter file that does not fit a node's declarations are
+    rephrased (out of range, wrong type, declared twice, not set); ours pass through.
+    """
+    text = str(exc).strip().replace('\n', ' ')
+    if isinstance(exc, InvalidParameterValueException):
+        m = _RANGE_RE.search(text)
+        if m:
+            return (f"parameter '{m['name']}' = {m['value']} is outside its range "
+                    f"[{m['lo']}, {m['hi']}]")
+    elif isinstance(exc, InvalidParameterTypeException):
+        m = _TYPE_RE.search(text)
+        if m:
+            hint = (' (write a double with a decimal point, e.g. 1.0)'
+                    if m['want'] == 'DOUBLE' and m['got'] == 'INTEGER' else '')
+            return (f"parameter '{m['name']}' = {m['value']!r} has type {m['got']}, "
+                    f"expected {m['want']}{hint}")
+    elif isinstance(exc, ParameterAlreadyDeclaredException):
+        names = re.findall(r"'([^']+)'", text)
+        return (f'parameter(s) {names} would be declared twice: a name is listed twice in '
+                'the configuration (a duplicate joint or actuator?)')
+    elif isinstance(exc, ParameterUninitializedException):
+        names = re.findall(r"'([^']+)'", text) or [text]
+        return f"parameter '{names[0]}' is not set (give it in the --params-file)"
+    elif isinstance(exc, _rclpy.RCLError) and 'params file' in text:
+        m = re.search(r"Couldn't parse params file: '--params-file (?P<path>[^']+)'\. "
+                      r'Error: (?P<why>[^,]+)', text)
+        if m:
+            return f"cannot read --params-file {m['path']}: {m['why'].strip()}"
+    return text
+
+
+#: Exceptions a node's construction raises for a configuration it cannot start with.
+CONFIG_ERRORS = (ConfigError, ParameterException, InvalidParameterValueException,
+                 InvalidParameterTypeException, ParameterAlreadyDeclaredException,
+                 ParameterUninitializedException, ValueError, OSError)
+#: Exit status of a node that refused its configuration.
+EXIT_CONFIG = 2
+
+
+def exit_on_config_error(name: str, exc: BaseException) -> NoReturn:
+    """Log ``exc`` as one line for node ``name`` and exit with :data:`EXIT_CONFIG`."""
+    rclpy.logging.get_logger(name).fatal(f'configuration error: {config_error_text(exc)}')
+    rclpy.try_shutdown()
+    raise SystemExit(EXIT_CONFIG)
+
+
+def params_file_problem(path: str) -> Optional[str]:
+    """Return why ``path`` cannot be a ``--params-file`` (missing, not YAML, ...), or None."""
+    try:
+        with open(path, encoding='utf-8') as f:
+            data = yaml.safe_load(f)
+    except OSError as exc:
+        return f'cannot read --params-file {path}: {exc.strerror}'
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' (line {mark.line + 1}, column {mark.column + 1})' if mark else ''
+        return f'--params-file {path} is not valid YAML{where}: {getattr(exc, "problem", exc)}'
+    if data is None:
+        return f'--params-file {path} is empty'
+    if not isinstance(data, dict):
+        return (f'--params-file {path} must map node names to "ros__parameters:" blocks, '
+                f'got a {type(data).__name__}')
+    return None
+
+
+def init_or_exit(name: str, args: Optional[Sequence[str]] = None) -> None:
+    """
+    Do :func:`init`, after checking every ``--params-file`` of the ROS arguments.
+
+    A file that is missing, unreadable, empty or not YAML, or any ROS argument rcl refuses,
+    ends the process with one line naming the file and the problem (exit status
+    :data:`EXIT_CONFIG`).
+    """
+    check_params_files(name, list(sys.argv if args is None else args))
+    try:
+        init(args)
+    except _rclpy.RCLError as exc:
+        _fatal(name, config_error_text(exc))
+
+
+def _fatal(name: str, text: str) -> NoReturn:
+    print(f'[FATAL] [{name}]: configuration error: {text}', file=sys.stderr, flush=True)
+    raise SystemExit(EXIT_CONFIG)
+
+
+def check_params_files(name: str, argv: Sequence[str]) -> None:
+    """Exit in one line if a ``--params-file`` of ``argv`` is missing, empty or not YAML."""
+    for i, arg in enumerate(argv[:-1]):
+        if arg == '--params-file':
+            problem = params_file_problem(argv[i + 1])
+            if problem:
+                _fatal(name, problem)
+
+
+def build_or_exit(name: str, factory: Callable[[], object]):
+    """Return ``factory()``; a configuration error exits in one line (no traceback)."""
+    try:
+        return factory()
+    except CONFIG_ERRORS as exc:
+        exit_on_config_error(name, exc)
+
+
+# -- services no client can break ------------------------------------------------------------
+def _service(node, suffix: str):
+    name = node.get_fully_qualified_name().rstrip('/') + '/' + suffix
+    for srv in node.services:
+        if node.resolve_service_name(srv.srv_name) == name:
+            return srv
+    return None
+
+
+def harden_lifecycle(node) -> None:
+    """
+    Make ``<node>/change_state`` answer an invalid transition with ``success: false``.
+
+    rclpy raises ``RCLError: Transition is not registered`` out of the executor for a
+    transition that is not valid from the current state, which ends the node's process. Here
+    the request is checked against the node's own ``get_available_transitions`` service first;
+    an invalid one is refused with a warning naming the transition, the state and the valid
+    transitions, and the node keeps its state.
+    """
+    change = _service(node, 'change_state')
+    available = _service(node, 'get_available_transitions')
+    get_state = _service(node, 'get_state')
+    if change is None or available is None or get_state is None:
+        return
+    original = change.callback
+
+    def guarded(request, response):
+        listing = available.callback(GetAvailableTransitions.Request(),
+                                     GetAvailableTransitions.Response())
+        valid = {(t.transition.id, t.transition.label) for t in listing.available_transitions}
+        wanted = request.transition
+        if not any(wanted.id == i if not wanted.label else wanted.label == label
+                   for i, label in valid):
+            state = get_state.callback(GetState.Request(), GetState.Response()).current_state
+            what = f'label {wanted.label!r}' if wanted.label else f'id {wanted.id}'
+            node.get_logger().warning(
+                f'refused lifecycle transition {what}: not valid from state '
+                f'{state.label!r}; valid: '
+                + (', '.join(f'{label} ({i})' for i, label in sorted(valid)) or 'none'))
+            response.success = False
+            return response
+        try:
+            return original(request, response)
+        except _rclpy.RCLError as exc:   # a race with a transition triggered from inside
+            node.get_logger().warning(f'refused lifecycle transition: {exc}')
+            response.success = False
+            return response
+    change.callback = guarded
+
+
+def harden_parameter_services(node) -> None:
+    """
+    Make parameter sets name an undeclared parameter and apply a batch all or nothing.
+
+    rclpy answers a set of an undeclared name with "Invalid access to undeclared
+    parameter(s): []". Here such a set is refused with the name. A batch through plain
+    ``set_parameters`` (``ros2 param load``, a script) is applied atomically: when any of its
+    parameters is refused, none changes, and each result says why (the refused one its own
+    reason, the others that the batch was refused because of it).
+    """
+    single = _service(node, 'set_parameters')
+    atomic = _service(node, 'set_parameters_atomically')
+
+    def undeclared(msgs) -> List[str]:
+        return [p.name for p in msgs if not node.has_parameter(p.name)]
+
+    def refusal(names: List[str]) -> str:
+        return (f'parameter(s) {names} not declared on {node.get_fully_qualified_name()} '
+                f'(`ros2 param list {node.get_fully_qualified_name()}` shows the declared ones)')
+
+    def set_all(msgs) -> SetParametersResult:
+        missing = undeclared(msgs)
+        if missing:
+            return SetParametersResult(successful=False, reason=refusal(missing))
+        return node.set_parameters_atomically([Parameter.from_parameter_msg(p) for p in msgs])
+
+    if single is not None:
+        def on_set(request, response):
+            if len(request.parameters) <= 1:
+                response.results = [set_all(request.parameters)] if request.parameters else []
+                return response
+            result = set_all(request.parameters)
+            if result.successful:
+                response.results = [SetParametersResult(successful=True)
+                                    for _ in request.parameters]
+                return response
+            # Say which parameter was refused and why; the others were not applied.
+            bad = set(undeclared(request.parameters))
+            response.results = []
+            for p in request.parameters:
+                alone = (SetParametersResult(successful=False, reason=refusal([p.name]))
+                         if p.name in bad else None)
+                response.results.append(alone or SetParametersResult(
+                    successful=False, reason=f'not applied: the batch was refused '
+                    f'({result.reason})'))
+            return response
+        single.callback = on_set
+    if atomic is not None:
+        def on_set_atomically(request, response):
+            response.result = set_all(request.parameters)
+            return response
+        atomic.callback = on_set_atomically
+
+
+def harden(node) -> None:
+    """Apply :func:`harden_lifecycle` and :func:`harden_parameter_services` to ``node``."""
+    harden_lifecycle(node)
+    harden_parameter_services(node)
+
+
+# -- parent death ----------------------------------------------------------------------------
+_PR_SET_PDEATHSIG = 1
+
+
+def watch_parent() -> Callable[[], bool]:
+    """
+    Have this process told when its parent dies; return a check that says it has.
+
+    A node started by ``ros2 launch`` (or ``ros2 run``, or a test) must not outlive it and
+    keep the valves pressurised: on Linux the kernel sends SIGTERM at the parent's death
+    (``prctl(PR_SET_PDEATHSIG)``), which :func:`spin_nodes` handles as a shutdown (safe state
+    first). The returned check (the parent's pid changed) covers systems without prctl and a
+    parent that died before the request took effect; :func:`spin_nodes` calls it on every
+    wake, at least every :data:`SPIN_TIMEOUT`.
+    """
+    parent = os.getppid()
+    if sys.platform.startswith('linux'):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    return lambda: os.getppid() != parent

@@ -42,7 +42,6 @@ import can
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -77,6 +76,7 @@ class PlantSimNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('plant_sim', **kwargs)
+        common.harden(self)   # undeclared/batch parameter sets refused with the reason
         self._declare_parameters()
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -365,13 +365,8 @@ def main(args=None) -> int:
         'initial_angles, can.{interface, channel, port}, layout.*, feedback_rate_hz, '
         'glove.{host, port, rate_hz}, sensor.{noise_std, latency, quantisation}, sim.<field>.'),
         epilog=common.PARAMS_EPILOG)
-    common.init(args)
-    try:
-        node = PlantSimNode()
-    except (ValueError, TypeError, OSError, FileNotFoundError) as exc:
-        print(f'plant_sim: {exc}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
+    common.init_or_exit('plant_sim', args)
+    node = common.build_or_exit('plant_sim', PlantSimNode)
     return common.spin_nodes([node])
 
 

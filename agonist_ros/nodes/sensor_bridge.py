@@ -38,7 +38,6 @@ from agonist_ros.devices.glove_stream import (
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
-import rclpy
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -88,6 +87,7 @@ class SensorBridgeNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('sensor_bridge', **kwargs)
+        common.harden(self)   # invalid lifecycle/parameter requests are refused
         self._now = common.clock_seconds(self)   # node clock, s
         self._declare_parameters()
         self._backend: Optional[Backend] = None
@@ -376,13 +376,8 @@ def main(args=None) -> int:
         'map.<joint>.{channel, sign, offset, scale}, jump_guard.max_step, stale_timeout, '
         'publish_from, autostart. Publishes /joint_states and /diagnostics.'),
         epilog=common.PARAMS_EPILOG)
-    common.init(args)
-    try:
-        node = SensorBridgeNode()
-    except ValueError as exc:
-        print(f'sensor_bridge: {exc}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
+    common.init_or_exit('sensor_bridge', args)
+    node = common.build_or_exit('sensor_bridge', SensorBridgeNode)
     try:
         return common.spin_nodes([node], on_shutdown=node.close)
     finally:

@@ -78,6 +78,7 @@ class ValveDriverNode(Node):
         carry no source timestamp and ``reject_stale_commands`` cannot act.
         """
         super().__init__('valve_driver', **kwargs)
+        common.harden(self)   # invalid lifecycle/parameter requests are refused
         self._message_info = bool(message_info)
         self._now = common.clock_seconds(self)   # node clock, s
         self._lock = threading.Lock()
@@ -485,9 +486,9 @@ def main(args=None) -> int:
         'Topics: '
         '/pressure_commands -> CAN; /pressure_states, /diagnostics. Services: ~/stop, '
         '~/reset (std_srvs/Trigger).'), epilog=common.PARAMS_EPILOG)
-    common.init(args)
-    node = ValveDriverNode(
-        message_info=common.PASSES_MESSAGE_INFO[common.executor_name_from_env()])
+    common.init_or_exit('valve_driver', args)
+    node = common.build_or_exit('valve_driver', lambda: ValveDriverNode(
+        message_info=common.PASSES_MESSAGE_INFO[common.executor_name_from_env()]))
     try:
         return common.spin_nodes([node], on_shutdown=node.vent_and_close)
     finally:

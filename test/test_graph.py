@@ -3,31 +3,22 @@ The live graph as separate processes (what `ros2 launch agonist_ros sim.launch.p
 
 Each test starts the installed executables of the colcon-built package as separate processes
 on a ``udp_multicast`` CAN bus (hop limit 0: frames never leave this host) with a per-test
-multicast group and port, and watches the bus with an independent python-can listener that
-decodes the raw protocol. Deadlines everywhere; no bare sleeps decide an outcome.
+multicast group and port, and watches the bus with an independent listener that decodes the
+raw protocol from its doc (the rig: ``graph_rig.py``). Deadlines everywhere; no bare sleeps
+decide an outcome.
 """
 
-import bisect
 import math
 import os
-import random
 import signal
-import socket
-import subprocess
 import threading
 import time
 
-from agonist_ros.core.params import config_path
-from agonist_ros.devices.can_valves import RawCodec, RawLayout
-import can
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from node_harness import Graph, wait_until
+from diagnostic_msgs.msg import DiagnosticStatus
+from graph_rig import (BEST_EFFORT, BusListener, graph_domain, Observer, Processes, since,
+                       wait_for)
 import pytest
-import rclpy
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
-from std_srvs.srv import Trigger
 
 pytestmark = pytest.mark.graph
 
@@ -35,182 +26,6 @@ DEG = math.pi / 180.0
 P_MAX = 0.2
 COMMAND_TIMEOUT = 0.1
 STALE_TIMEOUT = 0.1
-BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
-
-
-def since(entries, t0):
-    """Return the (t, value) entries with t >= t0 of a time-ordered, append-only list."""
-    return entries[bisect.bisect_left(entries, t0, key=lambda e: e[0]):]
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
-
-
-def _clock_offset(reads: int = 20) -> float:
-    """Return time.time() - time.monotonic(), from the tightest of ``reads`` bracketed reads."""
-    best = None
-    for _ in range(reads):
-        m0 = time.monotonic()
-        w = time.time()
-        m1 = time.monotonic()
-        if best is None or m1 - m0 < best[0]:
-            best = (m1 - m0, w - 0.5 * (m0 + m1))
-    return best[1]
-
-
-class BusListener:
-    """An independent observer of the CAN bus: every command frame, decoded, with its time."""
-
-    def __init__(self, group: str, port: int, n_actuators: int):
-        self.codec = RawCodec(RawLayout(), n_actuators)
-        self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
-                           receive_own_messages=False)
-        # (monotonic time the frame reached this socket, pressures of the actuators in it)
-        self.frames = []
-        self._wall_minus_monotonic = _clock_offset()
-        self._lock = threading.Lock()
-        self._run = True
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _loop(self):
-        while self._run:
-            msg = self.bus.recv(timeout=0.05)
-            if msg is None or msg.arbitration_id != self.codec.command_id(0):
-                continue
-            values = [v for _, v in self.codec.decode_command(msg).channels]
-            # The kernel's receive stamp (wall clock) on the monotonic clock: a frame's time
-            # does not depend on when this thread got to read it (the test process's other
-            # threads and garbage collections hold the GIL at times). One socket's stamps
-            # come in order, so the list stays sorted for since().
-            t = msg.timestamp - self._wall_minus_monotonic
-            with self._lock:
-                self.frames.append((t, values))
-
-    def since(self, t0: float):
-        with self._lock:
-            return since(self.frames, t0)
-
-    def close(self):
-        self._run = False
-        self._thread.join(timeout=2.0)
-        self.bus.shutdown()
-
-
-class Processes:
-    """The graph's executables started as separate processes with --params-file."""
-
-    def __init__(self, install, env, tmp_path, config='one_dof'):
-        self.install, self.env, self.tmp = install, env, tmp_path
-        self.config = config_path(config)
-        self.group = f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'
-        self.port = random.randint(40000, 60000)
-        self.glove_port = _free_udp_port()
-        self.procs = {}
-
-    def overrides(self, name):
-        can_bus = {'can.interface': 'udp_multicast', 'can.channel': self.group,
-                   'can.port': self.port}
-        return {
-            'valve_driver': can_bus,
-            'plant_sim': {**can_bus, 'glove.port': self.glove_port},
-            'sensor_bridge': {'glove.host': '127.0.0.1', 'glove.port': self.glove_port},
-            'ar_ac_controller': {},
-        }[name]
-
-    def start(self, *names, extra=None):
-        for name in names:
-            args = [str(self.install / 'lib/agonist_ros' / name), '--ros-args',
-                    '--params-file', self.config]
-            for k, v in {**self.overrides(name), **(extra or {}).get(name, {})}.items():
-                args += ['-p', f'{name}:{k}:={v}']   # node-specific: beats the YAML block
-            log = open(self.tmp / f'{name}.log', 'w')
-            self.procs[name] = (subprocess.Popen(args, env=self.env, stdout=log,
-                                                 stderr=subprocess.STDOUT), log)
-
-    def signal(self, name, sig):
-        self.procs[name][0].send_signal(sig)
-
-    def alive(self, name):
-        return self.procs[name][0].poll() is None
-
-    def logs(self):
-        out = []
-        for name, (_, log) in self.procs.items():
-            log.flush()
-            out.append(f'--- {name}\n' + (self.tmp / f'{name}.log').read_text()[-3000:])
-        return '\n'.join(out)
-
-    def stop(self):
-        for proc, _ in self.procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc, log in self.procs.values():
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            log.close()
-
-
-class Observer:
-    """Test-side ROS node: topics of the graph, a command publisher, service clients."""
-
-    def __init__(self, domain_id: int):
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id)
-        self.graph = Graph(self.ctx)
-        self.node = self.graph.helper
-        self.truth, self.commands, self.diags = [], [], []
-        self.node.create_subscription(
-            JointState, '/plant_sim/ground_truth',
-            lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
-            BEST_EFFORT)
-        self.node.create_subscription(
-            Float64MultiArray, '/pressure_commands',
-            lambda m: self.commands.append((time.monotonic(), list(m.data))), BEST_EFFORT)
-        self.node.create_subscription(
-            DiagnosticArray, '/diagnostics',
-            lambda m: self.diags.extend((time.monotonic(), s) for s in m.status), 50)
-        self.cmd_pub = self.node.create_publisher(Float64MultiArray, '/pressure_commands', 10)
-        self.stop_cli = self.node.create_client(Trigger, '/valve_driver/stop')
-        self.reset_cli = self.node.create_client(Trigger, '/valve_driver/reset')
-
-    def publish(self, values):
-        self.cmd_pub.publish(Float64MultiArray(data=[float(v) for v in values]))
-
-    def trigger(self, client, timeout=3.0):
-        """Call a Trigger service; return (time of the request, response)."""
-        assert client.wait_for_service(timeout_sec=10.0), f'{client.srv_name} not available'
-        t0 = time.monotonic()
-        return t0, self.graph.call(client, Trigger.Request(), timeout)
-
-    def close(self):
-        self.graph.close()
-        rclpy.shutdown(context=self.ctx)
-
-
-def wait_for(predicate, timeout):
-    """
-    Poll until ``predicate`` is true or ``timeout`` s passed (see node_harness).
-
-    Every 10 ms: the observer's executor thread shares the GIL with this loop.
-    """
-    return bool(wait_until(predicate, timeout, period=0.01))
-
-
-def graph_domain() -> int:
-    """
-    Return the ROS domain of this run's graph tests: not the one of the other tests.
-
-    conftest gives the run ``1 + pid % 100``; in a domain of their own, no node another test
-    of the run leaves behind can reach these graphs' valve drivers.
-    """
-    return 101 + (int(os.environ['ROS_DOMAIN_ID']) % 100)
 
 
 @pytest.fixture
@@ -362,7 +177,7 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
             f'{gap:.3f} s (a starved controller process?)')
         assert wait_for(lambda: any(
             s.level == DiagnosticStatus.WARN and 'stale' in s.message
-            and 'ar_ac_controller' in s.name for t, s in since(obs.diags, t_freeze)), 3.0)
+            and 'ar_ac_controller' in s.name for t, s, _ in since(obs.diags, t_freeze)), 3.0)
     finally:
         procs.signal('plant_sim', signal.SIGCONT)
 

@@ -1,0 +1,474 @@
+"""
+The rig of the whole-graph tests: installed executables as processes, a bus listener, a node.
+
+Shared by ``test_graph.py`` and the fault suite ``test_faults.py``:
+
+* :class:`Processes` starts the colcon-installed executables with ``--params-file`` and
+  node-specific overrides on a ``udp_multicast`` CAN bus (hop limit 0: frames never leave this
+  host) with a group and port of its own; it kills, restarts and reports them.
+* :class:`BusListener` watches that bus with a socket of its own and decodes every frame from
+  ``docs/can_protocol.md`` (the ``raw`` layout with its defaults), not with the package's
+  codec: a bug in the codec cannot hide itself. Frames are timed by their kernel receive
+  stamps, so a pause of the test process does not move them.
+* :class:`BusInjector` plays a second sender on the bus: frames (marked, so the listener can
+  tell them from the driver's) and arbitrary datagrams.
+* :class:`Observer` is the test-side ROS node: topics, a command publisher, service clients.
+
+Deadlines everywhere; no bare sleep decides an outcome.
+"""
+
+import bisect
+import os
+import random
+import signal
+import socket
+import struct
+import subprocess
+import threading
+import time
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+
+from agonist_ros.core.params import config_path
+import can
+from diagnostic_msgs.msg import DiagnosticArray
+import msgpack
+from node_harness import Graph
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from waiting import wait_until
+
+BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+# The raw layout of docs/can_protocol.md with its defaults (what the shipped configs use).
+COMMAND_BASE_ID = 0x200
+FEEDBACK_BASE_ID = 0x280
+CHANNELS_PER_FRAME = 4
+FULL_SCALE_MPA = 0.2
+COUNTS_MAX = 0xFFFF
+DATA_LENGTH = 2 * CHANNELS_PER_FRAME
+#: ``channel`` field of the frames :class:`BusInjector` sends (the driver's frames carry none).
+INJECTOR_MARK = 'fault-injector'
+
+
+def since(entries, t0):
+    """Return the (t, ...) entries with t >= t0 of a time-ordered, append-only list."""
+    return entries[bisect.bisect_left(entries, t0, key=lambda e: e[0]):]
+
+
+def free_udp_port() -> int:
+    """Return a UDP port of 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def clock_offset(reads: int = 20) -> float:
+    """Return time.time() - time.monotonic(), from the tightest of ``reads`` bracketed reads."""
+    best = None
+    for _ in range(reads):
+        m0 = time.monotonic()
+        w = time.time()
+        m1 = time.monotonic()
+        if best is None or m1 - m0 < best[0]:
+            best = (m1 - m0, w - 0.5 * (m0 + m1))
+    return best[1]
+
+
+def wait_for(predicate, timeout):
+    """
+    Poll until ``predicate`` is true or ``timeout`` s passed (see node_harness).
+
+    Every 10 ms: the observer's executor thread shares the GIL with this loop.
+    """
+    return bool(wait_until(predicate, timeout, period=0.01))
+
+
+def graph_domain() -> int:
+    """
+    Return the ROS domain of this run's graph tests: not the one of the other tests.
+
+    conftest gives the run ``1 + pid % 100``; in a domain of their own, no node another test
+    of the run leaves behind can reach these graphs' valve drivers.
+    """
+    return 101 + (int(os.environ['ROS_DOMAIN_ID']) % 100)
+
+
+def decode_counts(data: bytes) -> Tuple[int, ...]:
+    """Return the four unsigned 16-bit little-endian channels of a raw-layout frame."""
+    return struct.unpack('<4H', data)
+
+
+def counts_to_mpa(counts: Sequence[int]) -> Tuple[float, ...]:
+    """Return counts as MPa: ``p = counts x full_scale / 65535`` (docs/can_protocol.md)."""
+    return tuple(c * FULL_SCALE_MPA / COUNTS_MAX for c in counts)
+
+
+def mpa_limit_counts(p_max: float) -> int:
+    """Return the largest count that encodes a pressure within ``[0, p_max]``."""
+    return int(p_max / FULL_SCALE_MPA * COUNTS_MAX + 0.5)
+
+
+class Frame(NamedTuple):
+    """One CAN frame seen on the bus, as docs/can_protocol.md reads it (``t`` first)."""
+
+    t: float                      # kernel receive stamp on the monotonic clock, s
+    arbitration_id: int
+    data: bytes
+    dlc: int
+    extended: bool
+    remote: bool
+    error: bool
+    fd: bool
+    injected: bool                # sent by a BusInjector, not by a node of the graph
+
+    @property
+    def counts(self) -> Tuple[int, ...]:
+        """Return the four channels of a well-formed frame, in counts."""
+        return decode_counts(self.data)
+
+
+class BusListener:
+    """
+    An independent observer of the CAN bus: every frame, decoded from the protocol doc.
+
+    ``since(t0)`` keeps the interface of the graph tests: ``(t, MPa of the first
+    n_actuators slots)`` of every command frame 0 a node of the graph sent. ``commands``,
+    ``feedback`` and ``frames`` hold more; :meth:`violations` lists what breaks the doc or the
+    ``[0, p_max]`` bound.
+    """
+
+    def __init__(self, group: str, port: int, n_actuators: int):
+        if not 1 <= n_actuators <= CHANNELS_PER_FRAME:
+            raise ValueError(f'BusListener decodes one frame: 1..{CHANNELS_PER_FRAME} '
+                             f'actuators, got {n_actuators}')
+        self.n_actuators = n_actuators
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+        self._sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        self._sock.bind(('', port))
+        self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                              socket.inet_aton(group) + struct.pack('@I', socket.INADDR_ANY))
+        self._sock.settimeout(0.05)
+        self._wall_minus_monotonic = clock_offset()
+        self._lock = threading.Lock()
+        #: every frame in python-can's udp_multicast encoding, in order of arrival
+        self.frames: List[Frame] = []
+        #: (t, MPa of the first n_actuators slots) of command frame 0 sent by the graph
+        self.commands: List[Tuple[float, Tuple[float, ...]]] = []
+        #: (t, MPa of the first n_actuators slots) of feedback frame 0 sent by the graph
+        self.feedback: List[Tuple[float, Tuple[float, ...]]] = []
+        #: (t, length) of datagrams on the group that are not a frame in that encoding
+        self.undecodable: List[Tuple[float, int]] = []
+        self._run = True
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self):
+        while self._run:
+            try:
+                data, anc, _, _ = self._sock.recvmsg(65535, socket.CMSG_SPACE(16))
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            stamp = None
+            for level, kind, payload in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                    sec, nsec = struct.unpack('@qq', payload[:16])
+                    stamp = sec + nsec * 1e-9
+            # The kernel's receive stamp (wall clock) on the monotonic clock: a frame's time
+            # does not depend on when this thread got to read it (the test process's other
+            # threads and garbage collections hold the GIL at times). One socket's stamps
+            # come in order, so the lists stay sorted for since().
+            t = (stamp if stamp is not None else time.time()) - self._wall_minus_monotonic
+            frame = _parse_datagram(t, data)
+            with self._lock:
+                if frame is None:
+                    self.undecodable.append((t, len(data)))
+                    continue
+                self.frames.append(frame)
+                if frame.injected or len(frame.data) != DATA_LENGTH or frame.remote \
+                        or frame.error or frame.extended:
+                    continue
+                values = counts_to_mpa(frame.counts[:self.n_actuators])
+                if frame.arbitration_id == COMMAND_BASE_ID:
+                    self.commands.append((t, values))
+                elif frame.arbitration_id == FEEDBACK_BASE_ID:
+                    self.feedback.append((t, values))
+
+    def since(self, t0: float):
+        """Return (t, MPa per actuator) of the graph's command frames at t >= t0."""
+        with self._lock:
+            return since(self.commands, t0)
+
+    def feedback_since(self, t0: float):
+        """Return (t, MPa per actuator) of the graph's feedback frames at t >= t0."""
+        with self._lock:
+            return since(self.feedback, t0)
+
+    def frames_since(self, t0: float) -> List[Frame]:
+        """Return every frame (the graph's and injected ones) at t >= t0."""
+        with self._lock:
+            return since(self.frames, t0)
+
+    def violations(self, t0: float, p_max: float, n_frames: int = 1) -> List[str]:
+        """
+        Return what the graph's command frames at t >= t0 do against the doc and ``p_max``.
+
+        Checked for every frame on the command IDs that no injector sent: standard ID,
+        data frame, not FD, exactly 8 data bytes, unused slots 0 counts, and every used slot
+        at most ``p_max`` (to the nearest count; counts are finite by construction).
+        """
+        limit = mpa_limit_counts(p_max)
+        out = []
+        for f in self.frames_since(t0):
+            k = f.arbitration_id - COMMAND_BASE_ID
+            if f.injected or not 0 <= k < n_frames:
+                continue
+            where = f'0x{f.arbitration_id:X} at t={f.t:.3f}'
+            if f.extended or f.remote or f.error or f.fd:
+                out.append(f'{where}: extended={f.extended} remote={f.remote} '
+                           f'error={f.error} fd={f.fd}')
+                continue
+            if f.dlc != DATA_LENGTH or len(f.data) != DATA_LENGTH:
+                out.append(f'{where}: dlc {f.dlc}, {len(f.data)} data bytes (expected 8)')
+                continue
+            used = self.n_actuators - k * CHANNELS_PER_FRAME
+            counts = f.counts
+            for slot, c in enumerate(counts):
+                if slot >= used and c != 0:
+                    out.append(f'{where}: unused slot {slot} = {c} counts (expected 0)')
+                elif c > limit:
+                    out.append(f'{where}: slot {slot} = {c} counts = '
+                               f'{c * FULL_SCALE_MPA / COUNTS_MAX:.6f} MPa > p_max {p_max}')
+        return out
+
+    def close(self):
+        """Stop the thread and close the socket."""
+        self._run = False
+        self._thread.join(timeout=2.0)
+        self._sock.close()
+
+
+_SO_TIMESTAMPNS = 35   # <asm-generic/socket.h>; Python's socket module does not export it
+
+
+def _parse_datagram(t: float, data: bytes) -> Optional[Frame]:
+    """Return the frame a python-can udp_multicast datagram carries, None if it carries none."""
+    try:
+        d = msgpack.unpackb(data, raw=False)
+        raw = bytes(d['data'])
+        return Frame(t=t, arbitration_id=int(d['arbitration_id']), data=raw,
+                     dlc=int(d['dlc']), extended=bool(d['is_extended_id']),
+                     remote=bool(d['is_remote_frame']), error=bool(d['is_error_frame']),
+                     fd=bool(d.get('is_fd', False)),
+                     injected=d.get('channel') == INJECTOR_MARK)
+    except (ValueError, TypeError, KeyError, msgpack.UnpackException):
+        return None
+
+
+class BusInjector:
+    """A second sender on the graph's bus: marked frames, and datagrams of any content."""
+
+    def __init__(self, group: str, port: int):
+        self.target = (group, port)
+        self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
+                           receive_own_messages=False)
+        self._raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        self._raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        self._raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+
+    def frame(self, arbitration_id: int, data: bytes = b'', **kwargs) -> None:
+        """Send one CAN message, marked with :data:`INJECTOR_MARK`."""
+        self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                  channel=INJECTOR_MARK, **kwargs), timeout=0.1)
+
+    def datagram(self, payload: bytes) -> None:
+        """Send ``payload`` as one UDP datagram to the bus's group and port."""
+        self._raw.sendto(payload, self.target)
+
+    def close(self) -> None:
+        """Close both sockets."""
+        self.bus.shutdown()
+        self._raw.close()
+
+
+class Processes:
+    """The graph's executables started as separate processes with --params-file."""
+
+    NAMES = ('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+
+    def __init__(self, install, env, tmp_path, config='one_dof', extra=None):
+        self.install, self.env, self.tmp = install, env, tmp_path
+        self.config = config_path(config)
+        self.group = f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'
+        self.port = random.randint(40000, 60000)
+        self.glove_port = free_udp_port()
+        #: node -> {parameter: value} given on every start, beside the rig's own overrides
+        self.extra: Dict[str, Dict[str, object]] = {k: dict(v) for k, v in
+                                                    (extra or {}).items()}
+        self.procs = {}
+        self.starts: Dict[str, int] = {}
+        #: names this rig killed with SIGKILL and has not restarted since
+        self.killed = set()
+
+    def overrides(self, name):
+        """Return the rig's parameters of node ``name`` (the bus, the glove port)."""
+        can_bus = {'can.interface': 'udp_multicast', 'can.channel': self.group,
+                   'can.port': self.port}
+        return {
+            'valve_driver': can_bus,
+            'plant_sim': {**can_bus, 'glove.port': self.glove_port},
+            'sensor_bridge': {'glove.host': '127.0.0.1', 'glove.port': self.glove_port},
+            'ar_ac_controller': {},
+        }[name]
+
+    def start(self, *names, extra=None):
+        """Start ``names``; ``extra`` adds parameters for this start only."""
+        for name in names:
+            args = [str(self.install / 'lib/agonist_ros' / name), '--ros-args',
+                    '--params-file', self.config]
+            params = {**self.overrides(name), **self.extra.get(name, {}),
+                      **(extra or {}).get(name, {})}
+            for k, v in params.items():
+                args += ['-p', f'{name}:{k}:={v}']   # node-specific: beats the YAML block
+            self.starts[name] = self.starts.get(name, 0) + 1
+            log = open(self.tmp / f'{name}.log', 'a')
+            log.write(f'=== start {self.starts[name]} of {name} at {time.time():.6f}\n')
+            log.flush()
+            self.procs[name] = (subprocess.Popen(args, env=self.env, stdout=log,
+                                                 stderr=subprocess.STDOUT), log)
+            self.killed.discard(name)
+
+    def signal(self, name, sig):
+        """Send ``sig`` to process ``name``."""
+        self.procs[name][0].send_signal(sig)
+
+    def kill(self, name) -> float:
+        """SIGKILL ``name``; return time.monotonic() right after the signal was sent."""
+        proc, log = self.procs[name]
+        proc.send_signal(signal.SIGKILL)
+        t = time.monotonic()
+        self.killed.add(name)
+        proc.wait(timeout=10)
+        log.close()
+        return t
+
+    def restart(self, name, extra=None):
+        """Start ``name`` again (after a kill or an exit)."""
+        proc, log = self.procs[name]
+        if proc.poll() is None:
+            raise AssertionError(f'{name} is still running (pid {proc.pid})')
+        log.close()
+        self.start(name, extra=extra)
+
+    def alive(self, name):
+        """Return True while process ``name`` runs."""
+        return self.procs[name][0].poll() is None
+
+    def pid(self, name) -> int:
+        """Return the pid of process ``name``."""
+        return self.procs[name][0].pid
+
+    def exited(self) -> Dict[str, int]:
+        """Return {name: exit status} of the processes that ended without being killed."""
+        return {name: proc.poll() for name, (proc, _) in self.procs.items()
+                if proc.poll() is not None and name not in self.killed}
+
+    def log_text(self, name) -> str:
+        """Return everything process ``name`` wrote, over all its starts."""
+        log = self.procs[name][1]
+        if not log.closed:
+            log.flush()
+        return (self.tmp / f'{name}.log').read_text()
+
+    def logs(self, tail=3000):
+        """Return the last ``tail`` characters of every process's log, for failure messages."""
+        return '\n'.join(f'--- {name}\n' + self.log_text(name)[-tail:] for name in self.procs)
+
+    def stop(self):
+        """SIGINT every running process, wait for each (SIGKILL after 10 s), close the logs."""
+        for proc, _ in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc, log in self.procs.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            log.close()
+
+
+class Observer:
+    """Test-side ROS node: topics of the graph, a command publisher, service clients."""
+
+    def __init__(self, domain_id: int):
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.graph = Graph(self.ctx)
+        self.node = self.graph.helper
+        self._wall_minus_monotonic = clock_offset()
+        self.truth, self.commands, self.diags, self.states = [], [], [], []
+        self.joint_states, self.pressure_states = [], []
+        self.node.create_subscription(
+            JointState, '/plant_sim/ground_truth',
+            lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
+            BEST_EFFORT)
+        self.node.create_subscription(
+            Float64MultiArray, '/pressure_commands',
+            lambda m: self.commands.append((time.monotonic(), list(m.data))), BEST_EFFORT)
+        self.node.create_subscription(
+            JointState, '/joint_states',
+            lambda m: self.joint_states.append((time.monotonic(), list(m.position))),
+            BEST_EFFORT)
+        self.node.create_subscription(
+            Float64MultiArray, '/pressure_states',
+            lambda m: self.pressure_states.append((time.monotonic(), list(m.data))),
+            BEST_EFFORT)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
+        self.cmd_pub = self.node.create_publisher(Float64MultiArray, '/pressure_commands', 10)
+        self.stop_cli = self.node.create_client(Trigger, '/valve_driver/stop')
+        self.reset_cli = self.node.create_client(Trigger, '/valve_driver/reset')
+
+    def _on_diag(self, msg):
+        # (receive time, status, the publishing node's own stamp on this clock)
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        t_node = stamp - self._wall_minus_monotonic
+        self.diags.extend((time.monotonic(), s, t_node) for s in msg.status)
+
+    def statuses(self, node_name: str, t0: float = 0.0):
+        """Return (receive time, DiagnosticStatus, node stamp) of ``node_name`` since t0."""
+        return [(t, s, tn) for t, s, tn in since(self.diags, t0) if node_name in s.name]
+
+    def publish(self, values):
+        """Publish one /pressure_commands message with ``values`` (floats)."""
+        self.cmd_pub.publish(Float64MultiArray(data=[float(v) for v in values]))
+
+    def trigger(self, client, timeout=3.0, attempts=1):
+        """
+        Call a Trigger service; return (time of the request that was answered, response).
+
+        With ``attempts`` > 1 an unanswered request is sent again (after a restart of the
+        server: ``wait_for_service`` already succeeds on the dead server's discovery data,
+        and a request sent before the new server matched this client is never answered).
+        """
+        assert client.wait_for_service(timeout_sec=10.0), f'{client.srv_name} not available'
+        for attempt in range(attempts):
+            t0 = time.monotonic()
+            future = client.call_async(Trigger.Request())
+            if wait_until(future.done, timeout):
+                return t0, future.result()
+            client.remove_pending_request(future)
+        raise AssertionError(f'{client.srv_name}: no answer to {attempts} requests of '
+                             f'{timeout} s each')
+
+    def close(self):
+        """Destroy the node and shut its context down."""
+        self.graph.close()
+        rclpy.shutdown(context=self.ctx)

@@ -420,13 +420,14 @@ class Observer:
             JointState, '/plant_sim/ground_truth',
             lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
             BEST_EFFORT)
-        self.node.create_subscription(
-            Float64MultiArray, '/pressure_commands',
-            lambda m: self.commands.append((time.monotonic(), list(m.data))), BEST_EFFORT)
-        self.node.create_subscription(
-            JointState, '/joint_states',
-            lambda m: self.joint_states.append((time.monotonic(), list(m.position))),
-            BEST_EFFORT)
+        #: (publication time by the publisher's own clock on this monotonic clock, data)
+        self.command_publications = []
+        #: (header stamp on this monotonic clock, positions) of /joint_states
+        self.joint_stamps = []
+        self.node.create_subscription(Float64MultiArray, '/pressure_commands',
+                                      self._on_command, BEST_EFFORT)
+        self.node.create_subscription(JointState, '/joint_states', self._on_joint_state,
+                                      BEST_EFFORT)
         self.node.create_subscription(
             Float64MultiArray, '/pressure_states',
             lambda m: self.pressure_states.append((time.monotonic(), list(m.data))),
@@ -435,6 +436,19 @@ class Observer:
         self.cmd_pub = self.node.create_publisher(Float64MultiArray, '/pressure_commands', 10)
         self.stop_cli = self.node.create_client(Trigger, '/valve_driver/stop')
         self.reset_cli = self.node.create_client(Trigger, '/valve_driver/reset')
+
+    def _on_command(self, msg, info):
+        data = list(msg.data)
+        self.commands.append((time.monotonic(), data))
+        source = info['source_timestamp'] * 1e-9
+        if source > 0:
+            self.command_publications.append((source - self._wall_minus_monotonic, data))
+
+    def _on_joint_state(self, msg):
+        position = list(msg.position)
+        self.joint_states.append((time.monotonic(), position))
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        self.joint_stamps.append((stamp - self._wall_minus_monotonic, position))
 
     def _on_diag(self, msg):
         # (receive time, status, the publishing node's own stamp on this clock)

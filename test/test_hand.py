@@ -72,6 +72,8 @@ def edit(changes):
     ({'joints': []}, 'at least one'),
     ({'joints': 'dip'}, 'must be a list'),
     ({'joints': ['dip', 'pip', 'm p']}, "'m p' is not a valid name"),
+    ({'joints': ['dip', 'pip', 'mp\n']}, "'mp\\n' is not a valid name"),
+    ({'actuators': ['p1', 'p2', 'p3f', 'pe\n']}, "'pe\\n' is not a valid name"),
     ({'p_max': 0.3}, 'p_max = 0.3 MPa must be within (0, 0.2]'),
     ({'joint.mp.theta_min': 'low'}, "joint.mp.theta_min = 'low' must be a number"),
 ])

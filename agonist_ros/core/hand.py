@@ -27,7 +27,8 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 #: Rated pressure of the low-pressure McKibben muscles (paper Table 1), MPa.
 RATED_PRESSURE = 0.2
 
-_NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
+#: A joint or actuator name, matched whole (``fullmatch``: ``$`` alone would let 'mp\n' in).
+_NAME = re.compile(r'[A-Za-z][A-Za-z0-9_]*')
 JOINT_KEYS = ('flexor', 'extensor', 'theta_min', 'theta_max', 'ac', 'delay', 'target')
 GAIN_KEYS = ('p', 'i', 'd')
 
@@ -97,7 +98,7 @@ def _names(kind: str, value: Any) -> Tuple[str, ...]:
         raise TopologyError(f'{kind} must name at least one entry')
     seen = set()
     for name in names:
-        if not isinstance(name, str) or not _NAME.match(name):
+        if not isinstance(name, str) or not _NAME.fullmatch(name):
             raise TopologyError(
                 f'{kind}: {name!r} is not a valid name (letter, then letters/digits/_)')
         if name in seen:

@@ -284,7 +284,8 @@ class BusInjector:
         self._raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
 
     def frame(self, arbitration_id: int, data: bytes = b'', **kwargs) -> None:
-        """Send one CAN message, marked with :data:`INJECTOR_MARK`."""
+        """Send one CAN message, marked with :data:`INJECTOR_MARK` (standard ID unless told)."""
+        kwargs.setdefault('is_extended_id', False)   # can.Message defaults to extended
         self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
                                   channel=INJECTOR_MARK, **kwargs), timeout=0.1)
 

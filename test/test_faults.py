@@ -316,7 +316,7 @@ def test_malformed_out_of_range_and_bursts_of_commands_never_reach_a_valve(rig):
         'valve_driver',
         lambda s: int(status_values(s).get('commands_refused', -1)) >= refused0 + 0.9 * sent_bad,
         t0, 4.0)
-    rig.measure('commands_refused_of_sent',
+    rig.measure('commands_refused_per_bad_command_sent',
                 (int(status_values(status)['commands_refused']) - refused0) / sent_bad)
 
 
@@ -429,12 +429,23 @@ def _malformed_glove_datagrams():
     ]
 
 
+def _dropped(status) -> int:
+    """Return the glove packets a sensor_bridge status counts as dropped: malformed, foreign."""
+    values = status_values(status)
+    return int(values.get('malformed', 0)) + int(values.get('foreign_packets', 0))
+
+
 def test_malformed_and_flooding_glove_datagrams_are_dropped(rig):
-    """Every malformed kind, then a flood of them: counted and dropped, the joint holds."""
+    """
+    Every malformed kind, then a flood of them from another address: dropped and counted.
+
+    (Counted as malformed, or as foreign while the stream is bound to plant_sim's address.)
+    The real stream keeps the controller fed and the joint holds.
+    """
     target = ('127.0.0.1', rig.procs.glove_port)
     before = rig.wait_status('sensor_bridge', lambda s: 'malformed' in status_values(s),
                              time.monotonic() - 1.5, 3.0)
-    malformed0 = int(status_values(before)['malformed'])
+    dropped0 = _dropped(before)
     kinds = _malformed_glove_datagrams()
     t0 = time.monotonic()
     sent = 0
@@ -450,11 +461,8 @@ def test_malformed_and_flooding_glove_datagrams_are_dropped(rig):
                 sent += 1
             time.sleep(0.002)
     rig.counts['glove_datagrams_injected'] += sent
-    status = rig.wait_status('sensor_bridge',
-                             lambda s: int(status_values(s).get('malformed', -1)) > malformed0,
-                             t0, 4.0)
-    counted = int(status_values(status)['malformed']) - malformed0
-    rig.measure('glove_flood_counted_of_sent', counted / sent)
+    status = rig.wait_status('sensor_bridge', lambda s: _dropped(s) > dropped0, t0, 4.0)
+    rig.measure('glove_flood_counted_of_sent', (_dropped(status) - dropped0) / sent)
     # the real stream kept the controller fed: a fresh status is not stale, the joint holds
     rig.wait_status('ar_ac_controller', lambda s: 'stale' not in s.message,
                     time.monotonic(), 3.0)

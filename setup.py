@@ -22,6 +22,8 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
+    # the ATC3DG stand-in's source, compiled where a simulation needs it (sim/tracker_standin)
+    package_data={'agonist_ros.sim': ['atc3dg_standin.c']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

@@ -55,3 +55,17 @@ def installed_env(colcon_install):
     env['PATH'] = os.pathsep.join([str(pathlib.Path(sys.executable).parent), env['PATH']])
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+@pytest.fixture(scope='session')
+def atc3dg_standin(tmp_path_factory):
+    """
+    Path of the ATC3DG stand-in, compiled once per run with the system C compiler.
+
+    Skips (with the reason) the tests that need it when this machine has no C compiler.
+    """
+    from agonist_ros.sim.tracker_standin import build_standin, CompilerMissing
+    try:
+        return build_standin(tmp_path_factory.mktemp('atc3dg'))
+    except CompilerMissing as exc:
+        pytest.skip(f'the ATC3DG stand-in cannot be built: {exc}')

@@ -16,6 +16,7 @@ EXECUTABLES = {
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
+    'calibrate_tracker': 'agonist_ros.tools.calibrate_tracker:main',
 }
 
 setup(

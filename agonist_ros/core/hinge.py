@@ -336,3 +336,9 @@ class HingeMap:
                     from None
             out.append(e.calibration.angle(relative_rotation(p, d)))
         return out
+
+    def swings(self, orientations: Mapping[int, Sequence[float]]) -> List[float]:
+        """Return each joint's rotation not about its hinge axis, rad (calibration check)."""
+        return [e.calibration.swing(relative_rotation(orientations[e.proximal],
+                                                      orientations[e.distal]))
+                for e in self.entries]

@@ -53,6 +53,7 @@ import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
+from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
 from agonist_ros.devices.glove_stream import BackendStats, OnSample, SensorBackend
 
 # -- ATC3DG.h: enumerated constants -------------------------------------------------------
@@ -200,7 +201,7 @@ def status_names(status: int) -> List[str]:
     return names
 
 
-class TrackerError(RuntimeError):
+class TrackerError(OSError):
     """An ATC3DG call returned an error; the message has the function, code and its text."""
 
     def __init__(self, message: str, code: int = 0) -> None:
@@ -459,6 +460,7 @@ class Atc3dgTracker(SensorBackend):
         self._last_sample_time = math.nan
         self._last_status: Dict[int, int] = {}
         self._last_quality: Dict[int, int] = {}
+        self._problem = ''
         self._open = False
         self.api = Atc3dgLibrary(os.fspath(library))
         self.info: Dict[int, SensorInfo] = {}
@@ -581,7 +583,7 @@ class Atc3dgTracker(SensorBackend):
         self.stop()
 
     def stats(self) -> BackendStats:
-        """Counters: ``received`` = new measurements, refusals by kind as ``malformed``."""
+        """Return the counters: ``received`` new measurements, refusals by kind (malformed)."""
         f = self._filter
         with self._lock:
             by_kind = dict(f.refused)
@@ -589,20 +591,25 @@ class Atc3dgTracker(SensorBackend):
                 by_kind['error_return'] = self._error_returns
             return BackendStats(
                 received=f.new, accepted=f.accepted, malformed=sum(by_kind.values()),
-                malformed_by_kind=by_kind, duplicates=f.repeats,
+                malformed_by_kind=by_kind,
                 callback_errors=self._callback_errors, last_error=self._last_error,
                 last_sample_time=self._last_sample_time,
                 running=self._thread is not None and self._thread.is_alive())
+
+    def problem(self) -> str:
+        """Return why the last read was refused ('' while reads are accepted)."""
+        with self._lock:
+            return self._problem
 
     def diagnostics(self) -> List[Tuple[str, Any]]:
         """Return the per-sensor state for /diagnostics: the reader's last values, no call."""
         with self._lock:
             status, quality = dict(self._last_status), dict(self._last_quality)
-            reads = self._reads
+            reads, repeats = self._reads, self._filter.repeats
         pairs: List[Tuple[str, Any]] = [
-            ('measurement_rate_hz', self.system.measurementRate), ('transmitter',
-                                                                   self.transmitter),
-            ('read', self.read_mode), ('reads', reads)]
+            ('measurement_rate_hz', self.system.measurementRate),
+            ('transmitter', self.transmitter), ('read', self.read_mode), ('reads', reads),
+            ('repeated_reads', repeats)]
         for i in self.sensors:
             s = status.get(i)
             names = 'unknown' if s is None else (', '.join(status_names(s)) or 'ok')
@@ -626,7 +633,7 @@ class Atc3dgTracker(SensorBackend):
                 with self._lock:
                     self._reads += 1
                     self._error_returns += 1
-                    self._last_error = text
+                    self._last_error = self._problem = text
                 self._stop_event.wait(max(self._period, 0.01))
                 next_read = self._clock()
                 continue
@@ -639,8 +646,9 @@ class Atc3dgTracker(SensorBackend):
                 self._last_quality = {i: r.quality for i, r in records.items()}
                 if verdict.accepted:
                     self._last_sample_time = now
+                    self._problem = ''
                 elif verdict.kinds:
-                    self._last_error = verdict.reason
+                    self._last_error = self._problem = verdict.reason
             if verdict.accepted:
                 sample = TrackerSample(max(r.time for r in records.values()), records)
                 try:
@@ -656,3 +664,109 @@ class Atc3dgTracker(SensorBackend):
                     next_read, delay = self._clock(), 0.0
                 if delay > 0.0:
                     self._stop_event.wait(delay)
+
+
+# -- parameters (one table: sensor_bridge declares from it, calibrate_tracker reads it) -----
+DEFAULT_LIBRARY = 'ATC3DG64.DLL' if os.name == 'nt' else 'libATC3DG.so'
+#: ``tracker.<name>``: (default, description, lo, hi, choices); all read-only in the node
+PARAMETERS = (
+    ('library', DEFAULT_LIBRARY, "The ATC3DG library: the vendor's (libATC3DG.so on Linux, "
+     'ATC3DG64.DLL on Windows; a name or a path) or the compiled stand-in', None, None, ()),
+    ('measurement_rate', 80.0, 'Measurement rate of the tracker, Hz (the unit refuses a rate '
+     'outside its own range)', 20.0, 255.0, ()),
+    ('transmitter', -1, 'Transmitter ID to switch on (-1: the first attached)', -1, 3, ()),
+    ('max_quality', 0xFFFF, 'Largest ATC3DG quality number accepted (0 = no distortion '
+     'detected; 65535: no check)', 0, 0xFFFF, ()),
+    ('read', 'asynchronous', 'asynchronous: GetAsynchronousRecord polled at twice the rate; '
+     'synchronous: GetSynchronousRecord per measurement cycle', None, None, READ_MODES),
+    ('quaternion_convention', 'frame_to_sensor', "What the record's quaternion turns "
+     '(frame_to_sensor: ATC3DG, see the README check)', None, None, QUATERNION_CONVENTIONS),
+)
+#: ``tracker.<joint>.<name>``: (description, default for joint index k or None)
+JOINT_PARAMETERS = (
+    ('proximal', 'Sensor ID (0 ... ports - 1) on the proximal link of joint {joint}',
+     lambda k: 2 * k),
+    ('distal', 'Sensor ID on the distal link of joint {joint}', lambda k: 2 * k + 1),
+    ('axis', "Hinge axis of joint {joint} in the proximal sensor's frame, flexion negative "
+     'about it (calibrate_tracker writes it)', None),
+    ('zero', 'Relative rotation (w, x, y, z) of the sensors of joint {joint} when straight '
+     '(calibrate_tracker writes it)', None),
+)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """The ``tracker.*`` parameters, checked; the joints' sensor pairs and calibrations."""
+
+    library: str
+    measurement_rate: float
+    transmitter: int
+    max_quality: int
+    read: str
+    quaternion_convention: str
+    joints: Tuple[str, ...]
+    pairs: Mapping[str, Tuple[int, int]]
+    #: joint -> calibration, None where ``axis`` or ``zero`` is not set
+    calibrations: Mapping[str, Optional[HingeCalibration]]
+
+    @classmethod
+    def from_parameters(cls, params: Mapping[str, Any], joints: Sequence[str]) -> 'TrackerConfig':
+        """
+        Read flat parameters (``tracker.library``, ``tracker.<joint>.axis``, ...).
+
+        Missing names take the table's defaults; ValueError names a bad value and its range.
+        """
+        values = {}
+        for name, default, _, lo, hi, choices in PARAMETERS:
+            v = params.get(f'tracker.{name}', default)
+            if v is None:
+                v = default
+            if choices and v not in choices:
+                raise ValueError(f'tracker.{name} = {v!r} must be one of {list(choices)}')
+            if lo is not None and not lo <= v <= hi:
+                raise ValueError(f'tracker.{name} = {v!r} is outside [{lo}, {hi}]')
+            values[name] = v
+        pairs, calibrations = {}, {}
+        for k, joint in enumerate(joints):
+            p = params.get(f'tracker.{joint}.proximal', 2 * k)
+            d = params.get(f'tracker.{joint}.distal', 2 * k + 1)
+            JointSensors(p, d, HingeCalibration((0, 0, 1), (1, 0, 0, 0)))  # checks the IDs
+            pairs[joint] = (int(p), int(d))
+            axis = params.get(f'tracker.{joint}.axis')
+            zero = params.get(f'tracker.{joint}.zero')
+            if axis is None or zero is None or not len(axis) or not len(zero):
+                calibrations[joint] = None
+                continue
+            try:
+                calibrations[joint] = HingeCalibration(tuple(axis), tuple(zero))
+            except ValueError as exc:
+                raise ValueError(f'tracker.{joint}: {exc}') from None
+        used = [s for pair in pairs.values() for s in pair]
+        if len(set(used)) != len(used):
+            raise ValueError(f'a sensor measures one link: tracker.<joint>.proximal/distal '
+                             f'are {pairs}')
+        return cls(str(values['library']), float(values['measurement_rate']),
+                   int(values['transmitter']), int(values['max_quality']), values['read'],
+                   values['quaternion_convention'], tuple(joints), pairs, calibrations)
+
+    @property
+    def sensors(self) -> Tuple[int, ...]:
+        """Every sensor a joint uses, sorted."""
+        return tuple(sorted({s for pair in self.pairs.values() for s in pair}))
+
+    def hinge_map(self) -> HingeMap:
+        """Return the joints' map; ValueError names a joint without calibration."""
+        missing = [j for j in self.joints if self.calibrations[j] is None]
+        if missing:
+            raise ValueError(
+                f'joint(s) {missing} have no tracker calibration (tracker.<joint>.axis and '
+                'tracker.<joint>.zero): run calibrate_tracker and pass the file it writes '
+                'with a second --params-file')
+        return HingeMap(self.joints, {j: JointSensors(*self.pairs[j], self.calibrations[j])
+                                      for j in self.joints})
+
+    def open_tracker(self, clock: Callable[[], float] = time.monotonic) -> Atc3dgTracker:
+        """Load the library and open the tracker for every used sensor (see Atc3dgTracker)."""
+        return Atc3dgTracker(self.library, self.sensors, measurement_rate=self.measurement_rate,
+                             transmitter=self.transmitter, max_quality=self.max_quality,
+                             read=self.read, clock=clock)

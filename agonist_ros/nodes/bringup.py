@@ -11,6 +11,10 @@ sensor_bridge and plant_sim in one process, on one executor:
 * CAN: a ``virtual`` python-can bus with a channel name unique to this process
   (valve_driver and plant_sim's regulators meet there; nothing else can see it);
 * glove stream: a free UDP port on 127.0.0.1 (plant_sim sends, sensor_bridge listens);
+* tracker (a config whose sensor_bridge has ``backend: atc3dg``): the ATC3DG stand-in, built
+  with the C compiler into ``~/.cache/agonist_ros`` (once), as sensor_bridge's
+  ``tracker.library``, on a free UDP port on 127.0.0.1 that plant_sim sends the sensor poses
+  to (``tracker.port``; the stand-in's address is set in this process's environment);
 * plant_sim gets ``config`` = the YAML's path, so the plant always matches the topology.
 
 ``--hardware`` leaves plant_sim out and adds no wiring: the YAML's ``can.*`` / ``glove.*``
@@ -37,7 +41,7 @@ import time
 from typing import Callable, Dict, List, Optional, Sequence
 import uuid
 
-from agonist_ros.core.params import config_path
+from agonist_ros.core.params import config_path, load_parameters
 from agonist_ros.nodes import common
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -68,17 +72,25 @@ def wiring(path: str, sim: bool, channel: Optional[str] = None,
     Return the per-node parameter overrides that wire one process together.
 
     With ``sim``: a virtual CAN bus on ``channel`` between valve_driver and plant_sim, the
-    glove stream on 127.0.0.1:``glove_port`` from plant_sim to sensor_bridge. Without:
-    nothing (the YAML's device parameters stand).
+    glove stream on 127.0.0.1:``glove_port`` from plant_sim to sensor_bridge, and for an
+    ``atc3dg`` sensor_bridge the ATC3DG stand-in (built, and its address set in this
+    process's environment; OSError without a C compiler). Without: nothing (the YAML's
+    device parameters stand).
     """
     if not sim:
         return {'valve_driver': {}, 'sensor_bridge': {}, 'ar_ac_controller': {}}
     can_bus = {'can.interface': 'virtual', 'can.channel': channel or unique_channel()}
     glove = {'glove.host': '127.0.0.1', 'glove.port': int(glove_port or free_udp_port())}
-    return {'plant_sim': {'config': os.path.abspath(path), **can_bus, **glove},
+    plan = {'plant_sim': {'config': os.path.abspath(path), **can_bus, **glove},
             'valve_driver': dict(can_bus),
             'sensor_bridge': dict(glove),
             'ar_ac_controller': {}}
+    if load_parameters(path, 'sensor_bridge').get('backend') == 'atc3dg':
+        from agonist_ros.sim.tracker_standin import standin_for_simulation
+        library, (host, port) = standin_for_simulation()
+        plan['plant_sim'].update({'tracker.host': host, 'tracker.port': port})
+        plan['sensor_bridge']['tracker.library'] = str(library)
+    return plan
 
 
 def create_nodes(plan: Dict[str, Dict[str, object]], context=None,

@@ -10,9 +10,14 @@ It speaks the real wire protocols, so the real valve_driver and sensor_bridge ru
 * the musculoskeletal plant (:class:`~agonist_ros.sim.plant.Plant`) integrated in a
   dedicated thread, locked to the wall clock times ``real_time_factor`` in chunks of
   ``step`` seconds;
-* the joint sensor: the :class:`~agonist_ros.sim.sensor.SensorModel` (rate ``glove.rate_hz``,
-  noise, latency, quantisation) read out and sent as the UDP glove stream
-  (docs/sensor_stream.md) to ``glove.host:glove.port``, channel k = joint k, in rad.
+* the joint sensor: the :class:`~agonist_ros.sim.sensor.SensorModel` (rate, noise, latency,
+  quantisation) read out and sent as ``sensor.output`` says (:data:`SENSOR_OUTPUTS`):
+  ``glove_stream``, the UDP glove stream (docs/sensor_stream.md) to ``glove.host:glove.port``
+  at ``glove.rate_hz``, channel k = joint k, in rad; or ``atc3dg``, the two sensors' poses of
+  every joint (mounting rotations ``tracker.<joint>.*_mounting``, orientation noise of
+  ``sensor.noise_std`` on the angle) at ``tracker.rate_hz`` to the ATC3DG stand-in at
+  ``tracker.host:tracker.port`` (:mod:`agonist_ros.sim.tracker_standin`), which
+  sensor_bridge's ``atc3dg`` backend loads.
 
 Which hand: the ``config`` parameter (one_dof | index_finger | squse_hand | a YAML path),
 set by the ``plant_sim:`` block of each shipped config, so ``--params-file
@@ -34,6 +39,7 @@ from typing import Dict, List
 
 from agonist_ros.devices.can_valves import RawLayout
 from agonist_ros.nodes import common
+from agonist_ros.sim import tracker_standin
 from agonist_ros.sim.emulators import GloveEmulator, RegulatorEmulator
 from agonist_ros.sim.parameters import GLOVE, SimParameters, TRACKER
 from agonist_ros.sim.plant import Plant
@@ -71,6 +77,44 @@ def bus_kwargs(interface: str, channel: str, port: int) -> Dict:
     return kwargs
 
 
+def _glove_output(node: Node, data, noise: float, seed: int):
+    """Declare the glove stream to ``glove.host:glove.port`` (docs/sensor_stream.md)."""
+    d = common.declare
+    target = (d(node, 'glove.host', '127.0.0.1', 'Where sensor_bridge listens for the glove '
+                'stream', read_only=True),
+              d(node, 'glove.port', 50000, 'UDP port of the sensor_bridge glove stream', 1,
+                65535, read_only=True))
+    rate = d(node, 'glove.rate_hz', data.rate_hz, 'Sample rate of the simulated glove, Hz', 1.0,
+             5000.0, read_only=True)
+    n = len(node.plant.joints)
+    return rate, lambda: GloveEmulator(*target, n), f'glove stream to {target[0]}:{target[1]}'
+
+
+def _tracker_output(node: Node, data, noise: float, seed: int):
+    """Declare the sensor poses of every joint to the ATC3DG stand-in (``tracker.*``)."""
+    d = common.declare
+    values = {}
+    for name, default, description, lo, hi in tracker_standin.SIM_PARAMETERS:
+        values[f'tracker.{name}'] = d(node, f'tracker.{name}', default, description, lo, hi,
+                                      read_only=True)
+    joints = node.plant.joints
+    for k, joint in enumerate(joints):
+        for name, default, description in tracker_standin.SIM_JOINT_PARAMETERS:
+            key = f'tracker.{joint}.{name}'
+            values[key] = d(node, key, default(k), description.format(joint=joint),
+                            0 if name in ('proximal', 'distal') else None,
+                            tracker_standin.MAX_SENSORS - 1
+                            if name in ('proximal', 'distal') else None, read_only=True)
+    where = f'tracker poses to the ATC3DG stand-in at {values["tracker.host"]}:' \
+        f'{values["tracker.port"]}'
+    return values['tracker.rate_hz'], lambda: tracker_standin.emulator_from_parameters(
+        values, joints, noise, seed + 2), where
+
+
+#: ``sensor.output`` -> declare(node, sensor data, noise, seed) -> (rate, open(), where)
+SENSOR_OUTPUTS = {'glove_stream': _glove_output, 'atc3dg': _tracker_output}
+
+
 class PlantSimNode(Node):
     """The simulated robot (see the module docstring)."""
 
@@ -103,7 +147,7 @@ class PlantSimNode(Node):
         self.get_logger().info(
             f'{self._config}: {len(self.plant.joints)} joints, {len(self.plant.actuators)} '
             f'actuators; regulators on {self._bus_args["interface"]}:'
-            f'{self._bus_args["channel"]}; glove stream to {self._glove_target} at '
+            f'{self._bus_args["channel"]}; {self._sensor_target} at '
             f'{self.sensor.rate_hz:g} Hz; x{self._rtf:g} real time, step {self._step * 1e3:g} ms')
 
     # -- parameters ------------------------------------------------------------------------
@@ -178,20 +222,22 @@ class PlantSimNode(Node):
         layout['channel_map'] = list(cmap) if cmap is not None else []
         self._layout = RawLayout.from_dict(layout)
         data = TRACKER if n == 1 else GLOVE
-        self._glove_target = (d(self, 'glove.host', '127.0.0.1', 'Where sensor_bridge listens '
-                                'for the glove stream', read_only=True),
-                              d(self, 'glove.port', 50000, 'UDP port of the sensor_bridge glove '
-                                'stream', 1, 65535, read_only=True))
-        self.sensor = SensorModel(
-            n, d(self, 'glove.rate_hz', data.rate_hz, 'Sample rate of the simulated sensor, '
-                 'Hz', 1.0, 5000.0, read_only=True),
-            d(self, 'sensor.noise_std', data.noise_std, 'Sensor noise, rad RMS', 0.0, 0.5,
-              read_only=True),
-            d(self, 'sensor.latency', data.latency, 'Sensor latency, s', 0.0, 1.0,
-              read_only=True),
-            d(self, 'sensor.quantisation', data.quantisation, 'Sensor resolution, rad',
-              0.0, 0.1, read_only=True),
-            seed=seed + 1)
+        noise = d(self, 'sensor.noise_std', data.noise_std, 'Sensor noise, rad RMS', 0.0, 0.5,
+                  read_only=True)
+        latency = d(self, 'sensor.latency', data.latency, 'Sensor latency, s', 0.0, 1.0,
+                    read_only=True)
+        quantisation = d(self, 'sensor.quantisation', data.quantisation, 'Sensor resolution, '
+                         'rad (glove_stream)', 0.0, 0.1, read_only=True)
+        output = d(self, 'sensor.output', 'glove_stream', 'Where the simulated sensor reports: '
+                   + ' | '.join(SENSOR_OUTPUTS), read_only=True,
+                   constraints='one of: ' + ', '.join(SENSOR_OUTPUTS))
+        if output not in SENSOR_OUTPUTS:
+            raise ValueError(f'sensor.output {output!r} is not one of {list(SENSOR_OUTPUTS)}')
+        rate, self._open_sensor_output, self._sensor_target = SENSOR_OUTPUTS[output](
+            self, data, noise, seed)
+        on_angles = output == 'glove_stream'   # the tracker adds its noise per sensor
+        self.sensor = SensorModel(n, rate, noise if on_angles else 0.0, latency,
+                                  quantisation if on_angles else 0.0, seed=seed + 1)
         fb = self._feedback_period
         self._feedback_period = 1.0 / fb if fb > 0.0 else math.inf
 
@@ -219,20 +265,20 @@ class PlantSimNode(Node):
         except (can.CanError, OSError, ValueError) as exc:
             raise ValueError(f'cannot open the CAN bus {self._bus_args}: {exc}') from exc
         try:
-            self.glove = GloveEmulator(*self._glove_target, len(self.plant.joints))
+            self.sensor_output = self._open_sensor_output()
         except (OSError, ValueError):
             self.regulators.close()
             raise
 
     def close(self) -> None:
-        """Stop the integration thread and close the bus and the glove socket (idempotent)."""
+        """Stop the integration thread and close the bus and the sensor socket (idempotent)."""
         if self._stop.is_set():
             return
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
         self.regulators.close()
-        self.glove.close()
+        self.sensor_output.close()
 
     def destroy_node(self):
         """Close the devices, then destroy the node."""
@@ -299,10 +345,10 @@ class PlantSimNode(Node):
 
     def _send_glove(self, angles: np.ndarray, stamp: float) -> None:
         try:
-            self.glove.send_angles(angles, device_time=stamp)
+            self.sensor_output.send_angles(angles, device_time=stamp)
             self._counts['glove_packets'] += 1
         except (OSError, ValueError) as exc:
-            self._error('glove_errors', f'glove send failed: {exc}')
+            self._error('glove_errors', f'sensor send failed: {exc}')
 
     def _send_feedback(self) -> None:
         if self._layout.feedback_base_id is None:
@@ -363,7 +409,10 @@ def main(args=None) -> int:
         'Parameters: config (one_dof | index_finger | squse_hand | YAML path; set by the '
         'shipped configs), seed, real_time_factor, step, max_lag, ground_truth_rate_hz, '
         'initial_angles, can.{interface, channel, port}, layout.*, feedback_rate_hz, '
-        'glove.{host, port, rate_hz}, sensor.{noise_std, latency, quantisation}, sim.<field>.'),
+        'sensor.{output, noise_std, latency, quantisation}, glove.{host, port, rate_hz} '
+        '(glove_stream), tracker.{' + ', '.join(p[0] for p in tracker_standin.SIM_PARAMETERS)
+        + '}, tracker.<joint>.{' + ', '.join(p[0] for p in tracker_standin.SIM_JOINT_PARAMETERS)
+        + '} (atc3dg), sim.<field>.'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('plant_sim', args)
     node = common.build_or_exit('plant_sim', PlantSimNode)

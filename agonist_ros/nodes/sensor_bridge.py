@@ -2,10 +2,19 @@
 sensor_bridge: device samples -> calibrated joint angles on ``/joint_states`` (lifecycle).
 
 A thin shell over a :class:`~agonist_ros.devices.glove_stream.SensorBackend` chosen by the
-``backend`` parameter from :data:`BACKENDS` (``glove_stream`` now: the UDP stream of
-``docs/sensor_stream.md``; a tracker backend adds one entry). The backend decodes and drops
-malformed and out-of-order packets in its own thread; this node maps channels to joints
-(``map.<joint>.channel|sign|offset|scale``), applies the jump guard and publishes.
+``backend`` parameter from :data:`BACKENDS`:
+
+* ``glove_stream``: the UDP stream of ``docs/sensor_stream.md``; the backend decodes and drops
+  malformed and out-of-order packets in its own thread, the channel map
+  (``map.<joint>.channel|sign|offset|scale``) turns channels into joint angles;
+* ``atc3dg``: a 3D Guidance tracker through the vendor's ATC3DG library
+  (:mod:`agonist_ros.devices.atc3dg`, parameters ``tracker.*``); per joint the twist of the
+  distal sensor's rotation in the proximal sensor's frame about the calibrated hinge axis
+  (:mod:`agonist_ros.core.hinge`); refused records are counted by kind (``refused.<kind>``)
+  and the sensors' status is in ``/diagnostics``.
+
+Each backend's parameters are declared from its own entry. This node applies the jump guard
+and publishes.
 
 Stamps: ``header.stamp`` is the node-clock time at which the receive thread read the
 datagram (right after ``recvfrom``). The device timestamp in each packet is on the glove
@@ -31,18 +40,23 @@ from collections import deque
 from dataclasses import dataclass
 import math
 import sys
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
+from agonist_ros.devices import atc3dg
 from agonist_ros.devices.glove_stream import (
     ChannelMap, GloveReceiver, JumpGuard, MappingError, SensorBackend)
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 PUBLISH_FROM = ('receive_thread', 'executor')
+#: rad of a tracker joint's rotation about other axes than its hinge's beyond which the
+#: calibration no longer fits (diagnostics WARN; calibrate_tracker refuses the same)
+MAX_SWING = math.radians(5.0)
 #: s after the newest sample would turn stale at which the staleness check runs
 STALE_CHECK_MARGIN = 0.001
 
@@ -58,17 +72,46 @@ class Backend:
     #: what to show in diagnostics (``host:port``, serial number, ...)
     hardware_id: str
     close: Callable[[], None]
+    #: extra (key, value) pairs for /diagnostics
+    diagnostics: Callable[[], List[Tuple[str, Any]]] = list
+    #: why the device's last reading was refused ('' if it was not): diagnostics WARN
+    problem: Callable[[], str] = str
+    #: the prefix of the per-kind counts of dropped readings in /diagnostics
+    refusal_label: str = 'malformed'
 
 
-def _declare_glove_stream(node: Node) -> None:
+def _declare_channel_map(node: Node, joints: Sequence[str]) -> None:
+    d = common.declare
+    for k, j in enumerate(joints):
+        d(node, f'map.{j}.channel', k, f'Device channel of joint {j}', 0, 1023,
+          read_only=True)
+        d(node, f'map.{j}.sign', 1.0, f'Direction of joint {j}: +1 or -1 (flexion is '
+          'negative)', -1.0, 1.0, read_only=True, constraints='+1.0 or -1.0')
+        d(node, f'map.{j}.offset', 0.0, f'Added to joint {j} after sign and scale, rad',
+          -2 * math.pi, 2 * math.pi, read_only=True)
+        d(node, f'map.{j}.scale', 1.0, f'Gain of joint {j} (> 0)', 1e-6, 100.0,
+          read_only=True)
+
+
+def _channel_map(node: Node, joints: Sequence[str]) -> ChannelMap:
+    params = {}
+    for j in joints:
+        for fld in ChannelMap.FIELDS:
+            params[f'map.{j}.{fld}'] = node.get_parameter(f'map.{j}.{fld}').value
+    return ChannelMap.from_flat(params, joints, prefix='map')
+
+
+def _declare_glove_stream(node: Node, joints: Sequence[str]) -> None:
     common.declare(node, 'glove.host', '127.0.0.1', 'Address to receive the glove stream on',
                    read_only=True)
     common.declare(node, 'glove.port', 50000, 'UDP port of the glove stream (0 = any free '
                    'port)', 0, 65535, read_only=True)
+    _declare_channel_map(node, joints)
 
 
-def _create_glove_stream(node: Node, channel_map: ChannelMap,
+def _create_glove_stream(node: Node, joints: Sequence[str],
                          clock: Callable[[], float]) -> Backend:
+    channel_map = _channel_map(node, joints)
     receiver = GloveReceiver(node.get_parameter('glove.host').value,
                              node.get_parameter('glove.port').value, clock=clock)
     host, port = receiver.address
@@ -76,9 +119,71 @@ def _create_glove_stream(node: Node, channel_map: ChannelMap,
                    close=receiver.close)
 
 
-#: backend name -> (declare its parameters at construction, create it at configure)
+def _declare_atc3dg(node: Node, joints: Sequence[str]) -> None:
+    for name, default, description, lo, hi, choices in atc3dg.PARAMETERS:
+        common.declare(node, f'tracker.{name}', default, description, lo, hi, read_only=True,
+                       constraints=('one of: ' + ', '.join(choices)) if choices else '')
+    for k, joint in enumerate(joints):
+        for name, description, default in atc3dg.JOINT_PARAMETERS:
+            text = description.format(joint=joint)
+            if default is None:      # a calibration: no default
+                node.declare_parameter(f'tracker.{joint}.{name}', Parameter.Type.DOUBLE_ARRAY,
+                                       common.describe(text, read_only=True))
+            else:
+                common.declare(node, f'tracker.{joint}.{name}', default(k), text, 0, 7,
+                               read_only=True)
+
+
+def _create_atc3dg(node: Node, joints: Sequence[str], clock: Callable[[], float]) -> Backend:
+    names = [f'tracker.{n[0]}' for n in atc3dg.PARAMETERS] + [
+        f'tracker.{j}.{n[0]}' for j in joints for n in atc3dg.JOINT_PARAMETERS]
+    values = {}
+    for n in names:
+        try:
+            values[n] = node.get_parameter(n).value
+        except ParameterUninitializedException:    # a calibration not given
+            values[n] = None
+    config = atc3dg.TrackerConfig.from_parameters(values, joints)
+    hinges = config.hinge_map()
+    convention = config.quaternion_convention
+    tracker = config.open_tracker(clock)
+    last: Dict[str, Any] = {}                 # the newest mapped sample's orientations
+
+    def to_angles(sample: atc3dg.TrackerSample) -> List[float]:
+        orientations = sample.orientations(convention)
+        last['orientations'] = orientations
+        try:
+            return hinges.angles(orientations)
+        except ValueError as exc:
+            raise MappingError(str(exc)) from None
+
+    def swings() -> List[Tuple[str, float]]:
+        o = last.get('orientations')
+        return [] if o is None else list(zip(hinges.joints, hinges.swings(o)))
+
+    def diagnostics() -> List[Tuple[str, Any]]:
+        return tracker.diagnostics() + [(f'joint.{j}.swing_deg', math.degrees(v))
+                                        for j, v in swings()]
+
+    def problem() -> str:
+        bad = [(j, v) for j, v in swings() if v > MAX_SWING]
+        if tracker.problem() or not bad:
+            return tracker.problem()
+        return '; '.join(
+            f'joint {j}: {math.degrees(v):.1f} deg of rotation not about the calibrated hinge '
+            f'axis (> {math.degrees(MAX_SWING):.0f} deg): a sensor moved on its link or the '
+            'calibration is not of this mounting (run calibrate_tracker)' for j, v in bad)
+
+    return Backend(device=tracker, to_angles=to_angles, hardware_id=tracker.hardware_id,
+                   close=tracker.close, diagnostics=diagnostics, problem=problem,
+                   refusal_label='refused')
+
+
+#: backend name -> (declare its parameters at construction (node, joints), create it at
+#: configure (node, joints, clock) -> Backend)
 BACKENDS: Dict[str, tuple] = {
     'glove_stream': (_declare_glove_stream, _create_glove_stream),
+    'atc3dg': (_declare_atc3dg, _create_atc3dg),
 }
 
 
@@ -119,7 +224,6 @@ class SensorBridgeNode(Node):
                     read_only=True, constraints='one of: ' + ', '.join(BACKENDS))
         if backend not in BACKENDS:
             raise ValueError(f'backend {backend!r} is unknown; known: {sorted(BACKENDS)}')
-        BACKENDS[backend][0](self)
         joints = self.declare_parameter(
             'joints', Parameter.Type.STRING_ARRAY, common.describe(
                 'Joint names, the order of /joint_states', read_only=True)).value
@@ -127,15 +231,7 @@ class SensorBridgeNode(Node):
             raise ValueError('parameter "joints" is not set: start with --ros-args '
                              '--params-file <share>/agonist_ros/config/<config>.yaml')
         self._joints = list(joints)
-        for k, j in enumerate(self._joints):
-            d(self, f'map.{j}.channel', k, f'Device channel of joint {j}', 0, 1023,
-              read_only=True)
-            d(self, f'map.{j}.sign', 1.0, f'Direction of joint {j}: +1 or -1 (flexion is '
-              'negative)', -1.0, 1.0, read_only=True, constraints='+1.0 or -1.0')
-            d(self, f'map.{j}.offset', 0.0, f'Added to joint {j} after sign and scale, rad',
-              -2 * math.pi, 2 * math.pi, read_only=True)
-            d(self, f'map.{j}.scale', 1.0, f'Gain of joint {j} (> 0)', 1e-6, 100.0,
-              read_only=True)
+        BACKENDS[backend][0](self, self._joints)
         d(self, 'jump_guard.max_step', 0.5, 'Largest plausible change of a joint between two '
           'samples, rad (0 = no jump guard)', 0.0, 2 * math.pi, read_only=True)
         d(self, 'stale_timeout', 0.1, 'No sample for this long -> diagnostics ERROR, s',
@@ -143,13 +239,6 @@ class SensorBridgeNode(Node):
         d(self, 'publish_from', 'receive_thread', 'Where /joint_states is published: '
           + ' | '.join(PUBLISH_FROM) + ' (receive_thread has the lower latency)',
           read_only=True, constraints='one of: ' + ', '.join(PUBLISH_FROM))
-
-    def _channel_map(self) -> ChannelMap:
-        params = {}
-        for j in self._joints:
-            for fld in ChannelMap.FIELDS:
-                params[f'map.{j}.{fld}'] = self.get_parameter(f'map.{j}.{fld}').value
-        return ChannelMap.from_flat(params, self._joints, prefix='map')
 
     # -- lifecycle ---------------------------------------------------------------------------
     def on_configure(self, state: State) -> TransitionCallbackReturn:
@@ -159,8 +248,7 @@ class SensorBridgeNode(Node):
         try:
             if publish_from not in PUBLISH_FROM:
                 raise ValueError(f'publish_from {publish_from!r} is not one of {PUBLISH_FROM}')
-            channel_map = self._channel_map()
-            backend = BACKENDS[backend_name][1](self, channel_map, self._now)
+            backend = BACKENDS[backend_name][1](self, self._joints, self._now)
         except (ValueError, OSError) as exc:
             self.get_logger().error(f'configure failed: {exc}')
             return TransitionCallbackReturn.FAILURE
@@ -184,12 +272,17 @@ class SensorBridgeNode(Node):
         # no sample yet: stale when stale_timeout has passed since now (then re-armed)
         self._stale_timer = self.create_timer(self._stale_timeout + STALE_CHECK_MARGIN,
                                               self._check_stale)
-        if self.get_parameter('publish_from').value == 'executor':
-            self._handoff_gc = self.create_guard_condition(self._drain)
-            self._backend.device.start(self._on_sample_handoff)
-        else:
-            self._msg = JointState(name=self._joints)
-            self._backend.device.start(self._on_sample)
+        try:
+            if self.get_parameter('publish_from').value == 'executor':
+                self._handoff_gc = self.create_guard_condition(self._drain)
+                self._backend.device.start(self._on_sample_handoff)
+            else:
+                self._msg = JointState(name=self._joints)
+                self._backend.device.start(self._on_sample)
+        except (ValueError, OSError) as exc:     # a device opened again on activate
+            self.get_logger().error(f'activate failed: {exc}')
+            self._stop_io()
+            return TransitionCallbackReturn.FAILURE
         return super().on_activate(state)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
@@ -349,6 +442,8 @@ class SensorBridgeNode(Node):
         elif age > self._stale_timeout:
             level, message = common.ERROR, (f'stale: no sample for {age:.3f} s '
                                             f'(stale_timeout {self._stale_timeout} s)')
+        elif backend.problem():
+            level, message = common.WARN, backend.problem()
         elif st.malformed or st.out_of_order or st.duplicates or self._counts['jump_rejected']:
             level, message = common.OK, 'streaming (some packets dropped, see counters)'
         else:
@@ -356,12 +451,13 @@ class SensorBridgeNode(Node):
         offsets = np.array(self._offsets) if self._offsets else None
         pairs = [('backend', self.get_parameter('backend').value), ('age_s', age),
                  ('rate_hz', rate), ('received', st.received), ('accepted', st.accepted),
-                 ('malformed', st.malformed), ('duplicates', st.duplicates),
+                 (backend.refusal_label, st.malformed), ('duplicates', st.duplicates),
                  ('out_of_order', st.out_of_order), ('lost', st.lost),
                  ('restarts', st.restarts), ('callback_errors', st.callback_errors),
                  ('last_error', st.last_error)]
-        pairs += [(f'malformed.{k}', v) for k, v in sorted(st.malformed_by_kind.items())]
-        pairs += list(self._counts.items())
+        pairs += [(f'{backend.refusal_label}.{k}', v)
+                  for k, v in sorted(st.malformed_by_kind.items())]
+        pairs += list(self._counts.items()) + backend.diagnostics()
         if offsets is not None:
             pairs += [('clock_offset_min_s', float(offsets.min())),
                       ('clock_offset_spread_ms', float((offsets.max() - offsets.min()) * 1e3))]
@@ -372,9 +468,12 @@ class SensorBridgeNode(Node):
 def main(args=None) -> int:
     """Run the node (``ros2 run agonist_ros sensor_bridge``)."""
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
-        'Parameters: backend (' + ', '.join(BACKENDS) + '), glove.host, glove.port, joints, '
-        'map.<joint>.{channel, sign, offset, scale}, jump_guard.max_step, stale_timeout, '
-        'publish_from, autostart. Publishes /joint_states and /diagnostics.'),
+        'Parameters: backend (' + ', '.join(BACKENDS) + '), joints, jump_guard.max_step, '
+        'stale_timeout, publish_from, autostart; glove_stream: glove.host, glove.port, '
+        'map.<joint>.{channel, sign, offset, scale}; atc3dg: tracker.{'
+        + ', '.join(p[0] for p in atc3dg.PARAMETERS) + '}, tracker.<joint>.{'
+        + ', '.join(p[0] for p in atc3dg.JOINT_PARAMETERS) + '} (calibrate_tracker writes '
+        'axis and zero). Publishes /joint_states and /diagnostics.'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('sensor_bridge', args)
     node = common.build_or_exit('sensor_bridge', SensorBridgeNode)

@@ -22,6 +22,8 @@
  * AGONIST_ATC3DG_STANDIN_OPTIONS (optional, "key=value,..."): sensors=<ports, 1-8> (4),
  * transmitters=<1-4> (1), attached=<sensor mask> (all), init_error=<code returned by
  * InitializeBIRDSystem> (0). While frozen, poses are dropped: the records keep their time.
+ * Until a sensor's first pose arrives its status is ALGORITHM_INITIALIZING (its record is
+ * the identity at time 0).
  * The host must be little-endian (x86, ARM), as the datagrams are read in place.
  */
 
@@ -75,6 +77,7 @@ enum BIRD_ERROR_CODES {
 #define NON_EXISTENT 0x00000020
 #define UNINITIALIZED 0x00000040
 #define NO_TRANSMITTER_RUNNING 0x00000080
+#define ALGORITHM_INITIALIZING 0x00002000
 
 enum MESSAGE_TYPE { SIMPLE_MESSAGE, VERBOSE_MESSAGE };
 enum SYSTEM_PARAMETER_TYPE {
@@ -335,10 +338,11 @@ EXPORT int InitializeBIRDSystem(void)
     g.returned = 0;
     memset(g.rec, 0, sizeof(g.rec));
     memset(g.format, 0, sizeof(g.format));
-    memset(g.pose_status, 0, sizeof(g.pose_status));
     memset(g.injected_status, 0, sizeof(g.injected_status));
-    for (int i = 0; i < MAX_SENSORS; i++)
+    for (int i = 0; i < MAX_SENSORS; i++) {
         g.rec[i].q[0] = 1.0;
+        g.pose_status[i] = ALGORITHM_INITIALIZING;   /* until its first pose arrives */
+    }
     g.running = 1;
     g.initialized = 1;
     pthread_mutex_unlock(&g.lock);

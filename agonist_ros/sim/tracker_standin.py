@@ -25,6 +25,7 @@ import subprocess
 from typing import Dict, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core import hinge
+from agonist_ros.sim.parameters import TRACKER
 import numpy as np
 
 SOURCE = pathlib.Path(__file__).with_name('atc3dg_standin.c')
@@ -41,7 +42,7 @@ CONTROL = struct.Struct('<4sBBHi8I')
 FLAGS = ('-shared', '-fPIC', '-O2', '-Wall', '-Wextra', '-pthread')
 
 
-class CompilerMissing(RuntimeError):
+class CompilerMissing(OSError):
     """No C compiler to build the stand-in with."""
 
 
@@ -75,6 +76,25 @@ def build_standin(out_dir, cc: Optional[str] = None) -> pathlib.Path:
         raise RuntimeError(f'building the ATC3DG stand-in failed ({cc}):\n{proc.stderr}')
     os.replace(tmp, out)        # atomic: a parallel build never sees a half-written file
     return out
+
+
+def cache_dir() -> pathlib.Path:
+    """Return where simulations keep the built stand-in (``$XDG_CACHE_HOME/agonist_ros``)."""
+    root = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
+    return pathlib.Path(root) / 'agonist_ros'
+
+
+def standin_for_simulation(host: str = '127.0.0.1') -> Tuple[pathlib.Path, Tuple[str, int]]:
+    """
+    Build the stand-in (cached) and give this process's stand-in a free UDP port.
+
+    Sets :data:`ENV_ADDRESS` in this process's environment (the stand-in that sensor_bridge
+    loads here binds it) and returns ``(library path, (host, port))`` for plant_sim.
+    """
+    library = build_standin(cache_dir())
+    port = free_udp_port(host)
+    os.environ[ENV_ADDRESS] = f'{host}:{port}'
+    return library, (host, port)
 
 
 def free_udp_port(host: str = '127.0.0.1') -> int:
@@ -210,6 +230,15 @@ class TrackerEmulator:
         """Send one measurement of ``angles`` (rad) taken at ``time_s``."""
         self.link.send_poses(time_s, self.poses(angles))
 
+    def send_angles(self, angles: Sequence[float], device_time: float) -> None:
+        """Send one measurement (the GloveEmulator's call, for plant_sim)."""
+        self.send(device_time, angles)
+
+    def close(self) -> None:
+        """Close the link."""
+        if self.link is not None:
+            self.link.close()
+
     def calibration(self, joint: str) -> hinge.HingeCalibration:
         """Return the exact calibration of ``joint`` (what calibrate_tracker should find)."""
         p, d = self.pairs[joint]
@@ -217,3 +246,53 @@ class TrackerEmulator:
                                        hinge.multiply(self.base, self.mountings[d]))
         axis = hinge.rotate(hinge.conjugate(self.mountings[p]), self.axes[joint])
         return hinge.HingeCalibration(axis, zero)
+
+
+# -- plant_sim's tracker mode: its parameters (one table) and the emulator they describe ----
+#: ``tracker.<name>``: (default, description, lo, hi)
+SIM_PARAMETERS = (
+    ('host', '127.0.0.1', 'Address of the ATC3DG stand-in (the AGONIST_ATC3DG_STANDIN '
+     'address of the process that loads it)', None, None),
+    ('port', 50010, 'UDP port of the ATC3DG stand-in', 1, 65535),
+    ('rate_hz', TRACKER.rate_hz, 'Measurement rate of the simulated tracker, Hz', 1.0, 1000.0),
+    ('base', [1.0, 0.0, 0.0, 0.0], "Orientation (w, x, y, z) of every joint's proximal link in "
+     "the transmitter's frame", None, None),
+)
+#: ``tracker.<joint>.<name>``: (default for joint index k, description)
+SIM_JOINT_PARAMETERS = (
+    ('proximal', lambda k: 2 * k, 'Sensor ID on the proximal link of joint {joint}'),
+    ('distal', lambda k: 2 * k + 1, 'Sensor ID on the distal link of joint {joint}'),
+    ('hinge_axis', lambda k: [0.0, 0.0, 1.0], 'Hinge axis of joint {joint} in the frame of its '
+     "proximal link (the plant's angle turns the distal link about it)"),
+    ('proximal_mounting', lambda k: [1.0, 0.0, 0.0, 0.0], 'Orientation (w, x, y, z) of the '
+     'proximal sensor of joint {joint} on its link'),
+    ('distal_mounting', lambda k: [1.0, 0.0, 0.0, 0.0], 'Orientation (w, x, y, z) of the distal '
+     'sensor of joint {joint} on its link'),
+)
+
+
+def emulator_from_parameters(params: Mapping[str, object], joints: Sequence[str],
+                             noise_std: float = 0.0, seed: int = 0) -> TrackerEmulator:
+    """
+    Build the emulator (and its link) from flat ``tracker.*`` parameters.
+
+    Missing names take :data:`SIM_PARAMETERS` / :data:`SIM_JOINT_PARAMETERS` defaults;
+    ValueError names a bad value.
+    """
+    def get(name, default):
+        v = params.get(f'tracker.{name}')
+        return default if v is None else v
+
+    pairs, mountings, axes = {}, {}, {}
+    for k, joint in enumerate(joints):
+        p = int(get(f'{joint}.proximal', 2 * k))
+        d = int(get(f'{joint}.distal', 2 * k + 1))
+        pairs[joint] = (p, d)
+        mountings[p] = tuple(get(f'{joint}.proximal_mounting', IDENTITY))
+        mountings[d] = tuple(get(f'{joint}.distal_mounting', IDENTITY))
+        axes[joint] = tuple(get(f'{joint}.hinge_axis', (0.0, 0.0, 1.0)))
+    emulator = TrackerEmulator(None, joints, pairs, mountings=mountings,
+                               base=tuple(get('base', IDENTITY)), axes=axes,
+                               noise_std=noise_std, seed=seed)
+    emulator.link = StandinLink(str(get('host', '127.0.0.1')), int(get('port', 50010)))
+    return emulator

@@ -1,0 +1,1 @@
+"""Command-line tools of agonist_ros that need no ROS graph."""

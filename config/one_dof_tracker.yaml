@@ -47,8 +47,8 @@ sensor_bridge:
     # The calibration of the SIMULATED rig (plant_sim block below), as calibrate_tracker
     # measured it against plant_sim. On the lab rig run calibrate_tracker and pass the file it
     # writes after this one (--params-file ... --params-file hinge_calibration.yaml).
-    tracker.hinge.axis: [0.0, 0.0, -1.0]
-    tracker.hinge.zero: [0.7071067811865477, 0.0, 0.7071067811865476, 0.0]
+    tracker.hinge.axis: [0.000542, -0.000114, -1.0]
+    tracker.hinge.zero: [0.707239, 0.000163, 0.706975, 0.000108]
 
 ar_ac_controller:
   ros__parameters:
@@ -76,7 +76,7 @@ plant_sim:
     # The simulated tracker: sensor poses to the ATC3DG stand-in (sim/tracker_standin.py).
     sensor.output: atc3dg
     tracker.rate_hz: 80.0
-    tracker.base: [0.984807753012208, 0.122787803968973, 0.122787803968973, 0.0]  # 20 deg
+    tracker.base: [0.984807753012208, 0.122787803968973, 0.122787803968973, 0.0]  # 20 deg about (1, 1, 0)
     tracker.hinge.hinge_axis: [0.0, 1.0, 0.0]    # in the base link's frame
     tracker.hinge.proximal_mounting: [0.7071067811865476, 0.7071067811865476, 0.0, 0.0]
     tracker.hinge.distal_mounting: [0.5, 0.5, 0.5, 0.5]

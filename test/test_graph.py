@@ -121,10 +121,12 @@ class Processes:
             'ar_ac_controller': {},
         }[name]
 
-    def start(self, *names, extra=None):
+    def start(self, *names, extra=None, params_files=()):
         for name in names:
             args = [str(self.install / 'lib/agonist_ros' / name), '--ros-args',
                     '--params-file', self.config]
+            for path in params_files:
+                args += ['--params-file', str(path)]
             for k, v in {**self.overrides(name), **(extra or {}).get(name, {})}.items():
                 args += ['-p', f'{name}:{k}:={v}']   # node-specific: beats the YAML block
             log = open(self.tmp / f'{name}.log', 'w')
@@ -165,11 +167,16 @@ class Observer:
         rclpy.init(context=self.ctx, domain_id=domain_id)
         self.graph = Graph(self.ctx)
         self.node = self.graph.helper
-        self.truth, self.commands, self.diags = [], [], []
+        self.truth, self.commands, self.diags, self.states = [], [], [], []
         self.node.create_subscription(
             JointState, '/plant_sim/ground_truth',
             lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
             BEST_EFFORT)
+        self.node.create_subscription(
+            JointState, '/joint_states',
+            lambda m: self.states.append((time.monotonic(), dict(zip(m.name, m.position)))),
+            BEST_EFFORT)
+        self.targets = self.node.create_publisher(JointState, '/joint_targets', 10)
         self.node.create_subscription(
             Float64MultiArray, '/pressure_commands',
             lambda m: self.commands.append((time.monotonic(), list(m.data))), BEST_EFFORT)
@@ -444,3 +451,113 @@ def test_parameters_of_the_running_executable(graph):
     finally:
         feeding.clear()
         feeder.join(timeout=1.0)
+
+
+@pytest.fixture
+def tracker_graph(colcon_install, installed_env, tmp_path, atc3dg_standin):
+    """Run one_dof_tracker: plant_sim sends tracker poses to the stand-in sensor_bridge loads."""
+    domain = graph_domain()
+    standin = f'127.0.0.1:{_free_udp_port()}'
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain), AGONIST_ATC3DG_STANDIN=standin,
+               AGONIST_ATC3DG_STANDIN_OPTIONS='')
+    procs = Processes(colcon_install, env, tmp_path, config='one_dof_tracker')
+    obs = Observer(domain)
+    yield procs, obs, standin, atc3dg_standin
+    obs.close()
+    procs.stop()
+
+
+class Lines:
+    """A process's stdout lines with the monotonic time each arrived."""
+
+    def __init__(self, proc):
+        self.lines = []
+        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _read(self, proc):
+        for line in proc.stdout:
+            self.lines.append((time.monotonic(), line))
+
+    def time_of(self, text):
+        return next((t for t, line in self.lines if text in line), None)
+
+    def text(self):
+        return ''.join(line for _, line in self.lines)
+
+
+def _mean(entries, joint='hinge'):
+    values = [e[joint] for _, e in entries if joint in e]
+    return sum(values) / len(values) if values else math.nan
+
+
+def test_tracker_calibrated_in_simulation_then_the_step_protocol_reaches_minus_30_deg(
+        tracker_graph, colcon_install, tmp_path):
+    """
+    Calibrate the simulated tracker, then run the step protocol on its measurements.
+
+    one_dof_tracker: calibrate_tracker against plant_sim (the joint unpowered at 0, then
+    flexed by feedforward targets), then sensor_bridge with that calibration and the paper's
+    step protocol (trial_runner, feedback): -30 deg within 1 deg (ground truth), and the
+    tracker-measured angle equals the true one.
+    """
+    procs, obs, standin, library = tracker_graph
+    port = int(standin.rsplit(':', 1)[1])
+    sim = {'plant_sim': {'tracker.port': port}}
+    procs.start('plant_sim', extra=sim)
+    assert wait_for(lambda: len(obs.truth) > 20, 20.0), procs.logs()
+    assert abs(_mean(since(obs.truth, time.monotonic() - 0.5))) < 0.1 * DEG   # straight
+
+    overlay = tmp_path / 'hinge_calibration.yaml'
+    calibrate = subprocess.Popen(
+        [str(colcon_install / 'lib/agonist_ros/calibrate_tracker'), '--config', procs.config,
+         '--joint', 'hinge', '--library', str(library), '--no-wait', '--zero-time', '1.5',
+         '--sweep-time', '9', '--out', str(overlay)], env=procs.env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    out = Lines(calibrate)
+    try:
+        assert wait_for(lambda: out.time_of('recording the sweep'), 20.0), out.text()
+        # the sweep: valves and controller (feedforward) flex the joint to -30, -70 deg, back
+        procs.start('valve_driver', 'ar_ac_controller',
+                    extra={'ar_ac_controller': {'mode': 'feedforward'}})
+        assert wait_for(lambda: _mean(since(obs.truth, time.monotonic() - 0.2)) < -20 * DEG,
+                        8.0), procs.logs()
+        for target in (-70 * DEG, 0.0):
+            time.sleep(2.0)
+            obs.targets.publish(JointState(name=['hinge'], position=[target]))
+        assert calibrate.wait(timeout=30) == 0, out.text()
+    finally:
+        if calibrate.poll() is None:
+            calibrate.kill()
+            calibrate.wait()
+    assert 'wrote' in out.text(), out.text()
+
+    procs.start('sensor_bridge', params_files=[overlay],
+                extra={'sensor_bridge': {'tracker.library': str(library)}})
+    assert wait_for(lambda: len(obs.states) > 20, 20.0), procs.logs()
+    trial = subprocess.Popen(
+        [str(colcon_install / 'lib/agonist_ros/trial_runner'), '--modes', 'feedback',
+         '--targets', '-30', '--rest', '2', '--hold', '6', '--no-bag', '--out',
+         str(tmp_path / 'trials')], env=procs.env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    lines = Lines(trial)
+    try:
+        assert trial.wait(timeout=60) == 0, lines.text() + procs.logs()
+    finally:
+        if trial.poll() is None:
+            trial.kill()
+            trial.wait()
+    # the run's line ends ('final ... deg') right after its 6 s hold: the hold's last second
+    t_done = lines.time_of('final')
+    assert t_done is not None, lines.text()
+    window = (t_done - 1.2, t_done - 0.2)
+    truth = [e for e in since(obs.truth, window[0]) if e[0] <= window[1]]
+    measured = [e for e in since(obs.states, window[0]) if e[0] <= window[1]]
+    assert len(truth) > 20 and len(measured) > 20, (len(truth), len(measured))
+    error = _mean(truth) + 30 * DEG
+    assert abs(error) <= 1.0 * DEG, (f'true angle {math.degrees(_mean(truth)):.2f} deg\n'
+                                     + lines.text() + out.text())
+    offset = _mean(measured) - _mean(truth)
+    assert abs(offset) <= 0.5 * DEG, f'tracker - truth = {math.degrees(offset):.2f} deg'
+    print(f'{out.text()}{lines.text()}true angle {math.degrees(_mean(truth)):.3f} deg, '
+          f'tracker - truth {math.degrees(offset):.3f} deg')

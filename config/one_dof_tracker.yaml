@@ -76,7 +76,8 @@ plant_sim:
     # The simulated tracker: sensor poses to the ATC3DG stand-in (sim/tracker_standin.py).
     sensor.output: atc3dg
     tracker.rate_hz: 80.0
-    tracker.base: [0.984807753012208, 0.122787803968973, 0.122787803968973, 0.0]  # 20 deg about (1, 1, 0)
+    # the rig turned 20 deg about (1, 1, 0) in the transmitter's frame
+    tracker.base: [0.984807753012208, 0.122787803968973, 0.122787803968973, 0.0]
     tracker.hinge.hinge_axis: [0.0, 1.0, 0.0]    # in the base link's frame
     tracker.hinge.proximal_mounting: [0.7071067811865476, 0.7071067811865476, 0.0, 0.0]
     tracker.hinge.distal_mounting: [0.5, 0.5, 0.5, 0.5]

@@ -17,6 +17,7 @@ EXECUTABLES = {
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
     'calibrate_tracker': 'agonist_ros.tools.calibrate_tracker:main',
+    'glove_exporter': 'agonist_ros.tools.glove_exporter:main',
 }
 
 setup(

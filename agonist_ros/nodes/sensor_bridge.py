@@ -7,6 +7,9 @@ A thin shell over a :class:`~agonist_ros.devices.glove_stream.SensorBackend` cho
 * ``glove_stream``: the UDP stream of ``docs/sensor_stream.md``; the backend decodes and drops
   malformed and out-of-order packets in its own thread, the channel map
   (``map.<joint>.channel|sign|offset|scale``) turns channels into joint angles;
+* ``replay``: a recorded session (``replay.path``: a CSV file or a rosbag2 directory of
+  ``/joint_states``, :mod:`agonist_ros.devices.glove_replay`) played at its recorded pace
+  (``replay.speed``, ``replay.loop``) through the same channel map;
 * ``atc3dg``: a 3D Guidance tracker through the vendor's ATC3DG library
   (:mod:`agonist_ros.devices.atc3dg`, parameters ``tracker.*``); per joint the twist of the
   distal sensor's rotation in the proximal sensor's frame about the calibrated hinge axis
@@ -42,7 +45,7 @@ import math
 import sys
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
-from agonist_ros.devices import atc3dg
+from agonist_ros.devices import atc3dg, glove_replay
 from agonist_ros.devices.glove_stream import (
     ChannelMap, GloveReceiver, JumpGuard, MappingError, SensorBackend)
 from agonist_ros.nodes import common
@@ -119,6 +122,32 @@ def _create_glove_stream(node: Node, joints: Sequence[str],
                    close=receiver.close)
 
 
+def _declare_replay(node: Node, joints: Sequence[str]) -> None:
+    d = common.declare
+    d(node, 'replay.path', '', 'Recorded session to play: a .csv file or a rosbag2 directory '
+      '(docs/sensor_stream.md, "Recorded sessions")', read_only=True)
+    d(node, 'replay.topic', '/joint_states', 'JointState topic of a bag', read_only=True)
+    d(node, 'replay.speed', 1.0, 'Replay speed (1 = as recorded)', 0.01, 100.0, read_only=True)
+    d(node, 'replay.loop', False, 'Start over after the last sample', read_only=True)
+    _declare_channel_map(node, joints)
+
+
+def _create_replay(node: Node, joints: Sequence[str], clock: Callable[[], float]) -> Backend:
+    path = node.get_parameter('replay.path').value
+    if not path:
+        raise ValueError('replay.path is not set: give a recorded session (.csv or a bag)')
+    recording = glove_replay.load_recording(path, node.get_parameter('replay.topic').value)
+    channel_map = _channel_map(node, joints)
+    if len(recording.channels) < channel_map.required_channels:
+        raise ValueError(f'{path} has {len(recording.channels)} channels, the channel map '
+                         f'(map.<joint>.channel) needs {channel_map.required_channels}')
+    player = glove_replay.ReplayBackend(recording, speed=node.get_parameter('replay.speed').value,
+                                        loop=node.get_parameter('replay.loop').value,
+                                        clock=clock)
+    return Backend(device=player, to_angles=channel_map.apply_list,
+                   hardware_id=glove_replay.describe(recording), close=player.close)
+
+
 def _declare_atc3dg(node: Node, joints: Sequence[str]) -> None:
     for name, default, description, lo, hi, choices in atc3dg.PARAMETERS:
         common.declare(node, f'tracker.{name}', default, description, lo, hi, read_only=True,
@@ -183,6 +212,7 @@ def _create_atc3dg(node: Node, joints: Sequence[str], clock: Callable[[], float]
 #: configure (node, joints, clock) -> Backend)
 BACKENDS: Dict[str, tuple] = {
     'glove_stream': (_declare_glove_stream, _create_glove_stream),
+    'replay': (_declare_replay, _create_replay),
     'atc3dg': (_declare_atc3dg, _create_atc3dg),
 }
 
@@ -470,7 +500,8 @@ def main(args=None) -> int:
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
         'Parameters: backend (' + ', '.join(BACKENDS) + '), joints, jump_guard.max_step, '
         'stale_timeout, publish_from, autostart; glove_stream: glove.host, glove.port, '
-        'map.<joint>.{channel, sign, offset, scale}; atc3dg: tracker.{'
+        'map.<joint>.{channel, sign, offset, scale}; replay: replay.{path, topic, speed, '
+        'loop}, map.<joint>.*; atc3dg: tracker.{'
         + ', '.join(p[0] for p in atc3dg.PARAMETERS) + '}, tracker.<joint>.{'
         + ', '.join(p[0] for p in atc3dg.JOINT_PARAMETERS) + '} (calibrate_tracker writes '
         'axis and zero). Publishes /joint_states and /diagnostics.'),

@@ -142,8 +142,8 @@ def test_the_exporter_command_line_replays_a_session(tmp_path):
         proc = subprocess.run(
             [sys.executable, '-m', 'agonist_ros.tools.glove_exporter', '--csv',
              str(_csv(tmp_path)), '--port', str(rx.address[1]), '--speed', '10'],
-            capture_output=True, text=True, timeout=60, env=dict(os.environ,
-                                                                   PYTHONPATH=str(REPO)))
+            capture_output=True, text=True, timeout=60,
+            env=dict(os.environ, PYTHONPATH=str(REPO)))
         assert proc.returncode == 0, proc.stderr
         assert wait_until(lambda: len(received) == 3, 2.0)
     assert 'sent 3 packets' in proc.stdout

@@ -8,7 +8,7 @@ import xml.etree.ElementTree as ET
 from conftest import executables, REPO
 import pytest
 
-SHIPPED_CONFIGS = {'one_dof.yaml', 'index_finger.yaml', 'squse_hand.yaml'}
+SHIPPED_CONFIGS = {'one_dof.yaml', 'index_finger.yaml', 'squse_hand.yaml', 'one_dof_tracker.yaml'}
 
 
 def test_package_xml_declares_runtime_and_test_dependencies():
@@ -32,6 +32,9 @@ def test_installed_layout(colcon_install):
     launches = {p.name for p in (REPO / 'launch').glob('*.launch.py')}
     installed = {p.name for p in (share / 'agonist_ros/launch').glob('*.launch.py')}
     assert launches == installed
+    # the ATC3DG stand-in's source, which bringup --sim compiles for a tracker config
+    assert next((colcon_install / 'lib').glob(
+        'python3*/site-packages/agonist_ros/sim/atc3dg_standin.c')).is_file()
     lib = colcon_install / 'lib/agonist_ros'
     for name in executables():
         exe = lib / name

@@ -320,3 +320,11 @@ def test_a_missing_or_foreign_library_is_refused_with_its_path(tmp_path):
     libm = ctypes.util.find_library('m')
     with pytest.raises(atc3dg.TrackerError, match='has no function InitializeBIRDSystem'):
         atc3dg.Atc3dgLibrary(libm)
+
+
+def test_without_a_c_compiler_the_build_says_what_to_install(tmp_path, monkeypatch):
+    from agonist_ros.sim.tracker_standin import build_standin, CompilerMissing
+    monkeypatch.setenv('CC', 'no-such-cc')
+    with pytest.raises(CompilerMissing, match=r"no C compiler found \(CC='no-such-cc'.*install "
+                                              r'one \(e\.g\. apt install gcc\)'):
+        build_standin(tmp_path)

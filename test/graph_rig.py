@@ -329,11 +329,13 @@ class Processes:
             'ar_ac_controller': {},
         }[name]
 
-    def start(self, *names, extra=None):
-        """Start ``names``; ``extra`` adds parameters for this start only."""
+    def start(self, *names, extra=None, params_files=()):
+        """Start ``names``; ``extra`` and ``params_files`` add to this start only."""
         for name in names:
             args = [str(self.install / 'lib/agonist_ros' / name), '--ros-args',
                     '--params-file', self.config]
+            for path in params_files:
+                args += ['--params-file', str(path)]
             params = {**self.overrides(name), **self.extra.get(name, {}),
                       **(extra or {}).get(name, {})}
             for k, v in params.items():
@@ -416,14 +418,15 @@ class Observer:
         self.node = self.graph.helper
         self._wall_minus_monotonic = clock_offset()
         self.truth, self.commands, self.diags, self.states = [], [], [], []
-        self.joint_states, self.pressure_states = [], []
+        self.pressure_states = []
         self.node.create_subscription(
             JointState, '/plant_sim/ground_truth',
             lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
             BEST_EFFORT)
         #: (publication time by the publisher's own clock on this monotonic clock, data)
         self.command_publications = []
-        #: (header stamp on this monotonic clock, positions) of /joint_states
+        #: (receive time, {joint: position}) and (header stamp on this monotonic clock,
+        #: {joint: position}) of /joint_states
         self.joint_stamps = []
         self.node.create_subscription(Float64MultiArray, '/pressure_commands',
                                       self._on_command, BEST_EFFORT)
@@ -434,6 +437,7 @@ class Observer:
             lambda m: self.pressure_states.append((time.monotonic(), list(m.data))),
             BEST_EFFORT)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
+        self.targets = self.node.create_publisher(JointState, '/joint_targets', 10)
         self.cmd_pub = self.node.create_publisher(Float64MultiArray, '/pressure_commands', 10)
         self.stop_cli = self.node.create_client(Trigger, '/valve_driver/stop')
         self.reset_cli = self.node.create_client(Trigger, '/valve_driver/reset')
@@ -446,8 +450,8 @@ class Observer:
             self.command_publications.append((source - self._wall_minus_monotonic, data))
 
     def _on_joint_state(self, msg):
-        position = list(msg.position)
-        self.joint_states.append((time.monotonic(), position))
+        position = dict(zip(msg.name, msg.position))
+        self.states.append((time.monotonic(), position))
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         self.joint_stamps.append((stamp - self._wall_minus_monotonic, position))
 

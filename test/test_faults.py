@@ -348,34 +348,29 @@ def test_a_command_with_another_layout_label_is_refused(rig):
 
 # -- targets and parameters ----------------------------------------------------------------
 def test_bad_targets_are_refused_and_the_joint_holds(rig):
-    obs = rig.obs
-    pub = obs.node.create_publisher(JointState, '/joint_targets', 10)
+    pub = rig.obs.targets
     bad = [(['elbow'], [0.1]), (['hinge'], [math.nan]), (['hinge'], [math.inf]),
            (['hinge'], [-math.inf]), (['hinge', 'hinge'], [0.1, 0.2]), (['hinge'], []),
            ([], [0.1]), ([], []), (['hinge'], [0.1, 0.2]), (['hinge', 'elbow'], [0.1, 0.1])]
-    try:
-        assert wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
-        before = rig.wait_status(
-            'ar_ac_controller', lambda s: 'refused_targets' in status_values(s),
-            time.monotonic() - 1.5, 3.0)
-        refused0 = int(status_values(before)['refused_targets'])
-        t0 = time.monotonic()
-        for _ in range(5):
-            for names, positions in bad:
-                pub.publish(JointState(name=names, position=positions))
-                time.sleep(0.002)
-        rig.counts['targets_injected'] += 5 * len(bad)
-        # (a burst can overflow the target subscription's history, KEEP_LAST 10, while the
-        # controller's process waits for a core: those never arrive)
-        status = rig.wait_status(
-            'ar_ac_controller',
-            lambda s: int(status_values(s).get('refused_targets', -1))
-            >= refused0 + 0.9 * 5 * len(bad), t0, 4.0)
-        rig.measure('targets_refused_of_sent',
-                    (int(status_values(status)['refused_targets']) - refused0) / (5 * len(bad)))
-        assert rig.settled(window=1.0), 'the joint left its target under bad targets'
-    finally:
-        obs.node.destroy_publisher(pub)
+    assert wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
+    before = rig.wait_status('ar_ac_controller', lambda s: 'refused_targets' in status_values(s),
+                             time.monotonic() - 1.5, 3.0)
+    refused0 = int(status_values(before)['refused_targets'])
+    t0 = time.monotonic()
+    for _ in range(5):
+        for names, positions in bad:
+            pub.publish(JointState(name=names, position=positions))
+            time.sleep(0.002)
+    rig.counts['targets_injected'] += 5 * len(bad)
+    # (a burst can overflow the target subscription's history, KEEP_LAST 10, while the
+    # controller's process waits for a core: those never arrive)
+    status = rig.wait_status(
+        'ar_ac_controller',
+        lambda s: int(status_values(s).get('refused_targets', -1))
+        >= refused0 + 0.9 * 5 * len(bad), t0, 4.0)
+    rig.measure('targets_refused_of_sent',
+                (int(status_values(status)['refused_targets']) - refused0) / (5 * len(bad)))
+    assert rig.settled(window=1.0), 'the joint left its target under bad targets'
 
 
 def test_bad_runtime_parameters_are_refused_and_change_nothing(rig):
@@ -480,7 +475,7 @@ def test_a_second_glove_sender_cannot_take_over_the_stream(rig):
             time.sleep(0.005)
     rig.counts['glove_datagrams_injected'] += 300
     time.sleep(0.2)
-    taken = [(t, p) for t, p in since(rig.obs.joint_states, t0) if abs(p[0] - fake) < 0.05]
+    taken = [(t, p) for t, p in since(rig.obs.states, t0) if abs(p['hinge'] - fake) < 0.05]
     assert not taken, f"{len(taken)} /joint_states carried the second sender's angle"
     assert rig.settled(window=1.0)
 

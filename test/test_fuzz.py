@@ -10,7 +10,8 @@ error type (``ProtocolError``, ``PacketError``, a refusing ``Verdict``, ``Contro
   ``can.Message``, several layouts), and the receive path of ``ValveBus`` on a python-can
   ``virtual`` bus (health, counters, feedback after hostile frames).
 * Glove datagrams: ``decode_packet`` (random bytes and mutated valid packets), the channel
-  map on what decodes, and ``GloveReceiver`` over UDP.
+  map on what decodes, and ``GloveReceiver`` over UDP; tracker records through
+  ``RecordFilter`` and ``HingeMap.angles`` (the ATC3DG backend's path to joint angles).
 * ``SafetyGate.submit``: what rclpy delivers (``array.array('d')`` of any bit pattern and
   length) and arbitrary Python values, interleaved with output, stop and reset.
 * The controller core: ``ArAcController.step`` with hostile targets, measurements and stamps.
@@ -33,8 +34,10 @@ import time
 
 from agonist_ros.core.controller import ArAcController, ControllerConfig, ControllerError
 from agonist_ros.core.hand import HandModel, TopologyError
+from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
 from agonist_ros.core.params import config_path, load_parameters
 from agonist_ros.core.pid import PidGains
+from agonist_ros.devices.atc3dg import RecordFilter, SensorRecord, TrackerSample
 from agonist_ros.devices.can_valves import (
     BusHealth, COUNTS_MAX, ProtocolError, RawCodec, RawLayout, ValveBus)
 from agonist_ros.devices.glove_stream import (
@@ -282,6 +285,42 @@ def test_hostile_datagrams_never_break_the_glove_receiver(glove_rig, datagrams):
     with glove_rig.lock:
         passed, glove_rig.samples[:] = list(glove_rig.samples), []
     assert all(len(s.values) == 3 and all(map(math.isfinite, s.values)) for s in passed)
+
+
+# -- tracker records ---------------------------------------------------------------------------
+HINGES = HingeMap(['mp', 'pip'], {
+    'mp': JointSensors(0, 1, HingeCalibration((0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0))),
+    'pip': JointSensors(1, 2, HingeCalibration((0.6, 0.8, 0.0), (0.5, 0.5, 0.5, 0.5)))})
+unit_quaternion = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+    lambda q: sum(x * x for x in q) > 1e-6).map(
+        lambda q: tuple(x / math.sqrt(sum(y * y for y in q)) for x in q))
+#: What a tracker record carries (atc3dg.py copies a Record's doubles): any values.
+quaternion = st.one_of(unit_quaternion, st.tuples(*[any_float] * 4),
+                       st.tuples(*[st.floats(-1.2, 1.2)] * 4))
+coordinate = st.one_of(st.floats(-500.0, 500.0), any_float)
+records = st.builds(SensorRecord, st.tuples(coordinate, coordinate, coordinate), quaternion,
+                    st.one_of(st.floats(0.0, 1e6), any_float), st.integers(0, 0xFFFF))
+status = st.one_of(st.just(0), st.integers(0, 2 ** 32 - 1))
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.fixed_dictionaries({k: records for k in range(3)}),
+                          st.fixed_dictionaries({k: status for k in range(3)})), max_size=4))
+def test_tracker_records_give_finite_angles_or_are_refused(reads):
+    """
+    The ATC3DG backend's path: a read's records -> RecordFilter -> HingeMap joint angles.
+
+    Any doubles in the records and any status bits: a read is refused (counted by kind), or
+    every joint angle it gives is finite and within [-pi, pi].
+    """
+    check = RecordFilter([0, 1, 2])
+    for k, (recs, statuses) in enumerate(reads):
+        verdict = check.check(0.01 * k, recs, statuses)
+        if not verdict.accepted:
+            assert verdict.kinds or not verdict.new
+            continue
+        angles = HINGES.angles(TrackerSample(0.0, recs).orientations())
+        assert all(math.isfinite(a) and abs(a) <= math.pi for a in angles), (recs, angles)
 
 
 # -- SafetyGate.submit -----------------------------------------------------------------------

@@ -32,7 +32,7 @@ import struct
 import threading
 import time
 
-from agonist_ros.core.controller import ArAcController, ControllerConfig, ControllerError
+from agonist_ros.core.controller import ArAcController, ControllerConfig
 from agonist_ros.core.hand import HandModel, TopologyError
 from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
 from agonist_ros.core.params import config_path, load_parameters
@@ -408,7 +408,9 @@ def test_the_controller_core_refuses_or_commands_within_0_and_p_max(run):
         stamp = None if stamp_offset is None else t + stamp_offset
         try:
             r = ctl.step(t, targets, measured, stamp)
-        except ControllerError as exc:
+        except ValueError as exc:
+            # ControllerError (a ValueError): refused; also PidBank's ValueError for finite
+            # inputs so large that the PID overflows (1e308 rad): the node refuses both
             assert str(exc)
             continue
         assert len(r.pressure_values) == len(model.actuators)

@@ -20,6 +20,9 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-can</exec_depend>
+  <!-- canopen, cantools: from PyPI where the distribution has no package (requirements.txt) -->
+  <exec_depend>python3-canopen</exec_depend>
+  <exec_depend>python3-cantools</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>launch</exec_depend>

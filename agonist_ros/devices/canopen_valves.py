@@ -1,0 +1,580 @@
+"""
+Pressure regulators behind CiA 401 analogue-output modules, through the ``canopen`` package.
+
+:class:`CanopenValveBus` is the driver side of the ``canopen`` layout
+(:mod:`agonist_ros.devices.canopen_layout`, ``docs/can_protocol.md``). It offers what the valve
+driver uses of :class:`~agonist_ros.devices.can_valves.ValveBus` (``open``, ``close``,
+``send(pressures) -> bool``, ``health``, ``status()``, ``latest_feedback()``,
+``maybe_reconnect(now)``) plus the NMT side of the lifecycle (``activate``, ``deactivate``):
+
+* ``open()``: the python-can bus, a ``canopen.Network`` with one ``RemoteNode`` per module
+  (its EDS), NMT pre-operational, then the configure sequence of the plan by SDO, each write
+  read back and compared; an SDO abort, a missing answer or a wrong read-back raises
+  :class:`CanopenConfigError` naming the module, index, sub-index and abort code;
+* ``activate()``: NMT start of every module and this PC's heartbeat producer (``0x700 +
+  pc_node_id``, which every module watches through ``0x1016``); ``send()`` puts the setpoints
+  into the modules' RPDOs (``0x6411``) as the ``canopen`` package encodes them;
+* ``deactivate()``: vent, then NMT pre-operational; ``close()``: vent, NMT stop, heartbeat off;
+* monitoring in a thread of its own: a module whose heartbeat stops for ``module_timeout``, or
+  that reports another NMT state than the one commanded (a reboot, its own error reaction),
+  sets the health to ERROR and vents every module at once; EMCY frames are decoded
+  (``canopen.emcy.EmcyError``: code, register, vendor bytes) into :meth:`modules`; the
+  analogue inputs ``0x6401`` come back by TPDO as :meth:`latest_feedback`.
+
+No rclpy here. Nothing clamps: :meth:`send` refuses values outside ``[0, full_scale_mpa]``
+(the safety gate clamps first).
+"""
+
+import logging
+import math
+import threading
+import time
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+
+from agonist_ros.devices.can_valves import (
+    BusHealth, BusStatus, FeedbackSnapshot, ValveBusError)
+from agonist_ros.devices.canopen_layout import (
+    CanopenLayout, HeartbeatWatch, ModulePlan, OBJ_ANALOG_INPUT_16, OBJ_ANALOG_OUTPUT_16,
+    plan_modules, SdoWrite)
+from agonist_ros.devices.receive_filter import apply_receive_filter
+import can
+import canopen
+from canopen.emcy import EmcyError
+from canopen.nmt import NMT_STATES
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+import numpy as np
+
+logging.getLogger('canopen').setLevel(logging.WARNING)   # every SDO transfer is INFO there
+
+#: NMT state code in the PC's own heartbeat (it is operational while it produces one).
+PC_STATE_OPERATIONAL = 0x05
+_NMT_CODE = {'OPERATIONAL': 0x01, 'STOPPED': 0x02, 'PRE-OPERATIONAL': 0x80}
+_STATE_CODE = {'OPERATIONAL': 5, 'STOPPED': 4, 'PRE-OPERATIONAL': 127}
+
+
+class CanopenConfigError(ValveBusError):
+    """A module could not be configured (the message names module, object and cause)."""
+
+
+def _hex(value: Any) -> str:
+    return f'0x{value:X}' if isinstance(value, int) and value >= 0 else repr(value)
+
+
+class _Listener(can.Listener):
+    """Turns a receive error of the Notifier thread into health ERROR (the thread stays)."""
+
+    def __init__(self, owner: 'CanopenValveBus', generation: int) -> None:
+        self._owner, self._generation = owner, generation
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        self._owner._on_receive_error(self._generation, exc)
+        time.sleep(self._owner.notifier_timeout)
+
+
+class _ModuleState:
+
+    def __init__(self, plan: ModulePlan) -> None:
+        self.plan = plan
+        self.node: Optional[canopen.RemoteNode] = None
+        self.rpdo_maps: List[Any] = []
+        self.emcy_count = 0
+        self.last_emcy = ''
+        self.emcy_active = False
+        self.boot_ups = 0
+
+
+class CanopenValveBus:
+    """
+    The ``canopen`` layout's modules on one python-can bus (see the module docstring).
+
+    ``interface``/``channel``/``bitrate``/``bus_kwargs`` go to :func:`can.Bus`. ``clock``
+    stamps heartbeats and feedback (pass the node clock's seconds, as to ``ValveBus``).
+    Thread-safe.
+    """
+
+    def __init__(self, layout: CanopenLayout, n_channels: int, interface: str, channel: Any,
+                 bitrate: Optional[int] = None, bus_kwargs: Optional[Mapping[str, Any]] = None,
+                 *, send_timeout: float = 0.01, backoff_initial: float = 0.5,
+                 backoff_max: float = 8.0, notifier_timeout: float = 0.1,
+                 sdo_timeout: float = 0.3, clock: Callable[[], float] = time.monotonic,
+                 bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
+        if not isinstance(layout, CanopenLayout):
+            raise ValueError(f'layout must be a CanopenLayout, got {type(layout).__name__}')
+        if not isinstance(interface, str) or not interface:
+            raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
+        for name, value in (('send_timeout', send_timeout), ('backoff_initial', backoff_initial),
+                            ('backoff_max', backoff_max), ('notifier_timeout', notifier_timeout),
+                            ('sdo_timeout', sdo_timeout)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f'{name} must be a finite number > 0 s, got {value!r}')
+        self.layout = layout
+        self.n_channels = int(n_channels)
+        try:
+            self._ods = {n: canopen.import_od(layout.eds_of(n), n) for n in layout.node_ids}
+        except (OSError, KeyError) as exc:
+            raise ValueError(f'canopen.eds: cannot read an EDS: {exc}') from exc
+        self.plans: Tuple[ModulePlan, ...] = plan_modules(layout, self.n_channels, self._ods)
+        self.interface, self.channel, self.bitrate = interface, channel, bitrate
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self.send_timeout = float(send_timeout)
+        self.backoff_initial, self.backoff_max = float(backoff_initial), float(backoff_max)
+        self.notifier_timeout = float(notifier_timeout)
+        self.sdo_timeout = float(sdo_timeout)
+        self._clock = clock
+        self._bus_factory = bus_factory or can.Bus
+        self._lock = threading.Condition()      # state, counters, the heartbeat watch
+        self._io_lock = threading.RLock()       # bus/network lifetime vs send
+        self._bus: Optional[can.BusABC] = None
+        self._network: Optional[canopen.Network] = None
+        self._heartbeat_task: Any = None
+        self._generation = 0
+        self._health = BusHealth.CLOSED
+        self._last_error = ''
+        self._active = False
+        self._expected = 'PRE-OPERATIONAL'
+        self._nmt_time = -math.inf
+        self._modules = {p.node_id: _ModuleState(p) for p in self.plans}
+        self._watch = HeartbeatWatch(layout.module_timeout)
+        self._counts = dict.fromkeys(('frames_sent', 'send_failures', 'feedback_frames',
+                                      'receive_errors', 'reconnects', 'reconnect_attempts',
+                                      'heartbeat_losses', 'emcy', 'vents_by_monitor'), 0)
+        self._next_retry: Optional[float] = None
+        self._interval = self.backoff_initial
+        self._receive_filter = ''
+        self._fb_pressures = np.full(self.n_channels, np.nan)
+        self._fb_stamps = np.full(self.n_channels, np.nan)
+        self._zero = [0] * self.n_channels
+        self._stop = threading.Event()
+        self._monitor: Optional[threading.Thread] = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def open(self) -> None:  # noqa: A003
+        """Open the bus and configure every module; raise ValveBusError / CanopenConfigError."""
+        with self._io_lock:
+            self._teardown()
+            try:
+                self._start_network()
+                self._configure()
+            except ValveBusError as exc:
+                self._set_error(str(exc))
+                self._teardown()
+                raise
+            with self._lock:
+                self._health = BusHealth.OK
+                self._last_error = ''
+            self._start_monitor()
+            if self._active:
+                self._start_modules()
+
+    def activate(self) -> None:
+        """NMT start every module and produce this PC's heartbeat."""
+        with self._io_lock:
+            self._active = True
+            if self._network is not None and self.health is BusHealth.OK:
+                self._start_modules()
+
+    def deactivate(self) -> None:
+        """Vent, then NMT pre-operational (the heartbeat producer keeps going)."""
+        with self._io_lock:
+            self._vent_now()
+            self._active = False
+            self._nmt_all('PRE-OPERATIONAL')
+
+    def close(self) -> None:
+        """Vent, NMT stop, heartbeat off, bus shut down (idempotent)."""
+        with self._io_lock:
+            if self._network is not None:
+                self._vent_now()
+                self._nmt_all('STOPPED')
+            self._active = False
+            self._teardown()
+            with self._lock:
+                self._health = BusHealth.CLOSED
+                self._next_retry = None
+
+    def __enter__(self) -> 'CanopenValveBus':
+        self.open()
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+    def _start_network(self) -> None:
+        kwargs = dict(self.bus_kwargs)
+        if self.bitrate is not None:
+            kwargs['bitrate'] = self.bitrate
+        try:
+            bus = self._bus_factory(interface=self.interface, channel=self.channel, **kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+        ids = []
+        for plan in self.plans:
+            n = plan.node_id
+            ids += [0x580 + n, 0x700 + n, 0x80 + n] + [t.cob_id for t in plan.tpdos]
+        try:
+            receive_filter = apply_receive_filter(bus, ids)
+        except (can.CanError, OSError, ValueError) as exc:
+            bus.shutdown()
+            raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+        with self._lock:
+            self._generation += 1
+            generation = self._generation
+            self._receive_filter = receive_filter
+        network = canopen.Network(bus)
+        network.NOTIFIER_CYCLE = self.notifier_timeout
+        network.listeners.append(_Listener(self, generation))
+        for state in self._modules.values():
+            node = canopen.RemoteNode(state.plan.node_id, self._ods[state.plan.node_id])
+            node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
+            network.add_node(node)
+            node.emcy.add_callback(self._emcy_callback(state))
+            network.subscribe(0x700 + node.id, self._on_heartbeat)
+            state.node = node
+        try:
+            network.connect()
+        except (can.CanError, OSError, RuntimeError) as exc:
+            bus.shutdown()
+            raise ValveBusError(f'cannot start the CAN receive thread on {self.interface!r} '
+                                f'{self.channel!r}: {exc}') from exc
+        self._bus, self._network = bus, network
+
+    def _teardown(self) -> None:
+        self._stop_monitor()
+        task, self._heartbeat_task = self._heartbeat_task, None
+        if task is not None:
+            try:
+                task.stop()
+            except (can.CanError, OSError, ValueError) as exc:
+                self._last_error = self._last_error or f'heartbeat stop: {exc}'
+        network, self._network, self._bus = self._network, None, None
+        with self._lock:
+            self._generation += 1
+            for key in self._watch.watched():
+                self._watch.forget(key)
+        if network is not None:
+            if network.notifier is not None:
+                network.notifier.stop(self.notifier_timeout * 5 + 1.0)
+            try:
+                network.bus.shutdown()
+            except (can.CanError, OSError) as exc:
+                with self._lock:
+                    self._last_error = self._last_error or f'shutdown: {exc}'
+
+    # -- configure (SDO) ---------------------------------------------------------------------
+    def _configure(self) -> None:
+        self._nmt_all('PRE-OPERATIONAL')
+        for state in self._modules.values():
+            node = state.node
+            for write in state.plan.writes:
+                self._write_verified(node, write)
+            state.rpdo_maps = []
+            for pdo in state.plan.rpdos:
+                pdo_map = node.rpdo[pdo.number]
+                pdo_map.clear()
+                pdo_map.cob_id, pdo_map.enabled, pdo_map.trans_type = pdo.cob_id, True, 255
+                for sub in pdo.subindices:
+                    pdo_map.add_variable(OBJ_ANALOG_OUTPUT_16, sub, 16)
+                state.rpdo_maps.append((pdo_map, pdo.actuators))
+            for pdo in state.plan.tpdos:
+                pdo_map = node.tpdo[pdo.number]
+                pdo_map.clear()
+                pdo_map.cob_id, pdo_map.enabled, pdo_map.trans_type = pdo.cob_id, True, 255
+                for sub in pdo.subindices:
+                    pdo_map.add_variable(OBJ_ANALOG_INPUT_16, sub, 16)
+                pdo_map.callbacks = [self._feedback_callback(pdo.actuators)]
+                pdo_map.subscribe()
+        now = self._clock()
+        with self._lock:
+            for node_id in self._modules:
+                self._watch.arm(node_id, now)
+
+    def _write_verified(self, node: canopen.RemoteNode, write: SdoWrite) -> None:
+        where = f'module {node.id}: {write.where} ({write.what})'
+        try:
+            obj = node.sdo[write.index]
+            var = obj if isinstance(obj, canopen.sdo.SdoVariable) else obj[write.subindex]
+            var.raw = write.value
+            back = var.raw
+        except SdoAbortedError as exc:
+            raise CanopenConfigError(
+                f'{where}: SDO abort 0x{exc.code:08X} '
+                f'({SdoAbortedError.CODES.get(exc.code, "unknown abort code")}) writing '
+                f'{_hex(write.value)} to index 0x{write.index:04X} sub-index '
+                f'0x{write.subindex:02X}') from exc
+        except SdoCommunicationError as exc:
+            raise CanopenConfigError(
+                f'{where}: no SDO answer within {self.sdo_timeout} s ({exc}); is the module '
+                f'powered, on node ID {node.id}, at the bus bit rate?') from exc
+        except (KeyError, can.CanError, OSError, RuntimeError) as exc:
+            raise CanopenConfigError(f'{where}: {type(exc).__name__}: {exc}') from exc
+        if back != write.value:
+            raise CanopenConfigError(f'{where}: reads back {_hex(back)} after writing '
+                                     f'{_hex(write.value)}')
+
+    # -- NMT, heartbeat ----------------------------------------------------------------------
+    def _nmt_all(self, state: str) -> None:
+        network = self._network
+        if network is None:
+            return
+        with self._lock:
+            self._expected = state
+            self._nmt_time = self._clock()
+        for node_id in self._modules:
+            try:
+                network.send_message(0, bytes([_NMT_CODE[state], node_id]))
+            except (can.CanError, OSError, RuntimeError) as exc:
+                self._set_error(f'NMT {state} to module {node_id} failed: {exc}')
+
+    def _start_modules(self) -> None:
+        self._nmt_all('OPERATIONAL')
+        if self._heartbeat_task is None and self._network is not None:
+            try:
+                self._heartbeat_task = self._network.send_periodic(
+                    0x700 + self.layout.pc_node_id, bytes([PC_STATE_OPERATIONAL]),
+                    self.layout.heartbeat_period)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._set_error(f'cannot start the heartbeat producer: {exc}')
+
+    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        node_id = can_id - 0x700
+        if node_id not in self._modules or not data:
+            return
+        state = data[0] & 0x7F
+        now = self._clock()
+        fault = None
+        with self._lock:
+            self._watch.beat(node_id, now, state)
+            if state == 0:
+                self._modules[node_id].boot_ups += 1
+                fault = f'module {node_id} rebooted (boot-up message): its configuration is lost'
+            elif (self._active and now - self._nmt_time > self.layout.module_timeout
+                  and state != _STATE_CODE[self._expected]):
+                fault = (f'module {node_id} reports NMT {NMT_STATES.get(state, state)}, '
+                         f'expected {self._expected}')
+        if fault is not None and self.health is BusHealth.OK:
+            self._fault(fault)
+
+    def _start_monitor(self) -> None:
+        self._stop.clear()
+        self._monitor = threading.Thread(target=self._watch_loop, name='canopen_module_hb',
+                                         daemon=True)
+        self._monitor.start()
+
+    def _stop_monitor(self) -> None:
+        thread, self._monitor = self._monitor, None
+        self._stop.set()
+        with self._lock:
+            self._lock.notify_all()
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=2.0)
+
+    def _watch_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                now = self._clock()
+                lost = self._watch.check(now)
+                if not lost:
+                    due = self._watch.next_deadline()
+                    wait = 0.5 if due is None else max(0.0, due - now)
+                    self._lock.wait(min(wait, 0.5))
+                    continue
+                self._counts['heartbeat_losses'] += len(lost)
+            text = '; '.join(f'module {n} heartbeat lost: none for {s:.3f} s (timeout '
+                             f'{self.layout.module_timeout} s)' for n, s in lost)
+            self._fault(text)
+
+    def _fault(self, reason: str) -> None:
+        """Health ERROR with ``reason``, and every module vented at once."""
+        with self._lock:
+            generation = self._generation
+        self._set_error(reason)
+        # A teardown holding the I/O lock joins this thread: give up once it has begun.
+        while not self._io_lock.acquire(timeout=0.02):
+            with self._lock:
+                if generation != self._generation or self._stop.is_set():
+                    return
+        try:
+            if self._vent_now():
+                with self._lock:
+                    self._counts['vents_by_monitor'] += 1
+        finally:
+            self._io_lock.release()
+
+    # -- EMCY, feedback (the Notifier thread) ------------------------------------------------
+    def _emcy_callback(self, state: _ModuleState) -> Callable[[EmcyError], None]:
+        def on_emcy(entry: EmcyError) -> None:
+            text = (f'0x{entry.code:04X} {entry.get_desc() or "unknown"}, register '
+                    f'0x{entry.register:02X}, vendor bytes {bytes(entry.data).hex(" ")}')
+            with self._lock:
+                state.emcy_count += 1
+                self._counts['emcy'] += 1
+                state.last_emcy = text
+                state.emcy_active = entry.code & 0xFF00 != 0
+        return on_emcy
+
+    def _feedback_callback(self, actuators: Sequence[int]) -> Callable[[Any], None]:
+        def on_tpdo(pdo_map: Any) -> None:
+            stamp = self._clock()
+            values = [self.layout.from_input_counts(var.raw) for var in pdo_map.map]
+            with self._lock:
+                for actuator, value in zip(actuators, values):
+                    self._fb_pressures[actuator] = value
+                    self._fb_stamps[actuator] = stamp
+                self._counts['feedback_frames'] += 1
+        return on_tpdo
+
+    def _on_receive_error(self, generation: int, exc: Exception) -> None:
+        with self._lock:
+            if generation != self._generation:
+                return
+            self._counts['receive_errors'] += 1
+        self._set_error(f'receive failed: {type(exc).__name__}: {exc}')
+
+    # -- commands ----------------------------------------------------------------------------
+    def send(self, pressures: Sequence[float]) -> bool:
+        """
+        Put the setpoints (MPa per actuator) into every module's RPDOs; True if all went out.
+
+        Raises ``ValueError`` for values the layout cannot encode (the gate clamps first).
+        False without sending while CLOSED or in ERROR, and False (health ERROR) when the bus
+        refuses a frame.
+        """
+        if len(pressures) != self.n_channels:
+            raise ValueError(f'expected {self.n_channels} pressures, got {len(pressures)}')
+        counts = [self.layout.to_counts(float(p)) for p in pressures]
+        with self._io_lock:
+            with self._lock:
+                if self._health is not BusHealth.OK or self._bus is None:
+                    return False
+            return self._send_counts(counts)
+
+    def _send_counts(self, counts: Sequence[int]) -> bool:
+        bus = self._bus
+        if bus is None:
+            return False
+        sent = 0
+        for state in self._modules.values():
+            for pdo_map, actuators in state.rpdo_maps:
+                for var, actuator in zip(pdo_map.map, actuators):
+                    var.raw = counts[actuator]
+                msg = can.Message(arbitration_id=pdo_map.cob_id, data=bytes(pdo_map.data),
+                                  is_extended_id=False)
+                try:
+                    bus.send(msg, timeout=self.send_timeout)
+                except (can.CanError, OSError) as exc:
+                    with self._lock:
+                        self._counts['frames_sent'] += sent
+                        self._counts['send_failures'] += 1
+                    self._set_error(f'send of RPDO 0x{msg.arbitration_id:X} failed: '
+                                    f'{type(exc).__name__}: {exc}')
+                    return False
+                sent += 1
+        with self._lock:
+            self._counts['frames_sent'] += sent
+        return True
+
+    def _vent_now(self) -> bool:
+        """Send 0 MPa to every module regardless of health (best effort)."""
+        zero = self.layout.to_counts(0.0)
+        return self._send_counts([zero] * self.n_channels)
+
+    # -- recovery ----------------------------------------------------------------------------
+    def maybe_reconnect(self, now: float) -> bool:
+        """
+        In ERROR, once the backoff has elapsed at ``now``: reopen, reconfigure, restart.
+
+        Each attempt reopens the bus and runs the whole configure sequence (a module that
+        rebooted or lost its heartbeat comes back configured); a module that does not answer
+        fails the attempt within one SDO timeout. Backoff as :class:`ValveBus`: at once, then
+        ``backoff_initial``, doubling up to ``backoff_max``.
+        """
+        with self._io_lock:
+            with self._lock:
+                if self._health is not BusHealth.ERROR:
+                    return False
+                if self._next_retry is not None and now < self._next_retry:
+                    return False
+                self._counts['reconnect_attempts'] += 1
+                reason = self._last_error
+            try:
+                self.open()
+            except ValveBusError as exc:
+                with self._lock:
+                    self._last_error = f'{exc} (after: {reason})'
+                    self._next_retry = now + self._interval
+                    self._interval = min(self._interval * 2.0, self.backoff_max)
+                return False
+            with self._lock:
+                self._counts['reconnects'] += 1
+                self._next_retry = now + self.backoff_initial
+                self._interval = self.backoff_initial
+            return True
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def health(self) -> BusHealth:
+        """Return the current health."""
+        with self._lock:
+            return self._health
+
+    @property
+    def bus(self) -> Optional[can.BusABC]:
+        """Return the python-can bus in use (None while closed)."""
+        return self._bus
+
+    @property
+    def n_frames(self) -> int:
+        """Return the RPDOs of one setpoint cycle."""
+        return sum(len(p.rpdos) for p in self.plans)
+
+    def status(self) -> BusStatus:
+        """Snapshot of health, last error and counters (the fields of ``ValveBus.status``)."""
+        with self._lock:
+            c = self._counts
+            return BusStatus(
+                health=self._health, last_error=self._last_error,
+                frames_sent=c['frames_sent'], send_failures=c['send_failures'],
+                feedback_frames=c['feedback_frames'], malformed_frames=0, foreign_frames=0,
+                receive_errors=c['receive_errors'], reconnects=c['reconnects'],
+                reconnect_attempts=c['reconnect_attempts'], next_retry=self._next_retry,
+                receive_filter=self._receive_filter)
+
+    def counters(self) -> Dict[str, int]:
+        """Counters of the canopen layout (heartbeat losses, EMCY, vents by the monitor...)."""
+        with self._lock:
+            return dict(self._counts)
+
+    def modules(self) -> Dict[int, Dict[str, Any]]:
+        """Per module: NMT state (last heartbeat), heartbeat age, EMCY count and the last."""
+        now = self._clock()
+        with self._lock:
+            out = {}
+            for node_id, state in self._modules.items():
+                code = self._watch.state(node_id)
+                out[node_id] = {
+                    'nmt': 'unknown' if code is None else NMT_STATES.get(code, str(code)),
+                    'heartbeat_age_s': self._watch.age(node_id, now),
+                    'lost': node_id in self._watch.lost(),
+                    'emcy_count': state.emcy_count, 'last_emcy': state.last_emcy,
+                    'emcy_active': state.emcy_active, 'boot_ups': state.boot_ups}
+            return out
+
+    def latest_feedback(self) -> Optional[FeedbackSnapshot]:
+        """Latest pressures from the analogue inputs (TPDO), or None before the first."""
+        with self._lock:
+            if self._counts['feedback_frames'] == 0:
+                return None
+            stamps, pressures = self._fb_stamps.copy(), self._fb_pressures.copy()
+        oldest = float('nan') if np.isnan(stamps).any() else float(stamps.min())
+        return FeedbackSnapshot(pressures=pressures, stamps=stamps,
+                                latest_stamp=float(np.nanmax(stamps)), oldest_stamp=oldest)
+
+    def _set_error(self, reason: str) -> None:
+        with self._lock:
+            self._health = BusHealth.ERROR
+            self._last_error = reason

@@ -1,0 +1,231 @@
+"""
+The canopen layout against emulated CiA 401 modules (canopen LocalNodes from the same EDS).
+
+Driver (:class:`CanopenValveBus`, canopen RemoteNodes) and modules
+(:class:`CanopenRegulatorEmulator`) share a python-can ``virtual`` bus in this process; an
+independent listener on the same bus sees every frame with the bus's send stamp.
+"""
+
+import threading
+import time
+import uuid
+
+from agonist_ros.devices.can_valves import BusHealth, ValveBusError
+from agonist_ros.devices.canopen_layout import CanopenLayout
+from agonist_ros.devices.canopen_valves import CanopenConfigError, CanopenValveBus
+from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator, EMCY_HEARTBEAT
+import can
+import numpy as np
+import pytest
+from waiting import wait_until
+
+HALF_COUNT = 0.5 / 163835.0
+
+
+class Listener:
+    """Every frame on the bus with its send stamp (time.time(), set by the virtual bus)."""
+
+    def __init__(self, channel):
+        self.bus = can.Bus(interface='virtual', channel=channel)
+        self.frames = []
+        self._run = True
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self):
+        while self._run:
+            msg = self.bus.recv(timeout=0.02)
+            if msg is not None:
+                self.frames.append(msg)
+
+    def ids(self, can_id):
+        return [m for m in list(self.frames) if m.arbitration_id == can_id]
+
+    def close(self):
+        self._run = False
+        self._thread.join(timeout=2.0)
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def rig():
+    """Two modules (IDs 2, 3) driving 10 actuators, the driver, a listener; all closed after."""
+    channel = f'canopen-{uuid.uuid4().hex}'
+    made = []
+
+    def make(n=10, layout=None, start=True, **kwargs):
+        layout = layout or CanopenLayout(node_ids=(2, 3))
+        emu = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': channel}, layout, n,
+                                       clock=time.time)
+        listener = Listener(channel)
+        bus = CanopenValveBus(layout, n, 'virtual', channel, clock=time.time, **kwargs)
+        made.extend([bus, listener, emu])
+        if start:
+            bus.open()
+            bus.activate()
+            assert emu.wait_for(lambda: all(s == 'OPERATIONAL' for s in
+                                            emu.stats()['nmt'].values()), 2.0)
+        return bus, emu, listener
+
+    yield make
+    for thing in made:
+        thing.close()
+
+
+def test_configure_leaves_every_module_exactly_as_planned(rig):
+    bus, emu, _ = rig()
+    for plan in bus.plans:
+        for (index, sub), value in plan.final_values().items():
+            assert emu.read_object(plan.node_id, index, sub) == value, \
+                f'node {plan.node_id} 0x{index:04X}:{sub:02X}'
+    # the device side: heartbeat producer at 20 ms, consumer of the PC (127) at 100 ms
+    assert emu.read_object(3, 0x1017, 0) == 20
+    assert emu.read_object(3, 0x1016, 1) == 0x007F0064
+    assert emu.read_object(2, 0x6443, 8) == 1 and emu.read_object(3, 0x6443, 2) == 1
+
+
+def test_setpoints_reach_the_outputs_by_rpdo_in_operational_only(rig):
+    bus, emu, listener = rig(start=False)
+    bus.open()
+    p = np.r_[np.linspace(0.0, 0.2, 8), 0.1, 0.2]
+    assert bus.send(p)                         # modules pre-operational: not applied
+    assert wait_until(lambda: listener.ids(0x203), 2.0)
+    time.sleep(0.05)
+    assert not emu.commanded()[0].any() and emu.stats()['frames'] == 0
+    bus.activate()
+    assert emu.wait_for(lambda: emu.nmt_state(3) == 'OPERATIONAL', 2.0)
+    frames = emu.stats()['frames']
+    assert bus.send(p)
+    assert emu.wait_for_frames(frames + 3, 2.0)
+    np.testing.assert_allclose(emu.commanded()[0], p, atol=HALF_COUNT + 1e-12)
+    assert emu.outputs(3) == {1: 16384, 2: 32767}
+    rpdo = listener.ids(0x203)[-1]
+    assert bytes(rpdo.data) == (16384).to_bytes(2, 'little') + (32767).to_bytes(2, 'little')
+    assert bus.n_frames == 3 and bus.status().frames_sent >= 6
+
+
+def test_send_refuses_values_the_gate_must_clamp_first(rig):
+    bus, _, _ = rig()
+    with pytest.raises(ValueError, match='0.25'):
+        bus.send([0.25] + [0.0] * 9)
+    with pytest.raises(ValueError, match='expected 10'):
+        bus.send([0.0] * 9)
+
+
+def test_analogue_inputs_come_back_by_tpdo_as_feedback(rig):
+    bus, emu, _ = rig()
+    assert bus.latest_feedback() is None
+    actual = np.linspace(0.01, 0.19, 10)
+    assert emu.send_feedback(actual) == 3
+    assert wait_until(lambda: bus.status().feedback_frames >= 3, 2.0)
+    np.testing.assert_allclose(bus.latest_feedback().pressures, actual, atol=HALF_COUNT * 2)
+
+
+def test_the_modules_vent_by_themselves_when_the_pc_heartbeat_stops(rig):
+    bus, emu, listener = rig()
+    assert bus.send([0.15] * 10)
+    assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.14, 2.0)
+    bus.bus.shutdown()          # the PC falls silent as in a kill -9: no vent, no NMT
+    assert emu.wait_for(lambda: len(emu.vent_events()) == 2, 2.0)
+    last_beat = listener.ids(0x77F)[-1].timestamp
+    for t, node in emu.vent_events():
+        # never early (a heartbeat on time must not trip it); late only by a stall here
+        assert t - last_beat >= 0.1 - 0.002, f'node {node} vented {t - last_beat:.3f} s'
+        assert t - last_beat <= 0.1 + 0.5
+    assert not emu.commanded()[0].any()
+    assert emu.nmt_state(2) == emu.nmt_state(3) == 'PRE-OPERATIONAL'   # 0x1029:1 = 0
+    assert wait_until(lambda: len(listener.ids(0x82) + listener.ids(0x83)) == 2, 2.0)
+    emcy = listener.ids(0x82) + listener.ids(0x83)
+    assert [int.from_bytes(m.data[:2], 'little') for m in emcy] == [EMCY_HEARTBEAT] * 2
+
+
+def test_late_setpoints_after_the_vent_do_not_revive_the_outputs(rig):
+    bus, emu, listener = rig()
+    bus._heartbeat_task.stop()   # noqa: SLF001  (only the PC heartbeat stops)
+    assert emu.wait_for(lambda: len(emu.vent_events()) == 2, 2.0)
+    assert wait_until(lambda: bus.health is BusHealth.ERROR, 2.0)   # modules left OPERATIONAL
+    frames = emu.stats()['frames']
+    bus._send_counts([20000] * 10)   # noqa: SLF001  (an RPDO that arrives late)
+    time.sleep(0.05)
+    assert emu.stats()['frames'] == frames and not emu.commanded()[0].any()
+
+
+def test_emcy_of_a_module_is_decoded_into_its_diagnostics(rig):
+    bus, emu, _ = rig()
+    bus._heartbeat_task.stop()   # noqa: SLF001
+    assert wait_until(lambda: bus.modules()[2]['emcy_count'] == 1, 2.0)
+    m = bus.modules()[2]
+    assert m['last_emcy'] == '0x8130 Monitoring, register 0x11, vendor bytes 7f 00 00 00 00'
+    assert m['emcy_active'] is True
+
+
+def test_a_silent_module_sets_error_and_vents_every_module(rig):
+    bus, emu, _ = rig()
+    assert bus.send([0.1] * 10)
+    assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.09, 2.0)
+    t0 = time.time()
+    emu.stop_heartbeat(3)
+    assert wait_until(lambda: bus.health is BusHealth.ERROR, 2.0)
+    t_error = time.time()
+    assert 'module 3 heartbeat lost' in bus.status().last_error
+    assert '(timeout 0.1 s)' in bus.status().last_error
+    assert t_error - t0 >= 0.1 - 0.021   # the last heartbeat came up to one period earlier
+    assert emu.wait_for(lambda: not emu.commanded()[0].any(), 2.0)   # both modules vented
+    assert bus.counters()['vents_by_monitor'] >= 1
+    assert bus.modules()[3]['lost'] is True and bus.modules()[2]['lost'] is False
+    assert bus.send([0.1] * 10) is False      # nothing goes out while in ERROR
+    # the module comes back: a reconnect reconfigures and restarts it
+    emu.resume_heartbeat(3)
+    assert wait_until(lambda: bus.maybe_reconnect(time.time()), 3.0, period=0.05)
+    assert bus.health is BusHealth.OK
+    assert emu.wait_for(lambda: emu.nmt_state(3) == 'OPERATIONAL', 2.0)
+
+
+def test_an_sdo_abort_at_configure_names_module_index_subindex_and_code(rig):
+    bus, emu, _ = rig(start=False)
+    emu.refuse_write(3, 0x6443, 2, 0x06090030)
+    with pytest.raises(CanopenConfigError) as err:
+        bus.open()
+    text = str(err.value)
+    for word in ('module 3', '0x6443:02', 'SDO abort 0x06090030',
+                 'Value range of parameter exceeded', 'sub-index 0x02'):
+        assert word in text
+    assert isinstance(err.value, ValveBusError)
+    assert bus.health is BusHealth.ERROR and bus.send([0.0] * 10) is False
+    assert emu.nmt_state(3) == 'PRE-OPERATIONAL'
+
+
+def test_a_module_that_does_not_answer_fails_configure_within_the_sdo_timeout(rig):
+    layout = CanopenLayout(node_ids=(2, 3))
+    bus, emu, _ = rig(start=False)
+    stray = CanopenValveBus(CanopenLayout(node_ids=(9,)), 1, 'virtual', bus.channel,
+                            sdo_timeout=0.05)
+    t0 = time.monotonic()
+    with pytest.raises(CanopenConfigError, match='module 9.*no SDO answer within 0.05 s'):
+        stray.open()
+    assert time.monotonic() - t0 < 2.0
+    stray.close()
+    assert layout.node_ids == (2, 3)
+
+
+def test_deactivate_vents_then_pre_operational_and_close_stops_the_modules(rig):
+    bus, emu, _ = rig()
+    assert bus.send([0.2] * 10)
+    assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.19, 2.0)
+    bus.deactivate()
+    assert emu.wait_for(lambda: emu.nmt_state(2) == emu.nmt_state(3) == 'PRE-OPERATIONAL',
+                        2.0)
+    assert not emu.commanded()[0].any()
+    bus.activate()
+    assert bus.send([0.2] * 10)
+    assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.19, 2.0)
+    bus.close()
+    assert emu.wait_for(lambda: emu.nmt_state(2) == emu.nmt_state(3) == 'STOPPED', 2.0)
+    assert not emu.commanded()[0].any() and bus.health is BusHealth.CLOSED
+
+
+def test_an_unknown_interface_is_a_clear_error(rig):
+    bus = CanopenValveBus(CanopenLayout(), 2, 'no_such_interface', 'x')
+    with pytest.raises(ValveBusError, match='no_such_interface'):
+        bus.open()
+    bus.close()

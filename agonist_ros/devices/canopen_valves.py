@@ -392,6 +392,9 @@ class CanopenValveBus:
         """Health ERROR with ``reason``, and every module vented at once."""
         with self._lock:
             generation = self._generation
+            # no reconnect before backoff_initial: the fault stays visible, a flapping module
+            # is not reconfigured in a loop
+            self._next_retry = self._clock() + self.backoff_initial
         self._set_error(reason)
         # A teardown holding the I/O lock joins this thread: give up once it has begun.
         while not self._io_lock.acquire(timeout=0.02):

@@ -6,7 +6,11 @@ It speaks the real wire protocols, so the real valve_driver and sensor_bridge ru
 * the pressure regulators: a :class:`~agonist_ros.sim.emulators.RegulatorEmulator` on the
   CAN bus (``can.interface`` / ``can.channel`` / ``can.port``, raw layout ``layout.*``)
   decodes the setpoint frames; the setpoints drive the plant; feedback frames with the
-  actual muscle pressures go back at ``feedback_rate_hz``;
+  actual muscle pressures go back at ``feedback_rate_hz``. With ``layout.protocol: canopen``
+  the regulators sit behind emulated CiA 401 modules instead
+  (:class:`~agonist_ros.sim.canopen_device.CanopenRegulatorEmulator`, the ``canopen.*``
+  block): RPDO setpoints, TPDO feedback every ``canopen.feedback_period``, and the modules
+  vent by themselves when the valve driver's heartbeat stops;
 * the musculoskeletal plant (:class:`~agonist_ros.sim.plant.Plant`) integrated in a
   dedicated thread, locked to the wall clock times ``real_time_factor`` in chunks of
   ``step`` seconds;
@@ -34,6 +38,8 @@ from typing import Dict, List
 
 from agonist_ros.devices.can_valves import RawLayout
 from agonist_ros.nodes import common
+from agonist_ros.nodes.canopen_params import canopen_layout, declare_protocol
+from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator
 from agonist_ros.sim.emulators import GloveEmulator, RegulatorEmulator
 from agonist_ros.sim.parameters import GLOVE, SimParameters, TRACKER
 from agonist_ros.sim.plant import Plant
@@ -177,6 +183,8 @@ class PlantSimNode(Node):
                                                       read_only=True)).value
         layout['channel_map'] = list(cmap) if cmap is not None else []
         self._layout = RawLayout.from_dict(layout)
+        self._protocol = declare_protocol(self)
+        self._canopen = canopen_layout(self) if self._protocol == 'canopen' else None
         data = TRACKER if n == 1 else GLOVE
         self._glove_target = (d(self, 'glove.host', '127.0.0.1', 'Where sensor_bridge listens '
                                 'for the glove stream', read_only=True),
@@ -194,6 +202,9 @@ class PlantSimNode(Node):
             seed=seed + 1)
         fb = self._feedback_period
         self._feedback_period = 1.0 / fb if fb > 0.0 else math.inf
+        if self._canopen is not None:   # the modules' TPDO event timer sets the rate
+            self._feedback_period = (self._canopen.feedback_period if self._canopen.feedback
+                                     else math.inf)
 
     def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
         """Check live sets; answer success for names this node does not own."""
@@ -214,8 +225,12 @@ class PlantSimNode(Node):
     # -- devices ---------------------------------------------------------------------------
     def _open_devices(self) -> None:
         try:
-            self.regulators = RegulatorEmulator(self._bus_args, self._layout,
-                                                len(self.plant.actuators))
+            if self._canopen is not None:
+                self.regulators = CanopenRegulatorEmulator(self._bus_args, self._canopen,
+                                                           len(self.plant.actuators))
+            else:
+                self.regulators = RegulatorEmulator(self._bus_args, self._layout,
+                                                    len(self.plant.actuators))
         except (can.CanError, OSError, ValueError) as exc:
             raise ValueError(f'cannot open the CAN bus {self._bus_args}: {exc}') from exc
         try:
@@ -305,9 +320,13 @@ class PlantSimNode(Node):
             self._error('glove_errors', f'glove send failed: {exc}')
 
     def _send_feedback(self) -> None:
-        if self._layout.feedback_base_id is None:
-            return
         try:
+            if self._canopen is not None:
+                self._counts['feedback_frames'] += self.regulators.send_feedback(
+                    self.plant.pressures)
+                return
+            if self._layout.feedback_base_id is None:
+                return
             self.regulators.send_feedback(self.plant.pressures)
             self._counts['feedback_frames'] += self.regulators.codec.n_frames
         except (can.CanError, OSError, ValueError) as exc:
@@ -352,7 +371,11 @@ class PlantSimNode(Node):
                  ('load', load), ('max_lag_ms', max_lag * 1e3), ('dropped_sim_time', dropped),
                  ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
                  ('foreign_frames', reg['foreign']),
-                 ('receive_filter', reg['receive_filter'])] + list(c.items())
+                 ('receive_filter', reg['receive_filter']),
+                 ('protocol', self._protocol)] + list(c.items())
+        if 'nmt' in reg:   # canopen: the emulated modules' side
+            pairs += [(f'module.{n}.nmt', state) for n, state in reg['nmt'].items()]
+            pairs += [('vent_events', reg['vent_events']), ('emcy_sent', reg['emcy_sent'])]
         self._pub_diag.publish(common.diagnostic_array(
             self, [common.status(self, level, message, pairs)]))
 
@@ -362,7 +385,8 @@ def main(args=None) -> int:
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
         'Parameters: config (one_dof | index_finger | squse_hand | YAML path; set by the '
         'shipped configs), seed, real_time_factor, step, max_lag, ground_truth_rate_hz, '
-        'initial_angles, can.{interface, channel, port}, layout.*, feedback_rate_hz, '
+        'initial_angles, can.{interface, channel, port}, layout.protocol (raw | canopen), '
+        'layout.*, canopen.*, feedback_rate_hz, '
         'glove.{host, port, rate_hz}, sensor.{noise_std, latency, quantisation}, sim.<field>.'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('plant_sim', args)

@@ -5,7 +5,11 @@ A thin shell over :mod:`agonist_ros.devices`: every command passes
 :class:`~agonist_ros.devices.valve_safety.SafetyGate` (refuse malformed or stale, clamp to
 ``[0, p_max]``, watchdog, stop latch) and goes out through
 :class:`~agonist_ros.devices.can_valves.ValveBus` (the ``raw`` layout of
-``docs/can_protocol.md``, feedback decoded in python-can's Notifier thread).
+``docs/can_protocol.md``, feedback decoded in python-can's Notifier thread) or, with
+``layout.protocol: canopen``, through
+:class:`~agonist_ros.devices.canopen_valves.CanopenValveBus` (CiA 401 analogue-output modules
+configured by SDO at configure, NMT started and fed by RPDO at activate, their heartbeats and
+EMCY watched; the modules vent by themselves when this node's heartbeat stops).
 
 Lifecycle: ``on_configure`` opens the bus (FAILURE with the reason if it cannot);
 ``on_activate`` subscribes ``/pressure_commands`` and starts the resend timer;
@@ -37,8 +41,10 @@ from typing import Dict, Optional, Sequence
 
 from agonist_ros.devices.can_valves import (
     BusHealth, DEFAULT_FULL_SCALE_MPA, RawLayout, ValveBus, ValveBusError)
+from agonist_ros.devices.canopen_valves import CanopenValveBus
 from agonist_ros.devices.valve_safety import GateState, SafetyGate
 from agonist_ros.nodes import common
+from agonist_ros.nodes.canopen_params import canopen_layout, declare_protocol
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from rclpy.exceptions import ParameterUninitializedException
@@ -146,12 +152,13 @@ class ValveDriverNode(Node):
           0.001, 10.0, read_only=True)
         d(self, 'rate_hz', 100.0, 'Resend / watchdog / /pressure_states rate, Hz', 1.0,
           1000.0, read_only=True)
+        self._protocol = declare_protocol(self)
         d(self, 'reject_stale_commands', True, 'Refuse a command published command_timeout or '
           'more before it reaches this node (its DDS source timestamp against the clock of '
           'this host), so a late-delivered command cannot end a watchdog vent; a publisher on '
           'another host needs its clock in sync with this one (chrony)', read_only=True)
 
-    def _bus_from_parameters(self, n: int) -> ValveBus:
+    def _bus_from_parameters(self, n: int):
         p = {name: self.get_parameter(name).value for name in (
             'can.interface', 'can.channel', 'can.bitrate', 'can.port')}
         interface = p['can.interface']
@@ -160,6 +167,10 @@ class ValveDriverNode(Node):
         if interface == 'udp_multicast':
             # hop_limit 0 (IPv4 TTL 0): frames are looped back to this host, never routed.
             kwargs = {'port': p['can.port'], 'hop_limit': 0}
+        if self._protocol == 'canopen':
+            return CanopenValveBus(canopen_layout(self), n, interface, channel,
+                                   bitrate=p['can.bitrate'] or None, bus_kwargs=kwargs,
+                                   clock=self._now)
         layout = {key: self.get_parameter(f'layout.{key}').value for key in LAYOUT_DEFAULTS}
         try:
             layout['channel_map'] = list(self.get_parameter('layout.channel_map').value)
@@ -204,8 +215,11 @@ class ValveDriverNode(Node):
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(
             f'{len(actuators)} actuators on {valves.interface} {valves.channel!r} '
-            f'({valves.codec.n_frames} frames from 0x{valves.layout.command_base_id:X}), '
-            f'p_max {gate.p_max} MPa, watchdog {gate.command_timeout} s'
+            + (f'({valves.codec.n_frames} frames from 0x{valves.layout.command_base_id:X}), '
+               if self._protocol == 'raw' else
+               f'(canopen: modules {list(valves.layout.node_ids)} configured, '
+               f'{valves.n_frames} RPDOs, PC heartbeat node {valves.layout.pc_node_id}), ')
+            + f'p_max {gate.p_max} MPa, watchdog {gate.command_timeout} s'
             + ('' if self._check_age else ', stale commands NOT refused'))
         return TransitionCallbackReturn.SUCCESS
 
@@ -222,6 +236,8 @@ class ValveDriverNode(Node):
         self._period = 1.0 / self.get_parameter('rate_hz').value
         self._timer = self.create_timer(self._period, self._on_tick)
         self._slack = False
+        if isinstance(self._valves, CanopenValveBus):
+            self._valves.activate()   # NMT start, this PC's heartbeat on
         self._send()   # the safe output (or the latch) at once
         return super().on_activate(state)
 
@@ -229,6 +245,8 @@ class ValveDriverNode(Node):
         """Stop taking commands and vent."""
         self._stop_io()
         self.vent('deactivated')
+        if isinstance(self._valves, CanopenValveBus):
+            self._valves.deactivate()   # vent again, then NMT pre-operational
         gate = self._gate
         if gate is not None and gate.state is not GateState.STOPPED:
             gate.reset()   # a reactivation starts from the safe state, not the old command
@@ -355,8 +373,10 @@ class ValveDriverNode(Node):
             return
         due = self._next_periodic + self._period
         self._next_periodic = due if due > now else now + self._period
-        if valves.health is BusHealth.ERROR and valves.maybe_reconnect(now):
-            self.get_logger().info(f'CAN bus back after: {self._last_bus_error}')
+        if valves.health is BusHealth.ERROR:
+            self._note_health(valves)   # a fault seen first here is reported before a retry
+            if valves.maybe_reconnect(now):
+                self.get_logger().info(f'CAN bus back after: {self._last_bus_error}')
         gate = self._gate
         if gate is not None and now - self._last_sent < 0.5 * self._period:
             # A command went out just now: only the watchdog's view, sent if it changed.
@@ -384,6 +404,11 @@ class ValveDriverNode(Node):
         with self._lock:
             self._applied = out
             self._counts['cycles_sent' if ok else 'cycles_not_sent'] += 1
+        self._note_health(valves)
+        return state
+
+    def _note_health(self, valves) -> None:
+        """Log and report a change of the bus health at once."""
         health = valves.health
         if health is not self._last_health:
             self._last_health = health
@@ -391,8 +416,7 @@ class ValveDriverNode(Node):
                 self._last_bus_error = valves.status().last_error
                 self.get_logger().error(f'CAN bus error: {self._last_bus_error}; retrying '
                                         'with backoff')
-            self._publish_diagnostics()   # report a change of bus health at once
-        return state
+            self._publish_diagnostics()
 
     def _publish_states(self) -> None:
         pub, valves, applied = self._pub_states, self._valves, self._applied
@@ -474,6 +498,14 @@ class ValveDriverNode(Node):
                  ('stale_check', self._check_age),
                  ('oldest_command_age_s', self._max_age_seen)]
         pairs += list(self._counts.items())
+        pairs.append(('protocol', self._protocol))
+        if isinstance(valves, CanopenValveBus):
+            pairs += list(valves.counters().items())
+            for node_id, m in valves.modules().items():
+                pairs += [(f'module.{node_id}.{key}', m[key]) for key in (
+                    'nmt', 'heartbeat_age_s', 'lost', 'emcy_count', 'last_emcy')]
+                if m['emcy_active'] and level == common.OK:
+                    level, message = common.WARN, f'module {node_id} EMCY: {m["last_emcy"]}'
         pub.publish(common.diagnostic_array(self, [common.status(
             self, level, message, pairs, hardware_id=f'{valves.interface}:{valves.channel}')]))
 
@@ -481,7 +513,8 @@ class ValveDriverNode(Node):
 def main(args=None) -> int:
     """Run the node (``ros2 run agonist_ros valve_driver``)."""
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
-        'Parameters: can.interface, can.channel, can.bitrate, can.port, layout.*, actuators, '
+        'Parameters: can.interface, can.channel, can.bitrate, can.port, layout.protocol (raw | '
+        'canopen), layout.* (raw), canopen.* (canopen), actuators, '
         'p_max, safe_pressure, command_timeout, reject_stale_commands, rate_hz, autostart. '
         'Topics: '
         '/pressure_commands -> CAN; /pressure_states, /diagnostics. Services: ~/stop, '

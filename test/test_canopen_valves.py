@@ -195,17 +195,33 @@ def test_an_sdo_abort_at_configure_names_module_index_subindex_and_code(rig):
     assert emu.nmt_state(3) == 'PRE-OPERATIONAL'
 
 
-def test_a_module_that_does_not_answer_fails_configure_within_the_sdo_timeout(rig):
-    layout = CanopenLayout(node_ids=(2, 3))
+def test_a_module_that_never_answers_fails_configure_after_the_boot_timeout(rig):
     bus, emu, _ = rig(start=False)
-    stray = CanopenValveBus(CanopenLayout(node_ids=(9,)), 1, 'virtual', bus.channel,
-                            sdo_timeout=0.05)
+    stray = CanopenValveBus(CanopenLayout(node_ids=(9,), boot_timeout=0.2), 1, 'virtual',
+                            bus.channel, sdo_timeout=0.05)
     t0 = time.monotonic()
-    with pytest.raises(CanopenConfigError, match='module 9.*no SDO answer within 0.05 s'):
+    with pytest.raises(CanopenConfigError,
+                       match=r'module 9: no SDO answer .* canopen.boot_timeout = 0.2 s'):
         stray.open()
-    assert time.monotonic() - t0 < 2.0
+    assert 0.2 <= time.monotonic() - t0 < 2.0
     stray.close()
-    assert layout.node_ids == (2, 3)
+
+
+def test_configure_waits_for_modules_that_boot_after_the_pc():
+    channel = f'canopen-{uuid.uuid4().hex}'
+    layout = CanopenLayout(boot_timeout=5.0)
+    bus = CanopenValveBus(layout, 2, 'virtual', channel, sdo_timeout=0.05)
+    opened = threading.Thread(target=bus.open)
+    opened.start()
+    time.sleep(0.3)                                # the driver asks before the module exists
+    emu = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': channel}, layout, 2)
+    try:
+        opened.join(timeout=5.0)
+        assert bus.health is BusHealth.OK
+        assert emu.read_object(2, 0x1016, 1) == 0x007F0064
+    finally:
+        bus.close()
+        emu.close()
 
 
 def test_deactivate_vents_then_pre_operational_and_close_stops_the_modules(rig):

@@ -79,6 +79,8 @@ PARAMETERS: Tuple[Tuple[str, Any, str, Any, Any], ...] = (
      0.001, 65.0),
     ('error_behaviour', 0, '0x1029:1 on a communication error: 0 pre-operational, 1 no '
      'state change, 2 stopped', 0, 2),
+    ('boot_timeout', 10.0, 'How long configure waits for a module to answer SDO (modules '
+     'that boot after the PC), s', 0.0, 600.0),
 )
 PARAMETER_DEFAULTS = {name: default for name, default, *_ in PARAMETERS}
 
@@ -138,6 +140,7 @@ class CanopenLayout:
     module_timeout: float = 0.1
     feedback_period: float = 0.01
     error_behaviour: int = 0
+    boot_timeout: float = 10.0
 
     def __post_init__(self) -> None:
         ids = tuple(_int('canopen.node_ids[]', n, 1, 127) for n in self.node_ids)
@@ -183,6 +186,8 @@ class CanopenLayout:
                              'canopen.module_heartbeat_period = '
                              f'{self.module_heartbeat_period} s')
         _int('canopen.error_behaviour', self.error_behaviour, 0, 2)
+        object.__setattr__(self, 'boot_timeout', _seconds('canopen.boot_timeout',
+                                                          self.boot_timeout, 0.0, 600.0))
         if self.full_scale_mpa <= 0.0:
             raise ValueError(f'canopen.zero_counts = {self.zero_counts} leaves no positive '
                              f'output range below {COUNTS_MAX} counts')

@@ -151,12 +151,19 @@ class CanopenValveBus:
         self._monitor: Optional[threading.Thread] = None
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> None:  # noqa: A003
-        """Open the bus and configure every module; raise ValveBusError / CanopenConfigError."""
+    def open(self, boot_timeout: Optional[float] = None) -> None:  # noqa: A003
+        """
+        Open the bus and configure every module; raise ValveBusError / CanopenConfigError.
+
+        A module that does not answer SDO yet (it boots after the PC) is asked again until
+        ``boot_timeout`` s (default: the layout's ``boot_timeout``) have passed.
+        """
         with self._io_lock:
             self._teardown()
             try:
                 self._start_network()
+                self._wait_for_modules(self.layout.boot_timeout if boot_timeout is None
+                                       else boot_timeout)
                 self._configure()
             except ValveBusError as exc:
                 self._set_error(str(exc))
@@ -266,6 +273,24 @@ class CanopenValveBus:
                     self._last_error = self._last_error or f'shutdown: {exc}'
 
     # -- configure (SDO) ---------------------------------------------------------------------
+    def _wait_for_modules(self, boot_timeout: float) -> None:
+        deadline = time.monotonic() + boot_timeout
+        for state in self._modules.values():
+            while True:
+                try:
+                    state.node.sdo.upload(0x1000, 0)   # device type: every module has it
+                    break
+                except SdoAbortedError:
+                    break                              # it answers
+                except SdoCommunicationError:
+                    if time.monotonic() >= deadline:
+                        raise CanopenConfigError(
+                            f'module {state.node.id}: no SDO answer (device type 0x1000) '
+                            f'within canopen.boot_timeout = {boot_timeout} s; is it powered, '
+                            f'on node ID {state.node.id}, at the bus bit rate?') from None
+                except (can.CanError, OSError, RuntimeError) as exc:
+                    raise CanopenConfigError(f'module {state.node.id}: {exc}') from exc
+
     def _configure(self) -> None:
         self._nmt_all('PRE-OPERATIONAL')
         for state in self._modules.values():
@@ -505,7 +530,7 @@ class CanopenValveBus:
                 self._counts['reconnect_attempts'] += 1
                 reason = self._last_error
             try:
-                self.open()
+                self.open(boot_timeout=0.0)   # one SDO timeout: the executor waits on this
             except ValveBusError as exc:
                 with self._lock:
                     self._last_error = f'{exc} (after: {reason})'

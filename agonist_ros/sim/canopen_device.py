@@ -249,12 +249,13 @@ class CanopenRegulatorEmulator:
     def _communication_error(self, module: _Module, producer: int, silent: float) -> None:
         node = module.node
         with self._lock:
-            vented = []
+            store = node.data_store.setdefault(OBJ_ANALOG_OUTPUT_16, {})
             for sub in sorted(set(module.outputs) | set(range(1, self._n_outputs(node) + 1))):
                 if self._read(node, OBJ_OUTPUT_ERROR_MODE, sub, 0) == 1:
                     value = self._read(node, OBJ_OUTPUT_ERROR_VALUE, sub, 0)
-                    module.outputs[sub] = max(COUNTS_MIN, min(COUNTS_MAX, value))
-                    vented.append(sub)
+                    value = max(COUNTS_MIN, min(COUNTS_MAX, value))
+                    module.outputs[sub] = value
+                    store[sub] = struct.pack('<h', value)
             module.in_error = True
             self._events.append((self._clock(), node.id))
             self._lock.notify_all()

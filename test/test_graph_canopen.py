@@ -1,0 +1,199 @@
+"""
+The canopen layout across processes: valve_driver and plant_sim's emulated CiA 401 modules.
+
+The executables run as in test_graph.py (udp_multicast, hop limit 0, a group and port per
+test), with ``layout.protocol: canopen`` on both sides. An independent observer in this
+process sees every frame with its kernel receive stamp and asks the modules over SDO (its own
+``canopen`` client), so the device side is checked by the device's own answers.
+"""
+
+import math
+import signal
+import threading
+import time
+
+from agonist_ros.devices.canopen_layout import CanopenLayout, plan_modules, resolve_eds
+import can
+import canopen
+from diagnostic_msgs.msg import DiagnosticStatus
+from node_harness import values_of
+import pytest
+from test_graph import (_clock_offset, _settled_error, DEG, graph_domain, Observer, Processes,
+                        since, wait_for)
+
+pytestmark = pytest.mark.graph
+
+CANOPEN = {'layout.protocol': 'canopen'}
+CONSUMER_TIMEOUT = 0.1     # canopen.consumer_timeout (default): the modules' watch of the PC
+MODULE_TIMEOUT = 0.1       # canopen.module_timeout (default): the driver's watch of a module
+PC_HEARTBEAT = 0x700 + 127
+MODULE = 2
+
+
+class CanopenObserver(can.Listener):
+    """Every frame with its kernel stamp (monotonic clock), and an SDO client of module 2."""
+
+    def __init__(self, group, port):
+        bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
+                      receive_own_messages=False)
+        self.frames = []
+        self._lock = threading.Lock()
+        self._offset = _clock_offset()
+        self.network = canopen.Network(bus)
+        self.network.NOTIFIER_CYCLE = 0.05
+        self.network.listeners.append(self)
+        self.node = canopen.RemoteNode(MODULE, resolve_eds(''))
+        self.network.add_node(self.node)
+        self.network.connect()
+
+    def on_message_received(self, msg):
+        with self._lock:
+            self.frames.append((msg.timestamp - self._offset, msg.arbitration_id,
+                                bytes(msg.data)))
+
+    def on_error(self, exc):
+        time.sleep(0.05)
+
+    def of(self, can_id, t0=-math.inf):
+        with self._lock:
+            return [(t, d) for t, i, d in since(self.frames, t0) if i == can_id]
+
+    def read(self, index, sub=None):
+        obj = self.node.sdo[index]
+        return (obj if sub is None else obj[sub]).raw
+
+    def close(self):
+        self.network.disconnect()
+
+
+@pytest.fixture
+def co_graph(colcon_install, installed_env, tmp_path):
+    domain = graph_domain()
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain))
+    procs = Processes(colcon_install, env, tmp_path)
+    observer = CanopenObserver(procs.group, procs.port)
+    obs = Observer(domain)
+    yield procs, observer, obs
+    obs.close()
+    procs.stop()
+    observer.close()
+
+
+def _start_all(procs, plant_sim=None):
+    procs.start('plant_sim', extra={'plant_sim': {**CANOPEN, **(plant_sim or {})}})
+    procs.start('valve_driver', 'sensor_bridge', 'ar_ac_controller',
+                extra={'valve_driver': CANOPEN})
+
+
+def _operational(observer, t0=-math.inf):
+    beats = observer.of(0x700 + MODULE, t0)
+    return bool(beats) and beats[-1][1][0] == 0x05
+
+
+def _pressurised(observer, t0=-math.inf):
+    rpdos = observer.of(0x200 + MODULE, t0)
+    return bool(rpdos) and int.from_bytes(rpdos[-1][1][:2], 'little') > 0
+
+
+def test_configure_leaves_the_modules_exactly_configured(co_graph):
+    procs, observer, obs = co_graph
+    _start_all(procs)
+    assert wait_for(lambda: _operational(observer), 25.0), procs.logs()
+    od = {MODULE: canopen.import_od(resolve_eds(''), MODULE)}
+    plan, = plan_modules(CanopenLayout(), 2, od)
+    for (index, sub), value in plan.final_values().items():
+        entry = observer.node.sdo[index]
+        got = (entry if index == 0x1017 else entry[sub]).raw
+        assert got == value, f'0x{index:04X}:{sub:02X} = {got!r}, planned {value!r}'
+    assert observer.read(0x1016, 1) == (127 << 16) | 100
+    assert observer.read(0x6443, 1) == observer.read(0x6443, 2) == 1
+    assert observer.read(0x6444, 1) == observer.read(0x6444, 2) == 0
+
+
+def test_minus_30_deg_through_the_canopen_layout(co_graph):
+    procs, observer, obs = co_graph
+    _start_all(procs)
+    ok = wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=30.0)
+    assert ok, (f'error {math.degrees(_settled_error(obs, -30 * DEG)):.2f} deg\n'
+                + procs.logs())
+    assert observer.of(0x180 + MODULE), 'no TPDO feedback from the module'
+
+
+def test_kill_9_of_the_valve_driver_the_modules_vent_within_the_consumer_time(co_graph):
+    procs, observer, obs = co_graph
+    _start_all(procs)
+    assert wait_for(lambda: _pressurised(observer), 25.0), procs.logs()
+    t_kill = time.monotonic()
+    procs.signal('valve_driver', signal.SIGKILL)
+    emcy = 0x80 + MODULE
+    assert wait_for(lambda: observer.of(emcy, t_kill), 2.0), procs.logs()
+    t_vent, data = observer.of(emcy, t_kill)[0]
+    assert int.from_bytes(data[:2], 'little') == 0x8130       # heartbeat consumer error
+    beats = observer.of(PC_HEARTBEAT)
+    last_beat = max(t for t, _ in beats if t <= t_vent)
+    assert last_beat <= t_kill + 0.005, 'the PC heartbeat outlived the kill'
+    # the device's own reaction time, measured from the frames; then the bound from the kill
+    assert t_vent - last_beat >= CONSUMER_TIMEOUT - 0.002, \
+        f'vented {t_vent - last_beat:.3f} s after the last heartbeat: too early'
+    assert t_vent - t_kill <= CONSUMER_TIMEOUT + 0.05, \
+        f'vent {t_vent - t_kill:.3f} s after the kill\n' + procs.logs()
+    # the outputs hold the error value 0x6444 (vent), as the module itself says
+    assert observer.read(0x6411, 1) == observer.read(0x6411, 2) == 0
+    assert wait_for(lambda: observer.of(0x700 + MODULE, t_vent + 0.001), 1.0)
+    assert observer.of(0x700 + MODULE, t_vent + 0.001)[-1][1][0] == 0x7F   # pre-operational
+
+
+def test_a_module_that_stops_its_heartbeat_errors_and_vents_the_driver(co_graph):
+    procs, observer, obs = co_graph
+    _start_all(procs)
+    assert wait_for(lambda: _pressurised(observer), 25.0), procs.logs()
+    # the observer hears the driver's /diagnostics (discovery done) before the fault
+    assert wait_for(lambda: any(s.name.endswith('valve_driver') for _, s in obs.diags), 10.0)
+    t0 = time.monotonic()
+    observer.node.sdo[0x1017].raw = 0          # the module's heartbeat producer off
+    assert wait_for(lambda: any(int.from_bytes(d[:2], 'little') == 0 and
+                                int.from_bytes(d[2:4], 'little') == 0
+                                for _, d in observer.of(0x200 + MODULE, t0)), 2.0), \
+        procs.logs()
+    last_beat = observer.of(0x700 + MODULE)[-1][0]
+    t_vent = next(t for t, d in observer.of(0x200 + MODULE, t0)
+                  if d[:4] == bytes(4))
+    assert MODULE_TIMEOUT - 0.002 <= t_vent - last_beat <= MODULE_TIMEOUT + 0.05, \
+        f'vent {t_vent - last_beat:.3f} s after the module last beat\n' + procs.logs()
+
+    def error_reported():
+        found = [s for t, s in obs.diags if t >= t0 and s.name.endswith('valve_driver')
+                 and s.level == DiagnosticStatus.ERROR]
+        return found[-1] if found else None
+    assert wait_for(error_reported, 3.0), procs.logs()
+    assert f'module {MODULE} heartbeat lost' in error_reported().message
+    assert values_of(error_reported())['protocol'] == 'canopen'
+    # the driver reconfigures the module (0x1017 again) and runs on
+    assert wait_for(lambda: _pressurised(observer, t_vent + 0.01), 10.0), procs.logs()
+
+
+def test_an_sdo_abort_at_configure_leaves_the_driver_inactive_with_the_reason(co_graph,
+                                                                               tmp_path):
+    procs, observer, obs = co_graph
+    # the modules' EDS lacks 0x1029 (error behaviour) that the driver's EDS has
+    text = open(resolve_eds(''), encoding='ascii').read()
+    lines, skip = [], False
+    for line in text.splitlines():
+        if line.startswith('['):
+            skip = line.startswith('[1029')
+        if not skip and line != '4=0x1029':
+            lines.append(line)
+    eds = tmp_path / 'no_1029.eds'
+    eds.write_text('\n'.join(lines).replace('SupportedObjects=16', 'SupportedObjects=15')
+                   + '\n', encoding='ascii')
+    _start_all(procs, plant_sim={'canopen.eds': f'[{eds}]'})
+    log = procs.tmp / 'valve_driver.log'
+    assert wait_for(lambda: 'configure failed' in log.read_text(), 25.0), procs.logs()
+    line = next(x for x in log.read_text().splitlines() if 'configure failed' in x)
+    for word in ('module 2', '0x1029:01', 'SDO abort 0x06020000', 'Object does not exist'):
+        assert word in line, line
+    time.sleep(0.5)
+    assert not _operational(observer), 'a module went operational after a failed configure'
+    assert not observer.of(0x200 + MODULE), 'setpoints reached a module'
+    assert not observer.of(PC_HEARTBEAT), 'the driver produces a heartbeat while inactive'
+    assert procs.alive('valve_driver')

@@ -172,8 +172,7 @@ def test_a_module_that_stops_its_heartbeat_errors_and_vents_the_driver(co_graph)
     assert wait_for(lambda: _pressurised(observer, t_vent + 0.01), 10.0), procs.logs()
 
 
-def test_an_sdo_abort_at_configure_leaves_the_driver_inactive_with_the_reason(co_graph,
-                                                                               tmp_path):
+def test_an_sdo_abort_at_configure_leaves_the_driver_inactive(co_graph, tmp_path):
     procs, observer, obs = co_graph
     # the modules' EDS lacks 0x1029 (error behaviour) that the driver's EDS has
     text = open(resolve_eds(''), encoding='ascii').read()

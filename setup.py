@@ -16,6 +16,7 @@ EXECUTABLES = {
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
+    'raw_dbc': 'agonist_ros.devices.dbc:main',
 }
 
 setup(

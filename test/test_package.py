@@ -57,3 +57,14 @@ def test_installed_configs_are_found_without_the_source_tree(colcon_install, ins
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == str(colcon_install / 'share/agonist_ros/config'
                                       / 'index_finger.yaml')
+
+
+def test_installed_generic_eds_is_found_without_the_source_tree(colcon_install, installed_env):
+    """The canopen layout's default EDS resolves to share/agonist_ros/config."""
+    code = ('from agonist_ros.devices.canopen_layout import resolve_eds; '
+            'print(resolve_eds(""))')
+    proc = subprocess.run([sys.executable, '-c', code], env=installed_env,
+                          capture_output=True, text=True, cwd=colcon_install, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == str(colcon_install / 'share/agonist_ros/config'
+                                      / 'cia401_analog_io.eds')

@@ -6,9 +6,11 @@ For each config (one_dof, index_finger, squse_hand) and layout, the real driver 
 ``CanopenRegulatorEmulator``) on a python-can ``virtual`` bus, and an independent listener
 counts and keeps every frame:
 
-* setpoint frames per command cycle (``send`` called ``--cycles`` times with random setpoints
-  in [0, 0.2] MPa) and feedback frames per feedback cycle (raw feedback frames / TPDOs);
-* periodic frames (heartbeats of the PC and of every module) counted over ``--window`` s.
+* setpoint frames per command cycle and feedback frames per feedback cycle (raw feedback
+  frames / TPDOs): ``--cycles`` times ``send`` and ``send_feedback`` with random pressures in
+  [0, 0.2] MPa, one pair every ~5 ms;
+* periodic frames (heartbeats of the PC, which go out with the setpoints at most every 20 ms,
+  and of every module) per second over the same run.
 
 Frames per second at ``rate_hz`` = setpoint frames per cycle x rate_hz + feedback frames per
 cycle x the feedback rate (plant_sim's 100 Hz raw feedback; the modules' TPDO event timer,
@@ -27,16 +29,7 @@ import time
 import uuid
 
 import benchlib
-
-benchlib.use_checkout()
-
-from agonist_ros.core.params import config_path, load_parameters  # noqa: E402
-from agonist_ros.devices.can_valves import RawLayout, ValveBus  # noqa: E402
-from agonist_ros.devices.canopen_layout import CanopenLayout  # noqa: E402
-from agonist_ros.devices.canopen_valves import CanopenValveBus  # noqa: E402
-from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator  # noqa: E402
-from agonist_ros.sim.emulators import RegulatorEmulator  # noqa: E402
-import can  # noqa: E402
+import can
 
 CONFIGS = ('one_dof', 'index_finger', 'squse_hand')
 RATES = (100, 200, 500)
@@ -113,13 +106,16 @@ class Recorder(can.Listener):
         self.bus.shutdown()
 
 
-def _actuators(config):
-    return list(load_parameters(config_path(config), 'valve_driver')['actuators'])
-
-
-def measure(config, protocol, cycles, window):
+def measure(config, protocol, cycles):
     """Frames and bits per command cycle, per feedback cycle and per second (periodic)."""
-    n = len(_actuators(config))
+    benchlib.use_checkout()
+    from agonist_ros.core.params import config_path, load_parameters
+    from agonist_ros.devices.can_valves import RawLayout, ValveBus
+    from agonist_ros.devices.canopen_layout import CanopenLayout
+    from agonist_ros.devices.canopen_valves import CanopenValveBus
+    from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator
+    from agonist_ros.sim.emulators import RegulatorEmulator
+    n = len(load_parameters(config_path(config), 'valve_driver')['actuators'])
     channel = f'busload-{uuid.uuid4().hex}'
     rec = Recorder(channel)
     if protocol == 'raw':
@@ -129,31 +125,43 @@ def measure(config, protocol, cycles, window):
         bus.open()
     else:
         modules = (n + 7) // 8
-        layout = CanopenLayout(node_ids=tuple(range(2, 2 + modules)))
+        # generous timeouts: a stall of this one process must not trip a watch (the frame
+        # counts do not depend on them; heartbeats stay at the default 20 ms)
+        layout = CanopenLayout(node_ids=tuple(range(2, 2 + modules)), consumer_timeout=0.5,
+                               module_timeout=0.5)
         emu = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': channel}, layout, n)
         bus = CanopenValveBus(layout, n, 'virtual', channel)
         bus.open()
         bus.activate()
-        time.sleep(0.2)
+        for _ in range(20):       # the modules go operational (the driver sends meanwhile)
+            bus.send([0.0] * n)
+            time.sleep(0.01)
+    if protocol == 'raw':
+        cmd_ids = {bus.codec.command_id(k) for k in range(bus.codec.n_frames)}
+        fb_ids = {bus.codec.feedback_id(k) for k in range(bus.codec.n_frames)}
+    else:
+        cmd_ids = {p.cob_id for plan in bus.plans for p in plan.rpdos}
+        fb_ids = {p.cob_id for plan in bus.plans for p in plan.tpdos}
     rng = random.Random(1)
     try:
-        rec.take()
-        for _ in range(cycles):
+        with rec.lock:         # (no pause here: the modules watch the driver's heartbeat)
+            first = len(rec.frames)
+        t0 = time.monotonic()
+        for _ in range(cycles):   # one command and one feedback cycle every ~5 ms
             bus.send([rng.uniform(0.0, 0.2) for _ in range(n)])
-        command = [m for m in rec.take() if not 0x700 <= m.arbitration_id < 0x780]
-        for _ in range(cycles):
             emu.send_feedback([rng.uniform(0.0, 0.2) for _ in range(n)])
-        feedback = [m for m in rec.take() if not 0x700 <= m.arbitration_id < 0x780]
-        periodic = []
-        if protocol == 'canopen':
-            t0 = time.monotonic()
-            time.sleep(window)
-            periodic = [m for m in rec.take() if 0x700 <= m.arbitration_id < 0x780]
-            window = time.monotonic() - t0
+            time.sleep(0.005)
+        window = time.monotonic() - t0
+        frames = rec.take()[first:]
+        if bus.health.value != 'ok':
+            raise RuntimeError(f'{config} {protocol}: bus {bus.status().last_error}')
     finally:
         bus.close()
         emu.close()
         rec.close()
+    command = [m for m in frames if m.arbitration_id in cmd_ids]
+    feedback = [m for m in frames if m.arbitration_id in fb_ids]
+    periodic = [m for m in frames if 0x700 <= m.arbitration_id < 0x780]
 
     def per(frames, k):
         return (len(frames) / k, sum(frame_bits(m) for m in frames) / k,
@@ -168,14 +176,12 @@ def main(argv=None) -> int:
                                      epilog=__doc__.split('\n\n', 1)[1])
     parser.add_argument('--cycles', type=int, default=200, help='command and feedback '
                         'cycles counted per config and layout (default 200)')
-    parser.add_argument('--window', type=float, default=1.0, help='s over which the periodic '
-                        'frames (heartbeats) are counted (default 1.0)')
     parser.add_argument('--markdown', action='store_true', help='print the docs table')
     args = parser.parse_args(argv)
     rows = []
     for config in CONFIGS:
         for protocol in ('raw', 'canopen'):
-            m = measure(config, protocol, args.cycles, args.window)
+            m = measure(config, protocol, args.cycles)
             for rate in RATES:
                 fps = (m['command'][0] * rate + m['feedback'][0] * FEEDBACK_HZ
                        + m['periodic'][0])
@@ -192,8 +198,8 @@ def main(argv=None) -> int:
         loads = ' | '.join(f'{100 * b / br:.1f} %' for br in BITRATES for b in (bps, worst))
         print(f'| {config} | {n} | {protocol} | {rate} | {per_cycle:g} | {fps:.0f} | {loads} |')
     if not args.markdown:
-        print(f'\n{args.cycles} cycles per config and layout; periodic frames over '
-              f'{args.window} s; {os.cpu_count()} CPUs', file=sys.stderr)
+        print(f'\n{args.cycles} cycles per config and layout; {os.cpu_count()} CPUs',
+              file=sys.stderr)
     return 0
 
 

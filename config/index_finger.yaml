@@ -23,6 +23,14 @@ valve_driver:
     layout.full_scale_mpa: 0.2
     layout.byte_order: little
     layout.is_extended_id: false
+    # Regulator protocol: raw (the layout above) or canopen (CiA 401 analogue-output
+    # modules, docs/hardware.md). plant_sim needs the same layout.protocol/canopen.*.
+    layout.protocol: raw
+    # canopen.node_ids: [2]          # module node IDs (8 outputs each in the generic EDS)
+    # canopen.eds: ['']                  # '' = config/cia401_analog_io.eds, or a vendor's
+    # canopen.channel_map: ['2:1', '2:2', '2:3', '2:4']  # actuator -> "<node>:<0x6411 sub-index>"
+    # canopen.counts_per_mpa: 163835.0   # 0-10 V = 32767 counts = 0-0.2 MPa
+    # canopen.consumer_timeout: 0.1      # s: the modules vent by themselves after this
     safe_pressure: 0.0              # MPa on watchdog / ~/stop / deactivate / exit (vent)
     command_timeout: 0.1            # s without a valid /pressure_commands -> safe pressure
     reject_stale_commands: true     # refuse a command published >= command_timeout ago
@@ -81,3 +89,4 @@ plant_sim:
     real_time_factor: 1.0           # simulated s per wall s
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
+    layout.protocol: raw            # as valve_driver's (canopen: emulated CiA 401 modules)

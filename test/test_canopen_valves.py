@@ -47,6 +47,24 @@ class Listener:
         self.bus.shutdown()
 
 
+class Feeder(threading.Thread):
+    """Call ``send`` every 10 ms, as the valve driver's loop does, until stopped."""
+
+    def __init__(self, bus, values):
+        super().__init__(daemon=True)
+        self.bus, self.values = bus, list(values)
+        self.halt = threading.Event()
+        self.start()
+
+    def run(self):
+        while not self.halt.wait(0.01):
+            self.bus.send(self.values)
+
+    def stop(self):
+        self.halt.set()
+        self.join(timeout=2.0)
+
+
 @pytest.fixture
 def rig():
     """Two modules (IDs 2, 3) driving 10 actuators, the driver, a listener; all closed after."""
@@ -67,9 +85,15 @@ def rig():
                                             emu.stats()['nmt'].values()), 2.0)
         return bus, emu, listener
 
+    def feed(bus, values):
+        feeder = Feeder(bus, values)
+        made.insert(0, feeder)
+        return feeder
+    make.feed = feed
+
     yield make
     for thing in made:
-        thing.close()
+        (thing.stop if isinstance(thing, Feeder) else thing.close)()
 
 
 def test_configure_leaves_every_module_exactly_as_planned(rig):
@@ -93,10 +117,9 @@ def test_setpoints_reach_the_outputs_by_rpdo_in_operational_only(rig):
     time.sleep(0.05)
     assert not emu.commanded()[0].any() and emu.stats()['frames'] == 0
     bus.activate()
+    rig.feed(bus, p)
     assert emu.wait_for(lambda: emu.nmt_state(3) == 'OPERATIONAL', 2.0)
-    frames = emu.stats()['frames']
-    assert bus.send(p)
-    assert emu.wait_for_frames(frames + 3, 2.0)
+    assert emu.wait_for_frames(3, 2.0)
     np.testing.assert_allclose(emu.commanded()[0], p, atol=HALF_COUNT + 1e-12)
     assert emu.outputs(3) == {1: 16384, 2: 32767}
     rpdo = listener.ids(0x203)[-1]
@@ -114,6 +137,7 @@ def test_send_refuses_values_the_gate_must_clamp_first(rig):
 
 def test_analogue_inputs_come_back_by_tpdo_as_feedback(rig):
     bus, emu, _ = rig()
+    rig.feed(bus, [0.0] * 10)
     assert bus.latest_feedback() is None
     actual = np.linspace(0.01, 0.19, 10)
     assert emu.send_feedback(actual) == 3
@@ -121,11 +145,16 @@ def test_analogue_inputs_come_back_by_tpdo_as_feedback(rig):
     np.testing.assert_allclose(bus.latest_feedback().pressures, actual, atol=HALF_COUNT * 2)
 
 
-def test_the_modules_vent_by_themselves_when_the_pc_heartbeat_stops(rig):
+def test_the_modules_vent_by_themselves_when_the_driver_stops_sending(rig):
     bus, emu, listener = rig()
-    assert bus.send([0.15] * 10)
+    feeder = rig.feed(bus, [0.15] * 10)
     assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.14, 2.0)
-    bus.bus.shutdown()          # the PC falls silent as in a kill -9: no vent, no NMT
+    time.sleep(0.2)                  # heartbeats with the setpoints keep the modules running
+    assert not emu.vent_events()
+    beats = [m.timestamp for m in listener.ids(0x77F)]
+    gaps = [b - a for a, b in zip(beats, beats[1:])]
+    assert gaps and min(gaps) >= 0.02 - 0.001   # at most one per heartbeat_period
+    feeder.stop()                    # the driver's loop stops (a hang or a kill -9)
     assert emu.wait_for(lambda: len(emu.vent_events()) == 2, 2.0)
     last_beat = listener.ids(0x77F)[-1].timestamp
     for t, node in emu.vent_events():
@@ -133,6 +162,7 @@ def test_the_modules_vent_by_themselves_when_the_pc_heartbeat_stops(rig):
         assert t - last_beat >= 0.1 - 0.002, f'node {node} vented {t - last_beat:.3f} s'
         assert t - last_beat <= 0.1 + 0.5
     assert not emu.commanded()[0].any()
+    assert emu.read_object(2, 0x6411, 1) == 0                          # 0x6444 applied
     assert emu.nmt_state(2) == emu.nmt_state(3) == 'PRE-OPERATIONAL'   # 0x1029:1 = 0
     assert wait_until(lambda: len(listener.ids(0x82) + listener.ids(0x83)) == 2, 2.0)
     emcy = listener.ids(0x82) + listener.ids(0x83)
@@ -141,18 +171,24 @@ def test_the_modules_vent_by_themselves_when_the_pc_heartbeat_stops(rig):
 
 def test_late_setpoints_after_the_vent_do_not_revive_the_outputs(rig):
     bus, emu, listener = rig()
-    bus._heartbeat_task.stop()   # noqa: SLF001  (only the PC heartbeat stops)
+    feeder = rig.feed(bus, [0.15] * 10)
+    assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.14, 2.0)
+    feeder.stop()
     assert emu.wait_for(lambda: len(emu.vent_events()) == 2, 2.0)
-    assert wait_until(lambda: bus.health is BusHealth.ERROR, 2.0)   # modules left OPERATIONAL
     frames = emu.stats()['frames']
-    bus._send_counts([20000] * 10)   # noqa: SLF001  (an RPDO that arrives late)
+    late = can.Bus(interface='virtual', channel=bus.channel)   # an RPDO that arrives late
+    late.send(can.Message(arbitration_id=0x202, data=(20000).to_bytes(2, 'little') * 4,
+                          is_extended_id=False))
+    late.shutdown()
     time.sleep(0.05)
     assert emu.stats()['frames'] == frames and not emu.commanded()[0].any()
 
 
 def test_emcy_of_a_module_is_decoded_into_its_diagnostics(rig):
     bus, emu, _ = rig()
-    bus._heartbeat_task.stop()   # noqa: SLF001
+    feeder = rig.feed(bus, [0.0] * 10)
+    time.sleep(0.05)
+    feeder.stop()
     assert wait_until(lambda: bus.modules()[2]['emcy_count'] == 1, 2.0)
     m = bus.modules()[2]
     assert m['last_emcy'] == '0x8130 Monitoring, register 0x11, vendor bytes 7f 00 00 00 00'
@@ -161,7 +197,7 @@ def test_emcy_of_a_module_is_decoded_into_its_diagnostics(rig):
 
 def test_a_silent_module_sets_error_and_vents_every_module(rig):
     bus, emu, _ = rig()
-    assert bus.send([0.1] * 10)
+    feeder = rig.feed(bus, [0.1] * 10)
     assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.09, 2.0)
     t0 = time.time()
     emu.stop_heartbeat(3)
@@ -174,11 +210,15 @@ def test_a_silent_module_sets_error_and_vents_every_module(rig):
     assert bus.counters()['vents_by_monitor'] >= 1
     assert bus.modules()[3]['lost'] is True and bus.modules()[2]['lost'] is False
     assert bus.send([0.1] * 10) is False      # nothing goes out while in ERROR
-    # the module comes back: a reconnect reconfigures and restarts it
+    assert emu.wait_for(lambda: len(emu.vent_events()) == 2, 2.0)   # no heartbeat either
+    # the module comes back: a reconnect reconfigures and restarts every module
     emu.resume_heartbeat(3)
     assert wait_until(lambda: bus.maybe_reconnect(time.time()), 3.0, period=0.05)
     assert bus.health is BusHealth.OK
-    assert emu.wait_for(lambda: emu.nmt_state(3) == 'OPERATIONAL', 2.0)
+    assert emu.wait_for(lambda: emu.nmt_state(2) == emu.nmt_state(3) == 'OPERATIONAL', 2.0)
+    assert wait_until(lambda: not bus.modules()[2]['emcy_active'], 2.0)   # EMCY reset
+    assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.09, 2.0)
+    feeder.stop()
 
 
 def test_an_sdo_abort_at_configure_names_module_index_subindex_and_code(rig):
@@ -229,6 +269,7 @@ def test_deactivate_vents_then_pre_operational_and_close_stops_the_modules(rig):
     assert bus.send([0.2] * 10)
     assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.19, 2.0)
     bus.deactivate()
+    assert bus.send([0.2] * 10)     # not operational: not applied, and no heartbeat
     assert emu.wait_for(lambda: emu.nmt_state(2) == emu.nmt_state(3) == 'PRE-OPERATIONAL',
                         2.0)
     assert not emu.commanded()[0].any()

@@ -140,3 +140,9 @@ def test_an_unknown_protocol_is_refused_at_start_with_the_allowed_values(context
     with pytest.raises(ValueError, match=r"layout.protocol = 'canbus' is not one of"):
         ValveDriverNode(context=context,
                         parameter_overrides=[Parameter('layout.protocol', value='canbus')])
+
+
+def test_a_consumer_time_the_send_cadence_cannot_keep_fails_configure(rig):
+    r = rig(**{'canopen.consumer_timeout': 0.03})   # 1.5 / 100 Hz + 0.02 s = 0.035 s
+    assert r.node.valve_bus is None
+    assert r.emu.nmt_state(2) == 'PRE-OPERATIONAL'

@@ -68,7 +68,8 @@ PARAMETERS: Tuple[Tuple[str, Any, str, Any, Any], ...] = (
      "regulators' monitor outputs; 0 = no TPDO feedback", 0.0, 1e9),
     ('pc_node_id', 127, "Node ID of this PC's heartbeat (0x700 + id), watched by the modules",
      1, 127),
-    ('heartbeat_period', 0.02, "Period of this PC's heartbeat, s", 0.001, 10.0),
+    ('heartbeat_period', 0.02, "Period of this PC's heartbeat, s (sent with the setpoints: "
+     'the driver sends at least every 1.5 / rate_hz)', 0.001, 10.0),
     ('consumer_timeout', 0.1, 'Consumer heartbeat time written to 0x1016 of each module, s: '
      'no PC heartbeat for this long and the module vents by itself', 0.002, 65.0),
     ('module_heartbeat_period', 0.02, 'Producer heartbeat time written to 0x1017 of each '

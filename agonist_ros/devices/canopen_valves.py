@@ -11,10 +11,12 @@ driver uses of :class:`~agonist_ros.devices.can_valves.ValveBus` (``open``, ``cl
   (its EDS), NMT pre-operational, then the configure sequence of the plan by SDO, each write
   read back and compared; an SDO abort, a missing answer or a wrong read-back raises
   :class:`CanopenConfigError` naming the module, index, sub-index and abort code;
-* ``activate()``: NMT start of every module and this PC's heartbeat producer (``0x700 +
+* ``activate()``: NMT start of every module and this PC's first heartbeat (``0x700 +
   pc_node_id``, which every module watches through ``0x1016``); ``send()`` puts the setpoints
-  into the modules' RPDOs (``0x6411``) as the ``canopen`` package encodes them;
-* ``deactivate()``: vent, then NMT pre-operational; ``close()``: vent, NMT stop, heartbeat off;
+  into the modules' RPDOs (``0x6411``) as the ``canopen`` package encodes them, and the PC's
+  heartbeat with them once ``heartbeat_period`` has passed: the heartbeat stops when the
+  driver stops sending (dies, hangs, deactivates, or is in ERROR);
+* ``deactivate()``: vent, then NMT pre-operational; ``close()``: vent, NMT stop;
 * monitoring in a thread of its own: a module whose heartbeat stops for ``module_timeout``, or
   that reports another NMT state than the one commanded (a reboot, its own error reaction),
   sets the health to ERROR and vents every module at once; EMCY frames are decoded
@@ -129,7 +131,7 @@ class CanopenValveBus:
         self._io_lock = threading.RLock()       # bus/network lifetime vs send
         self._bus: Optional[can.BusABC] = None
         self._network: Optional[canopen.Network] = None
-        self._heartbeat_task: Any = None
+        self._last_beat = -math.inf             # time.monotonic() of the last PC heartbeat
         self._generation = 0
         self._health = BusHealth.CLOSED
         self._last_error = ''
@@ -140,7 +142,8 @@ class CanopenValveBus:
         self._watch = HeartbeatWatch(layout.module_timeout)
         self._counts = dict.fromkeys(('frames_sent', 'send_failures', 'feedback_frames',
                                       'receive_errors', 'reconnects', 'reconnect_attempts',
-                                      'heartbeat_losses', 'emcy', 'vents_by_monitor'), 0)
+                                      'heartbeat_losses', 'emcy', 'vents_by_monitor',
+                                      'heartbeats_sent'), 0)
         self._next_retry: Optional[float] = None
         self._interval = self.backoff_initial
         self._receive_filter = ''
@@ -177,21 +180,21 @@ class CanopenValveBus:
                 self._start_modules()
 
     def activate(self) -> None:
-        """NMT start every module and produce this PC's heartbeat."""
+        """NMT start every module and send the first heartbeat (then :meth:`send` does)."""
         with self._io_lock:
             self._active = True
             if self._network is not None and self.health is BusHealth.OK:
                 self._start_modules()
 
     def deactivate(self) -> None:
-        """Vent, then NMT pre-operational (the heartbeat producer keeps going)."""
+        """Vent, then NMT pre-operational; no heartbeat from here until :meth:`activate`."""
         with self._io_lock:
             self._vent_now()
             self._active = False
             self._nmt_all('PRE-OPERATIONAL')
 
     def close(self) -> None:
-        """Vent, NMT stop, heartbeat off, bus shut down (idempotent)."""
+        """Vent, NMT stop, bus shut down (idempotent)."""
         with self._io_lock:
             if self._network is not None:
                 self._vent_now()
@@ -252,12 +255,6 @@ class CanopenValveBus:
 
     def _teardown(self) -> None:
         self._stop_monitor()
-        task, self._heartbeat_task = self._heartbeat_task, None
-        if task is not None:
-            try:
-                task.stop()
-            except (can.CanError, OSError, ValueError) as exc:
-                self._last_error = self._last_error or f'heartbeat stop: {exc}'
         network, self._network, self._bus = self._network, None, None
         with self._lock:
             self._generation += 1
@@ -357,13 +354,32 @@ class CanopenValveBus:
 
     def _start_modules(self) -> None:
         self._nmt_all('OPERATIONAL')
-        if self._heartbeat_task is None and self._network is not None:
-            try:
-                self._heartbeat_task = self._network.send_periodic(
-                    0x700 + self.layout.pc_node_id, bytes([PC_STATE_OPERATIONAL]),
-                    self.layout.heartbeat_period)
-            except (can.CanError, OSError, ValueError) as exc:
-                self._set_error(f'cannot start the heartbeat producer: {exc}')
+        self._beat(force=True)
+
+    def _beat(self, force: bool = False) -> None:
+        """
+        Send this PC's heartbeat if ``heartbeat_period`` has passed (or ``force``).
+
+        The heartbeat goes out with the setpoints, from the caller's thread, not from a timer
+        of its own: it proves that the driver's loop runs, so a driver that hangs (not only
+        one that dies) falls silent and the modules vent by themselves.
+        """
+        bus = self._bus
+        now = time.monotonic()
+        if bus is None or not self._active or (
+                not force and now - self._last_beat < self.layout.heartbeat_period - 5e-4):
+            return
+        msg = can.Message(arbitration_id=0x700 + self.layout.pc_node_id,
+                          data=bytes([PC_STATE_OPERATIONAL]), is_extended_id=False)
+        try:
+            bus.send(msg, timeout=self.send_timeout)
+        except (can.CanError, OSError) as exc:
+            self._set_error(f'send of the heartbeat 0x{msg.arbitration_id:X} failed: '
+                            f'{type(exc).__name__}: {exc}')
+            return
+        self._last_beat = now
+        with self._lock:
+            self._counts['heartbeats_sent'] += 1
 
     def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
         node_id = can_id - 0x700
@@ -479,7 +495,10 @@ class CanopenValveBus:
             with self._lock:
                 if self._health is not BusHealth.OK or self._bus is None:
                     return False
-            return self._send_counts(counts)
+            if not self._send_counts(counts):
+                return False
+            self._beat()
+            return True
 
     def _send_counts(self, counts: Sequence[int]) -> bool:
         bus = self._bus

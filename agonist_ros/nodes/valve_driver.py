@@ -168,7 +168,14 @@ class ValveDriverNode(Node):
             # hop_limit 0 (IPv4 TTL 0): frames are looped back to this host, never routed.
             kwargs = {'port': p['can.port'], 'hop_limit': 0}
         if self._protocol == 'canopen':
-            return CanopenValveBus(canopen_layout(self), n, interface, channel,
+            layout = canopen_layout(self)
+            gap = 1.5 / self.get_parameter('rate_hz').value   # longest gap between sends
+            if layout.consumer_timeout <= gap + layout.heartbeat_period:
+                raise ValueError(
+                    f'canopen.consumer_timeout = {layout.consumer_timeout} s must exceed 1.5 / '
+                    f'rate_hz + canopen.heartbeat_period = {gap + layout.heartbeat_period:.3g} '
+                    's (the heartbeat goes out with the setpoints)')
+            return CanopenValveBus(layout, n, interface, channel,
                                    bitrate=p['can.bitrate'] or None, bus_kwargs=kwargs,
                                    clock=self._now)
         layout = {key: self.get_parameter(f'layout.{key}').value for key in LAYOUT_DEFAULTS}

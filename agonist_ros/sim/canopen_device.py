@@ -181,9 +181,10 @@ class CanopenRegulatorEmulator:
                 self._start_pdos(module)
             elif state != OPERATIONAL:
                 module.pdo_maps_read = False
-            if state == OPERATIONAL:
+            if state == OPERATIONAL and module.in_error:
                 with self._lock:
                     module.in_error = False
+                module.node.emcy.reset(0)   # EMCY 0x0000: the error is gone
 
     def _start_pdos(self, module: _Module) -> None:
         node = module.node

@@ -62,6 +62,7 @@ class Rig:
         self.hardware_id = f'virtual:{self.channel}'
 
     def send(self, values):
+        self.last_sent = time.monotonic()
         self.pub.publish(Float64MultiArray(data=[float(v) for v in values]))
 
     def diag(self):
@@ -146,3 +147,16 @@ def test_a_consumer_time_the_send_cadence_cannot_keep_fails_configure(rig):
     r = rig(**{'canopen.consumer_timeout': 0.03})   # 1.5 / 100 Hz + 0.02 s = 0.035 s
     assert r.node.valve_bus is None
     assert r.emu.nmt_state(2) == 'PRE-OPERATIONAL'
+
+
+def test_the_watchdog_vents_the_module_outputs_when_commands_stop(rig):
+    r = rig()
+    assert wait_until(lambda: r.emu.nmt_state(2) == 'OPERATIONAL', 5.0)
+    assert wait_until(lambda: r.pub.get_subscription_count() > 0, 5.0)
+    assert wait_until(lambda: (r.send([0.1] * N), r.emu.commanded()[0].min() > 0.09)[1], 5.0,
+                      period=0.02)
+    t_last = r.last_sent             # the last command
+    assert wait_until(lambda: not r.emu.commanded()[0].any(), 2.0)
+    assert time.monotonic() - t_last >= 0.1   # not before command_timeout
+    time.sleep(0.3)                  # the driver keeps feeding the modules: no device trip
+    assert r.emu.nmt_state(2) == 'OPERATIONAL' and not r.emu.vent_events()

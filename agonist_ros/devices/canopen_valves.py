@@ -149,7 +149,6 @@ class CanopenValveBus:
         self._receive_filter = ''
         self._fb_pressures = np.full(self.n_channels, np.nan)
         self._fb_stamps = np.full(self.n_channels, np.nan)
-        self._zero = [0] * self.n_channels
         self._stop = threading.Event()
         self._monitor: Optional[threading.Thread] = None
 

@@ -39,7 +39,6 @@ from typing import Dict, List
 from agonist_ros.devices.can_valves import RawLayout
 from agonist_ros.nodes import common
 from agonist_ros.nodes.canopen_params import canopen_layout, declare_protocol
-from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator
 from agonist_ros.sim.emulators import GloveEmulator, RegulatorEmulator
 from agonist_ros.sim.parameters import GLOVE, SimParameters, TRACKER
 from agonist_ros.sim.plant import Plant
@@ -225,7 +224,8 @@ class PlantSimNode(Node):
     # -- devices ---------------------------------------------------------------------------
     def _open_devices(self) -> None:
         try:
-            if self._canopen is not None:
+            if self._canopen is not None:   # (the raw layout does not load canopen)
+                from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator
                 self.regulators = CanopenRegulatorEmulator(self._bus_args, self._canopen,
                                                            len(self.plant.actuators))
             else:

@@ -41,7 +41,6 @@ from typing import Dict, Optional, Sequence
 
 from agonist_ros.devices.can_valves import (
     BusHealth, DEFAULT_FULL_SCALE_MPA, RawLayout, ValveBus, ValveBusError)
-from agonist_ros.devices.canopen_valves import CanopenValveBus
 from agonist_ros.devices.valve_safety import GateState, SafetyGate
 from agonist_ros.nodes import common
 from agonist_ros.nodes.canopen_params import canopen_layout, declare_protocol
@@ -175,6 +174,8 @@ class ValveDriverNode(Node):
                     f'canopen.consumer_timeout = {layout.consumer_timeout} s must exceed 1.5 / '
                     f'rate_hz + canopen.heartbeat_period = {gap + layout.heartbeat_period:.3g} '
                     's (the heartbeat goes out with the setpoints)')
+            # imported here: the raw layout does not load the canopen package
+            from agonist_ros.devices.canopen_valves import CanopenValveBus
             return CanopenValveBus(layout, n, interface, channel,
                                    bitrate=p['can.bitrate'] or None, bus_kwargs=kwargs,
                                    clock=self._now)
@@ -243,8 +244,8 @@ class ValveDriverNode(Node):
         self._period = 1.0 / self.get_parameter('rate_hz').value
         self._timer = self.create_timer(self._period, self._on_tick)
         self._slack = False
-        if isinstance(self._valves, CanopenValveBus):
-            self._valves.activate()   # NMT start, this PC's heartbeat on
+        if self._protocol == 'canopen' and self._valves is not None:
+            self._valves.activate()   # NMT start, this PC's first heartbeat
         self._send()   # the safe output (or the latch) at once
         return super().on_activate(state)
 
@@ -252,7 +253,7 @@ class ValveDriverNode(Node):
         """Stop taking commands and vent."""
         self._stop_io()
         self.vent('deactivated')
-        if isinstance(self._valves, CanopenValveBus):
+        if self._protocol == 'canopen' and self._valves is not None:
             self._valves.deactivate()   # vent again, then NMT pre-operational
         gate = self._gate
         if gate is not None and gate.state is not GateState.STOPPED:
@@ -506,7 +507,7 @@ class ValveDriverNode(Node):
                  ('oldest_command_age_s', self._max_age_seen)]
         pairs += list(self._counts.items())
         pairs.append(('protocol', self._protocol))
-        if isinstance(valves, CanopenValveBus):
+        if self._protocol == 'canopen':
             pairs += list(valves.counters().items())
             for node_id, m in valves.modules().items():
                 pairs += [(f'module.{node_id}.{key}', m[key]) for key in (

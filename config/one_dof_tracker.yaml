@@ -27,6 +27,7 @@ valve_driver:
     layout.full_scale_mpa: 0.2
     layout.byte_order: little
     layout.is_extended_id: false
+    layout.protocol: raw            # or canopen (CiA 401 modules: canopen.*, docs/hardware.md)
     safe_pressure: 0.0              # MPa on watchdog / ~/stop / deactivate / exit (vent)
     command_timeout: 0.1            # s without a valid /pressure_commands -> safe pressure
     reject_stale_commands: true     # refuse a command published >= command_timeout ago
@@ -73,6 +74,7 @@ plant_sim:
     real_time_factor: 1.0           # simulated s per wall s
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
+    layout.protocol: raw            # as valve_driver's (canopen: emulated CiA 401 modules)
     # The simulated tracker: sensor poses to the ATC3DG stand-in (sim/tracker_standin.py).
     sensor.output: atc3dg
     tracker.rate_hz: 80.0

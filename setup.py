@@ -16,6 +16,7 @@ EXECUTABLES = {
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
+    'raw_dbc': 'agonist_ros.devices.dbc:main',
     'calibrate_tracker': 'agonist_ros.tools.calibrate_tracker:main',
     'glove_exporter': 'agonist_ros.tools.glove_exporter:main',
 }
@@ -29,7 +30,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.eds')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools'],

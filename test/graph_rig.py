@@ -18,6 +18,7 @@ Deadlines everywhere; no bare sleep decides an outcome.
 """
 
 import bisect
+import math
 import os
 import random
 import signal
@@ -94,6 +95,14 @@ def graph_domain() -> int:
     of the run leaves behind can reach these graphs' valve drivers.
     """
     return 101 + (int(os.environ['ROS_DOMAIN_ID']) % 100)
+
+
+def settled_error(obs, target, window=1.0, joint='hinge'):
+    """Return |mean true angle over the last ``window`` s - target| (inf: too few samples)."""
+    recent = [s[joint] for t, s in since(obs.truth, time.monotonic() - window)]
+    if len(recent) < 20:
+        return math.inf
+    return abs(sum(recent) / len(recent) - target)
 
 
 def decode_counts(data: bytes) -> Tuple[int, ...]:
@@ -419,6 +428,9 @@ class Observer:
         self._wall_minus_monotonic = clock_offset()
         self.truth, self.commands, self.diags, self.states = [], [], [], []
         self.pressure_states = []
+        #: (receive time, DiagnosticStatus) and (receive time, DiagnosticStatus, the
+        #: publishing node's own stamp of it on this monotonic clock)
+        self.diag_stamps = []
         self.node.create_subscription(
             JointState, '/plant_sim/ground_truth',
             lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
@@ -456,14 +468,15 @@ class Observer:
         self.joint_stamps.append((stamp - self._wall_minus_monotonic, position))
 
     def _on_diag(self, msg):
-        # (receive time, status, the publishing node's own stamp on this clock)
+        t = time.monotonic()
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         t_node = stamp - self._wall_minus_monotonic
-        self.diags.extend((time.monotonic(), s, t_node) for s in msg.status)
+        self.diags.extend((t, s) for s in msg.status)
+        self.diag_stamps.extend((t, s, t_node) for s in msg.status)
 
     def statuses(self, node_name: str, t0: float = 0.0):
         """Return (receive time, DiagnosticStatus, node stamp) of ``node_name`` since t0."""
-        return [(t, s, tn) for t, s, tn in since(self.diags, t0) if node_name in s.name]
+        return [(t, s, tn) for t, s, tn in since(self.diag_stamps, t0) if node_name in s.name]
 
     def publish(self, values):
         """Publish one /pressure_commands message with ``values`` (floats)."""

@@ -17,7 +17,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from graph_rig import (BEST_EFFORT, BusListener, free_udp_port, graph_domain, Observer,
-                       Processes, since, wait_for)
+                       Processes, settled_error, since, wait_for)
 import pytest
 from sensor_msgs.msg import JointState
 
@@ -42,20 +42,12 @@ def graph(colcon_install, installed_env, tmp_path):
     listener.close()
 
 
-def _settled_error(obs, target, window=1.0):
-    now = time.monotonic()
-    recent = [s['hinge'] for t, s in since(obs.truth, now - window)]
-    if len(recent) < 20:
-        return math.inf
-    return abs(sum(recent) / len(recent) - target)
-
-
 def test_minus_30_deg_reaches_the_pid_band_across_processes(graph):
     """one_dof, feedback (Table 5 gains): -30 deg within 1 deg, as the simulator measured."""
     procs, listener, obs = graph
     procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
-    ok = wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=25.0)
-    assert ok, (f'error {math.degrees(_settled_error(obs, -30 * DEG)):.2f} deg\n'
+    ok = wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=25.0)
+    assert ok, (f'error {math.degrees(settled_error(obs, -30 * DEG)):.2f} deg\n'
                 + procs.logs())
     # the frames the plant obeyed are the controller's, within [0, p_max]
     frames = listener.since(0.0)
@@ -152,7 +144,7 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
     """Freeze the glove stream: the controller drops to eq. 5 (the documented policy)."""
     procs, listener, obs = graph
     procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
-    assert wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, 25.0), procs.logs()
+    assert wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, 25.0), procs.logs()
     # feedforward for -30 deg at Ac 0.15: Ar = 1/3 -> Pf = 0.1, Pe = 0.05 (eq. 3-5)
     feedforward = [0.1, 0.05]
     # The observer's /pressure_commands subscription may match the controller's publisher
@@ -178,7 +170,7 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
             f'{gap:.3f} s (a starved controller process?)')
         assert wait_for(lambda: any(
             s.level == DiagnosticStatus.WARN and 'stale' in s.message
-            and 'ar_ac_controller' in s.name for t, s, _ in since(obs.diags, t_freeze)), 3.0)
+            and 'ar_ac_controller' in s.name for t, s in since(obs.diags, t_freeze)), 3.0)
     finally:
         procs.signal('plant_sim', signal.SIGCONT)
 

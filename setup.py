@@ -6,7 +6,7 @@ from setuptools import find_packages, setup
 
 package_name = 'agonist_ros'
 
-# One console script per executable (docs/architecture.md, section 2).
+# One console script per executable (docs/architecture.md, section Executables).
 EXECUTABLES = {
     'valve_driver': 'agonist_ros.nodes.valve_driver:main',
     'sensor_bridge': 'agonist_ros.nodes.sensor_bridge:main',

@@ -1,7 +1,7 @@
 """
 HandModel: joints, actuators, tendon groups and limits, built from the parameter layout.
 
-The parameter layout is ARCHITECTURE section 5 (flat ROS parameter names)::
+The parameter layout of docs/architecture.md, section Parameters (flat ROS parameter names)::
 
     joints: [dip, pip, mp]            # order of /joint_states
     actuators: [p1, p2, p3f, pe]      # order of /pressure_commands

@@ -2,7 +2,7 @@
 ar_ac_controller: targets + measured angles -> pressures per actuator.
 
 A thin shell over :class:`agonist_ros.core.controller.ArAcController`: it declares the
-parameters of ARCHITECTURE section 5 with descriptors, validates every set against the core
+parameters of docs/architecture.md with descriptors, validates every set against the core
 (refusing with the core's reason, all or nothing), and converts messages to core calls.
 
 Topics: subscribes ``/joint_states`` (best effort) and ``/joint_targets``; publishes
@@ -389,7 +389,7 @@ class ArAcControllerNode(Node):
 def main(args=None) -> int:
     """Run the node (``ros2 run agonist_ros ar_ac_controller``)."""
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
-        'Parameters (ARCHITECTURE section 5) come from --params-file: joints, actuators, '
+        'Parameters (docs/architecture.md) come from --params-file: joints, actuators, '
         'p_max, mode, rate_hz, stale_timeout, stale_policy, joint.<j>.{flexor, extensor, '
         'theta_min, theta_max, ac, delay, target}, gains.<j>.{p, i, d}.'),
         epilog=common.PARAMS_EPILOG)

@@ -12,13 +12,14 @@ measurements.  Each case gets its own controller, is warmed up, then timed with
 ``time.perf_counter_ns`` around the ``step`` call alone (inputs are built beforehand); the
 cases are interleaved in rounds so a burst of load on the machine hits all of them alike.
 
-Baseline, measured in the same run: the same controller with its ``PidBank`` replaced by
-the loop it replaced (one scalar ``Pid.update`` per joint, as ``step`` did before), so the
-difference between the two rows is the PID part alone and everything else is identical.
-Two PID-only rows (the bank's ``update`` against that loop, 17 channels) and a numpy
-floor (one ``np.add`` on 17 floats: the cost of any numpy call here) help to read the
-numbers on another machine.  The garbage collector is left as the process has it (enabled,
-like a node) unless ``--no-gc``; the collections during the timed steps are reported.
+Baseline, measured in the same run: the same controller with its ``PidBank`` replaced by a
+loop of one scalar ``Pid.update`` per joint (``test/pid_reference.py``, the plain reference
+the bank is tested against, bit for bit), so the difference between the two rows is the PID
+part alone and everything else is identical.  Two PID-only rows (the bank's ``update``
+against that loop, 17 channels) and a numpy floor (one ``np.add`` on 17 floats: the cost of
+any numpy call here) help to read the numbers on another machine.  The garbage collector is
+left as the process has it (enabled, like a node) unless ``--no-gc``; the collections during
+the timed steps are reported.
 """
 
 import argparse
@@ -39,19 +40,21 @@ DT = 0.005              # 200 Hz control cycle
 
 
 def _core():
-    """Import the core from this checkout (the script is run without installing it)."""
-    if ROOT not in sys.path:
-        sys.path.insert(0, ROOT)
+    """Import the core from this checkout and the scalar reference PID from its test/."""
+    for path in (os.path.join(ROOT, 'test'), ROOT):
+        if path not in sys.path:
+            sys.path.insert(0, path)
     from agonist_ros.core import controller, hand, params, pid
-    return controller, hand, params, pid
+    import pid_reference
+    return controller, hand, params, pid, pid_reference
 
 
 class ScalarPidLoop:
-    """The controller's PID before PidBank: one scalar ``Pid`` per joint, in a loop."""
+    """The baseline PID: one scalar reference ``Pid`` per joint, in a loop."""
 
-    def __init__(self, pid_module, gains):
-        """Create one ``Pid`` per channel."""
-        self._pids = [pid_module.Pid(g) for g in gains]
+    def __init__(self, reference, gains):
+        """Create one reference ``Pid`` per channel."""
+        self._pids = [reference.Pid(g) for g in gains]
 
     def __len__(self):
         """Return the number of channels."""
@@ -63,14 +66,14 @@ class ScalarPidLoop:
             p.reset(keep_integral=keep_integral)
 
     def update(self, setpoints, measurements, dt, u_ff=None):
-        """Return the outputs, computed exactly as ``step`` did before ``PidBank``."""
+        """Return the outputs as an array, one ``Pid.update`` per channel."""
         if u_ff is None:
             u_ff = np.zeros(len(self._pids))
         return np.array([p.update(sp, m, dt, ff) for p, sp, m, ff in
                          zip(self._pids, setpoints, measurements, u_ff)])
 
     def update_lists(self, setpoints, measurements, dt, u_ff=None):
-        """Do :meth:`update` on lists and return a list (the call ``step`` makes now)."""
+        """Do :meth:`update` on lists and return a list (the call ``step`` makes)."""
         if u_ff is None:
             u_ff = [0.0] * len(self._pids)
         return [p.update(sp, m, dt, ff) for p, sp, m, ff in
@@ -96,14 +99,14 @@ class StepCase:
 
     def __init__(self, core, config, mode, pid_impl, total):
         """Build the controller (with the scalar loop for the baseline) and its inputs."""
-        controller, hand, params, pid = core
+        controller, hand, params, _, reference = core
         self.config, self.mode, self.pid_impl = config, mode, pid_impl
         model = hand.HandModel.from_parameters(params.load_parameters(params.config_path(config)))
         self.joints = len(model.joints)
         self.c = controller.ArAcController(model, controller.ControllerConfig(mode=mode))
         if pid_impl == 'scalar loop':
-            # Swap the bank for the old loop (private attribute: this is a benchmark).
-            self.c._pid_bank = ScalarPidLoop(pid, self.c._pid_bank.gains)
+            # Swap the bank for the reference loop (private attribute: this is a benchmark).
+            self.c._pid_bank = ScalarPidLoop(reference, self.c._pid_bank.gains)
         self.targets, self.measured = _inputs(model, total)
         self.k = 0
         self.samples = []
@@ -155,11 +158,11 @@ class CallCase:
 
 
 def _call_cases(core):
-    controller, hand, params, pid = core
+    controller, hand, params, pid, reference = core
     model = hand.HandModel.from_parameters(
         params.load_parameters(params.config_path('squse_hand')))
     gains = controller.ArAcController(model)._pid_bank.gains
-    bank, loop = pid.PidBank(gains), ScalarPidLoop(pid, gains)
+    bank, loop = pid.PidBank(gains), ScalarPidLoop(reference, gains)
     targets, measured = _inputs(model, 1)
     sp, me = targets[0], measured[0]
     for impl in (bank, loop):
@@ -167,7 +170,7 @@ def _call_cases(core):
     a, b, out = np.ones(17), np.ones(17), np.empty(17)
     return [
         CallCase('PID only', 'PidBank.update, 17 channels', lambda: bank.update(sp, me, DT)),
-        CallCase('PID only', '17 x Pid.update (old loop)', lambda: loop.update(sp, me, DT)),
+        CallCase('PID only', '17 x Pid.update (reference)', lambda: loop.update(sp, me, DT)),
         CallCase('numpy floor', 'np.add on 17 floats', lambda: np.add(a, b, out=out)),
     ]
 

@@ -1,5 +1,5 @@
 """
-Behaviour of the pure PID core (agonist_ros.core.pid), no ROS involved.
+Behaviour of the pure PID core (agonist_ros.core.pid.PidBank), one channel, no ROS involved.
 
 Expected values are worked out by hand or from the physics of a simulated plant, not by
 re-running the controller's own formulas.
@@ -8,13 +8,37 @@ re-running the controller's own formulas.
 import math
 import re
 
-from agonist_ros.core.pid import ANTIWINDUP_MODES, Pid, PidGains
+from agonist_ros.core.pid import ANTIWINDUP_MODES, PidBank, PidGains
 from hypothesis import given, settings
 from hypothesis import strategies as st
 import numpy as np
 import pytest
 
 PAPER = {'p': 0.51, 'i': 1.85, 'd': 0.03}   # Table 5 of the paper, eq. 6 gains
+
+
+class Channel:
+    """A one-channel PidBank seen as a scalar PID (the controller's PID on one joint)."""
+
+    def __init__(self, gains):
+        self._bank = PidBank([gains])
+
+    @property
+    def gains(self):
+        return self._bank.gains[0]
+
+    @property
+    def state(self):
+        return self._bank.states[0]
+
+    def set_gains(self, gains):
+        self._bank.set_gains([gains])
+
+    def reset(self, keep_integral=False):
+        self._bank.reset(keep_integral=keep_integral)
+
+    def update(self, setpoint, measurement, dt, u_ff=0.0):
+        return float(self._bank.update([setpoint], [measurement], dt, [u_ff])[0])
 
 
 class FirstOrderPlant:
@@ -42,7 +66,7 @@ def close_loop(pid, plant, setpoints, dt):
 
 
 def replay(gains, inputs, dt=0.01):
-    pid = Pid(gains)
+    pid = Channel(gains)
     for r, y in inputs:
         pid.update(r, y, dt)
     return pid
@@ -58,7 +82,7 @@ def replay(gains, inputs, dt=0.01):
     (3.0, 2.0, 2.0, 0.0),
 ])
 def test_p_only_step_gives_kp_times_error(kp, setpoint, measurement, expected):
-    pid = Pid(PidGains(p=kp, i=0.0, d=0.0))
+    pid = Channel(PidGains(p=kp, i=0.0, d=0.0))
     assert pid.update(setpoint, measurement, 0.01) == pytest.approx(expected)
     assert pid.state.error == pytest.approx(setpoint - measurement)
     assert pid.state.d_term == 0.0
@@ -67,7 +91,7 @@ def test_p_only_step_gives_kp_times_error(kp, setpoint, measurement, expected):
 @pytest.mark.parametrize('mode', ANTIWINDUP_MODES)
 @pytest.mark.parametrize('ki, e, n, dt', [(1.85, 2.0, 100, 0.01), (0.5, -3.0, 37, 0.02)])
 def test_integral_ramp_constant_error(mode, ki, e, n, dt):
-    pid = Pid(PidGains(p=0.0, i=ki, d=0.0, antiwindup=mode))
+    pid = Channel(PidGains(p=0.0, i=ki, d=0.0, antiwindup=mode))
     for _ in range(n):
         u = pid.update(e, 0.0, dt)
     assert u == pytest.approx(ki * e * n * dt)
@@ -75,12 +99,12 @@ def test_integral_ramp_constant_error(mode, ki, e, n, dt):
 
 
 def test_feedforward_is_added():
-    pid = Pid(PidGains(p=2.0, i=0.0, d=0.0))
+    pid = Channel(PidGains(p=2.0, i=0.0, d=0.0))
     assert pid.update(1.0, 0.0, 0.01, u_ff=0.5) == pytest.approx(2.5)
 
 
 def test_integral_clamp():
-    pid = Pid(PidGains(p=0.0, i=10.0, d=0.0, i_min=-0.3, i_max=0.2, antiwindup='none'))
+    pid = Channel(PidGains(p=0.0, i=10.0, d=0.0, i_min=-0.3, i_max=0.2, antiwindup='none'))
     for _ in range(100):
         u = pid.update(1.0, 0.0, 0.01)
     assert u == pytest.approx(0.2)
@@ -94,7 +118,7 @@ def test_integral_clamp():
 @pytest.mark.parametrize('target', [-60.0, -30.0, 10.0])
 def test_paper_gains_converge_with_zero_steady_state_error(target):
     dt = 0.01
-    pid = Pid(PidGains(**PAPER))
+    pid = Channel(PidGains(**PAPER))
     plant = FirstOrderPlant(tau=0.5)
     us, ys = close_loop(pid, plant, [target] * 3000, dt)
     assert abs(plant.y - target) < 1e-3 * abs(target)
@@ -108,7 +132,7 @@ def test_paper_gains_converge_with_zero_steady_state_error(target):
 
 def test_paper_gains_converge_under_constant_disturbance():
     dt = 0.01
-    pid = Pid(PidGains(**PAPER))
+    pid = Channel(PidGains(**PAPER))
     plant = FirstOrderPlant(tau=0.5)
     for _ in range(4000):
         u = pid.update(-60.0, plant.y, dt)
@@ -122,33 +146,33 @@ def test_paper_gains_converge_under_constant_disturbance():
 def test_no_derivative_kick_on_setpoint_step():
     dt = 0.01
     gains = PidGains(p=0.0, i=0.0, d=1.0, d_filter_tau=0.0)
-    pid = Pid(gains)
+    pid = Channel(gains)
     pid.update(0.0, 0.0, dt)
     assert pid.update(1.0, 0.0, dt) == 0.0      # setpoint step: error jumps by +1, D silent
     # the same error step made by the measurement moving is a real motion: D reacts,
     # -Kd * (-1 - 0) / dt = +100
-    other = Pid(gains)
+    other = Channel(gains)
     other.update(0.0, 0.0, dt)
     assert other.update(0.0, -1.0, dt) == pytest.approx(100.0)
 
 
 def test_setpoint_step_with_full_pid_jumps_by_kp_only():
     dt = 0.01
-    pid = Pid(PidGains(p=0.51, i=0.0, d=0.03))
+    pid = Channel(PidGains(p=0.51, i=0.0, d=0.03))
     before = pid.update(0.0, 0.0, dt)
     after = pid.update(-60.0, 0.0, dt)
     assert after - before == pytest.approx(0.51 * -60.0)
 
 
 def test_first_update_has_no_derivative():
-    pid = Pid(PidGains(p=0.0, i=0.0, d=5.0, d_filter_tau=0.0))
+    pid = Channel(PidGains(p=0.0, i=0.0, d=5.0, d_filter_tau=0.0))
     assert pid.update(0.0, 123.0, 0.01) == 0.0
     assert pid.state.d_term == 0.0
 
 
 def test_filtered_derivative_of_a_ramp_reaches_the_slope():
     dt, slope, kd = 0.01, 2.0, 0.5
-    pid = Pid(PidGains(p=0.0, i=0.0, d=kd, d_filter_tau=0.05))
+    pid = Channel(PidGains(p=0.0, i=0.0, d=kd, d_filter_tau=0.05))
     for k in range(200):          # 2 s = 40 filter time constants
         pid.update(0.0, slope * k * dt, dt)
     assert pid.state.d_term == pytest.approx(-kd * slope, rel=1e-6)
@@ -159,7 +183,7 @@ def test_low_pass_attenuates_derivative_of_noise():
     noise = np.random.default_rng(1).normal(0.0, sigma, 5000)
 
     def d_terms(tau):
-        pid = Pid(PidGains(p=0.0, i=0.0, d=kd, d_filter_tau=tau))
+        pid = Channel(PidGains(p=0.0, i=0.0, d=kd, d_filter_tau=tau))
         out = []
         for y in noise:
             pid.update(0.0, float(y), dt)
@@ -173,7 +197,7 @@ def test_low_pass_attenuates_derivative_of_noise():
 
 
 def test_derivative_filter_is_stable_for_large_dt():
-    pid = Pid(PidGains(p=0.0, i=0.0, d=1.0, d_filter_tau=0.01))
+    pid = Channel(PidGains(p=0.0, i=0.0, d=1.0, d_filter_tau=0.01))
     for k in range(50):
         u = pid.update(0.0, (-1.0) ** k, 10.0)     # dt 1000 times tau
         assert abs(u) <= 0.21
@@ -183,7 +207,7 @@ def test_derivative_filter_is_stable_for_large_dt():
 
 def _recovery_time(mode, dt=0.02):
     """Saturate 20 s on an unreachable setpoint, reverse it, time until u leaves u_max."""
-    pid = Pid(PidGains(p=0.51, i=1.85, d=0.0, u_min=-1.0, u_max=1.0, antiwindup=mode))
+    pid = Channel(PidGains(p=0.51, i=1.85, d=0.0, u_min=-1.0, u_max=1.0, antiwindup=mode))
     plant = FirstOrderPlant(tau=0.5)
     us, _ = close_loop(pid, plant, [10.0] * int(20.0 / dt), dt)
     assert np.all(us[-100:] == 1.0)              # it really was saturated
@@ -206,8 +230,8 @@ def test_antiwindup_recovers_much_sooner_than_none():
 
 
 def test_conditional_integration_holds_while_saturated():
-    pid = Pid(PidGains(p=1.0, i=1.0, d=0.0, u_max=0.5,
-                       antiwindup='conditional_integration'))
+    pid = Channel(PidGains(p=1.0, i=1.0, d=0.0, u_max=0.5,
+                           antiwindup='conditional_integration'))
     for _ in range(100):
         pid.update(1.0, 0.0, 0.01)
     state = pid.state
@@ -222,7 +246,7 @@ def test_conditional_integration_holds_while_saturated():
 def test_back_calculation_tracks_the_limit():
     # PI, Tt = Ti = Kp / Ki = 1 s; held long in saturation the integral settles where
     # Ki e = (u_unsat - u) / Tt, i.e. u_unsat - u_max = Ki e Tt = 1 * 1 * 1.
-    pid = Pid(PidGains(p=1.0, i=1.0, d=0.0, u_max=0.5))
+    pid = Channel(PidGains(p=1.0, i=1.0, d=0.0, u_max=0.5))
     for _ in range(3000):
         pid.update(1.0, 0.0, 0.01)
     assert pid.state.u == 0.5
@@ -242,7 +266,7 @@ def test_effective_tracking_time(gains, expected):
 
 
 def test_back_calculation_without_integral_gain_leaves_integral_alone():
-    pid = Pid(PidGains(p=10.0, i=0.0, d=0.0, u_max=1.0))
+    pid = Channel(PidGains(p=10.0, i=0.0, d=0.0, u_max=1.0))
     for _ in range(100):
         pid.update(1.0, 0.0, 0.01)
     assert pid.state.i_term == 0.0
@@ -263,7 +287,7 @@ def test_output_always_within_clamps_and_finite(p, i, d, u_lo, width, i_lo, i_hi
                                                 tau, steps):
     gains = PidGains(p=p, i=i, d=d, i_min=i_lo, i_max=i_hi, u_min=u_lo, u_max=u_lo + width,
                      antiwindup=mode, tracking_time=tt, d_filter_tau=tau)
-    pid = Pid(gains)
+    pid = Channel(gains)
     for r, y, dt, ff in steps:
         u = pid.update(r, y, dt, u_ff=ff)
         assert math.isfinite(u)
@@ -276,7 +300,7 @@ def test_output_always_within_clamps_and_finite(p, i, d, u_lo, width, i_lo, i_hi
 
 def _mid_transient_inputs(gains, n=60, dt=0.01):
     """Return the inputs (setpoint, measurement) of a loop caught mid step response."""
-    pid, plant, inputs = Pid(gains), FirstOrderPlant(tau=0.5), []
+    pid, plant, inputs = Channel(gains), FirstOrderPlant(tau=0.5), []
     for _ in range(n):
         inputs.append((-60.0, plant.y))
         plant.step(pid.update(-60.0, plant.y, dt), dt)
@@ -315,7 +339,7 @@ def test_gain_change_mid_run_is_bumpless(change):
 
 def test_after_gain_change_the_loop_still_converges():
     dt = 0.01
-    pid = Pid(PidGains(**PAPER))
+    pid = Channel(PidGains(**PAPER))
     plant = FirstOrderPlant(tau=0.5)
     close_loop(pid, plant, [-60.0] * 50, dt)
     pid.set_gains(PidGains(p=1.0, i=3.0, d=0.01))
@@ -343,7 +367,7 @@ def test_invalid_gains_refused_and_old_gains_kept(field, value, rule):
     message = str(excinfo.value)
     assert f'PidGains.{field} = {value!r}' in message and rule in message
     with pytest.raises(ValueError):
-        Pid(bad)
+        Channel(bad)
 
     good = PidGains(**base)
     inputs = [(0.5, 0.1 * k) for k in range(10)]
@@ -365,7 +389,7 @@ def test_equal_limits_and_infinite_limits():
 # --- dt and input edge cases --------------------------------------------------------------
 
 def test_dt_zero_returns_previous_output_and_changes_nothing():
-    pid = Pid(PidGains(**PAPER))
+    pid = Channel(PidGains(**PAPER))
     assert pid.update(1.0, 0.0, 0.0) == 0.0             # nothing computed yet
     u = pid.update(1.0, 0.0, 0.01)
     state = pid.state
@@ -374,13 +398,13 @@ def test_dt_zero_returns_previous_output_and_changes_nothing():
 
 
 def test_dt_zero_before_any_update_respects_the_output_clamp():
-    pid = Pid(PidGains(p=1.0, i=0.0, d=0.0, u_min=0.2, u_max=1.0))
+    pid = Channel(PidGains(p=1.0, i=0.0, d=0.0, u_min=0.2, u_max=1.0))
     assert pid.update(0.0, 0.0, 0.0) == 0.2
 
 
 @pytest.mark.parametrize('dt', [-0.01, math.nan, math.inf, -math.inf])
 def test_bad_dt_refused_state_unchanged(dt):
-    pid = Pid(PidGains(**PAPER))
+    pid = Channel(PidGains(**PAPER))
     pid.update(1.0, 0.0, 0.01)
     state = pid.state
     with pytest.raises(ValueError, match=r'dt = ' + re.escape(repr(dt))):
@@ -401,7 +425,7 @@ def test_non_finite_inputs_refused_state_unchanged(name, value):
 
 
 def test_overflow_refused_state_unchanged():
-    pid = Pid(PidGains(p=1e300, i=0.0, d=0.0))
+    pid = Channel(PidGains(p=1e300, i=0.0, d=0.0))
     pid.update(1.0, 0.0, 0.01)
     state = pid.state
     with pytest.raises(ValueError, match='non-finite'):
@@ -412,7 +436,7 @@ def test_overflow_refused_state_unchanged():
 # --- reset ----------------------------------------------------------------------------------
 
 def _wound_up():
-    pid = Pid(PidGains(p=1.0, i=2.0, d=0.5, d_filter_tau=0.0))
+    pid = Channel(PidGains(p=1.0, i=2.0, d=0.5, d_filter_tau=0.0))
     for k in range(50):
         pid.update(1.0, 0.01 * k, 0.01)
     assert pid.state.i_term != 0.0
@@ -441,7 +465,7 @@ def test_reset_keep_integral():
 
 def test_tiny_ki_with_overflowing_tracking_time_stays_finite():
     """Kp/Ki overflowing to inf (Ki denormal) must not turn the integral into NaN."""
-    pid = Pid(PidGains(p=1.0, i=5e-324, d=0.0, u_min=0.0, u_max=1.0))
+    pid = Channel(PidGains(p=1.0, i=5e-324, d=0.0, u_min=0.0, u_max=1.0))
     for _ in range(3):
         assert pid.update(5.0, 0.0, 0.01) == 1.0
     assert math.isfinite(pid.state.i_term)

@@ -1,5 +1,5 @@
 """
-PidBank (agonist_ros.core.pid) against N independent scalar Pid objects, the reference.
+PidBank (agonist_ros.core.pid) against N independent scalar references (pid_reference.Pid).
 
 The property test drives a bank and N ``Pid`` with the same random gains (every anti-windup
 mode, zero / tiny / huge gains, tracking times, filter constants and clamps), the same random
@@ -14,10 +14,11 @@ import math
 from agonist_ros.core.controller import ArAcController, ControllerConfig
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.params import config_path, load_parameters
-from agonist_ros.core.pid import ANTIWINDUP_MODES, Pid, PidBank, PidGains
+from agonist_ros.core.pid import ANTIWINDUP_MODES, PidBank, PidGains
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 import numpy as np
+from pid_reference import Pid
 import pytest
 
 TINY = 5e-324
@@ -109,9 +110,6 @@ def reference_set_gains(pids, gains):
             pid.set_gains(g)
         except ValueError as exc:
             return f'PidBank.set_gains: channel {k}: ' + str(exc)[len('set_gains: '):]
-        if not math.isfinite(pid.state.u_unsat):
-            return (f'PidBank.set_gains: channel {k}: bumpless transfer gives a non-finite '
-                    f'u_unsat {pid.state.u_unsat!r}')
     return None
 
 
@@ -268,13 +266,9 @@ def test_arrays_in_and_out_are_not_shared_with_the_state():
         twin.update([1.0, 1.0], [0.1, 0.1], 0.01).tolist()
 
 
-def test_set_gains_refuses_an_overflowing_output_that_pid_accepts():
-    """The one place the bank is stricter than Pid (see PidBank.set_gains)."""
+def test_set_gains_refuses_a_transfer_to_an_overflowing_output():
+    """Ki == 0 and a Kp whose P term overflows: refused, so a dt == 0 update cannot give inf."""
     old, new = PidGains(p=1.0, i=0.0, d=0.0), PidGains(p=1e306, i=0.0, d=0.0)
-    pid = Pid(old)
-    pid.update(1e3, 0.0, 0.01)
-    pid.set_gains(new)
-    assert pid.update(1e3, 0.0, 0.0) == math.inf        # scalar Pid lets inf out
     bank = PidBank([old])
     bank.update([1e3], [0.0], 0.01)
     with pytest.raises(ValueError, match=r'channel 0: .* non-finite u_unsat inf'):
@@ -296,7 +290,7 @@ def test_reset_keep_integral_per_channel():
 
 @pytest.mark.parametrize('mode', ['feedback', 'feedforward_feedback'])
 def test_controller_feedback_equals_a_scalar_pid_per_joint(mode):
-    """Check that the controller's bank gives what its former loop of one Pid per joint gave."""
+    """Check that the controller's feedback is one scalar reference PID per joint."""
     m = HandModel.from_parameters(load_parameters(config_path('squse_hand')))
     cfg = ControllerConfig(mode=mode)
     c = ArAcController(m, cfg)

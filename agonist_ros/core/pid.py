@@ -1,5 +1,5 @@
 """
-PID controller for the joint-angle loop: pure logic, no ROS.
+PID controllers for the joint-angle loop, one channel per joint: pure logic, no ROS.
 
 The feedback law is the paper's eq. 6 (section 3.4)::
 
@@ -20,7 +20,7 @@ kept and two weak points improved:
   time constant ``d_filter_tau``, so sensor noise is not amplified without bound.  With a
   constant setpoint ``-d(measurement)/dt == de/dt``, i.e. this is exactly eq. 6.
 
-Discrete form, one ``update(setpoint, measurement, dt, u_ff)`` per sample:
+Discrete form, per channel and sample (``setpoint``, ``measurement``, ``dt``, ``u_ff``):
 
 * ``P = Kp e``.
 * ``D``: the filtered derivative of the measurement, ``yd``, follows
@@ -48,12 +48,14 @@ Anti-windup modes (``PidGains.antiwindup``):
 * ``'none'``: plain integration, bounded only by ``[i_min, i_max]``.
 
 Gain changes are bumpless: besides the integral-term storage above, when the new gains have
-integral action (``Ki > 0``) :meth:`Pid.set_gains` moves ``I`` so that the last
+integral action (``Ki > 0``) :meth:`PidBank.set_gains` moves ``I`` so that the last
 ``u_unsat`` is unchanged under the new ``Kp`` / ``Kd`` (the integrator then bleeds the
 difference out); with ``Ki == 0`` there is nothing to absorb it and ``Kp`` / ``Kd`` act at
-once.
+once.  A transfer that would put a non-finite integral term or output out is refused
+(:meth:`PidBank.set_gains`).
 
-``Pid`` is safe to call from several threads (one lock around its state).
+``test/pid_reference.py`` holds a scalar reference of one channel, written out plainly;
+``test_pid_bank.py`` requires the bank to equal it bit for bit.
 """
 
 from dataclasses import dataclass
@@ -171,184 +173,29 @@ class PidState:
     integrating: bool = False
 
 
-class Pid:
-    """PID controller with derivative on the measurement, see the module docstring."""
-
-    def __init__(self, gains: PidGains):
-        """Create a controller; raise ValueError if ``gains`` are invalid."""
-        self._lock = threading.Lock()
-        self._gains = gains.validate()
-        self._i_term = 0.0
-        self._reset_locked(keep_integral=False)
-
-    @property
-    def gains(self) -> PidGains:
-        """Gains in use."""
-        return self._gains
-
-    @property
-    def state(self) -> PidState:
-        """State of the last update (or the idle state after construction / reset)."""
-        return self._state
-
-    def set_gains(self, gains: PidGains) -> None:
-        """Validate and swap in new gains, bumplessly; on error nothing changes."""
-        gains.validate()
-        with self._lock:
-            old = self._gains
-            i_term = self._i_term
-            if self._has_previous and gains.i > 0.0:
-                # Keep u_unsat of the last sample: I absorbs the P and D differences.
-                i_term += (old.p - gains.p) * self._state.error
-                i_term += (gains.d - old.d) * self._d_meas
-            i_term = _clamp(i_term, gains.i_min, gains.i_max)
-            if not math.isfinite(i_term):
-                raise ValueError(
-                    f'set_gains: bumpless transfer gives a non-finite integral term {i_term!r}')
-            s = self._state
-            if self._has_previous:
-                p_term = gains.p * s.error
-                d_term = -gains.d * self._d_meas
-                u_unsat = (s.u_unsat - s.p_term - s.i_term - s.d_term) + p_term + i_term + d_term
-            else:
-                p_term = d_term = u_unsat = 0.0
-            u = _clamp(u_unsat, gains.u_min, gains.u_max)
-            self._state = PidState(
-                error=s.error, p_term=p_term, i_term=i_term, d_term=d_term, u_unsat=u_unsat,
-                u=u, saturated=u != u_unsat, integrating=s.integrating)
-            self._i_term = i_term
-            self._gains = gains
-
-    def reset(self, keep_integral: bool = False) -> None:
-        """Forget derivative/filter state and the previous output; keep I if asked."""
-        with self._lock:
-            self._reset_locked(keep_integral)
-
-    def _reset_locked(self, keep_integral):
-        g = self._gains
-        self._i_term = _clamp(self._i_term if keep_integral else 0.0, g.i_min, g.i_max)
-        self._prev_measurement = 0.0
-        self._d_meas = 0.0          # filtered d(measurement)/dt
-        self._has_previous = False
-        u = _clamp(0.0, g.u_min, g.u_max)
-        self._state = PidState(i_term=self._i_term, u=u, saturated=u != 0.0)
-
-    def update(self, setpoint: float, measurement: float, dt: float,
-               u_ff: float = 0.0) -> float:
-        """
-        Advance one sample of ``dt`` seconds and return the clamped output ``u``.
-
-        ``dt == 0`` returns the previous output without changing anything (before any
-        update: 0 clamped into ``[u_min, u_max]``).  Negative or non-finite ``dt`` and
-        non-finite ``setpoint``, ``measurement`` or ``u_ff`` raise ValueError and leave the
-        state unchanged, as does an overflow to a non-finite result.
-        """
-        for name, value in (('setpoint', setpoint), ('measurement', measurement),
-                            ('dt', dt), ('u_ff', u_ff)):
-            if not _is_real(value) or not math.isfinite(value):
-                raise ValueError(f'Pid.update: {name} = {value!r} must be a finite number')
-        if dt < 0.0:
-            raise ValueError(f'Pid.update: dt = {dt!r} must be >= 0')
-        with self._lock:
-            if dt == 0.0:
-                return self._state.u
-            return self._update_locked(
-                float(setpoint), float(measurement), float(dt), float(u_ff))
-
-    def _update_locked(self, setpoint, measurement, dt, u_ff):
-        g = self._gains
-        error = setpoint - measurement
-        p_term = g.p * error
-
-        if self._has_previous:
-            tau = g.d_filter_tau
-            d_meas = (tau * self._d_meas + (measurement - self._prev_measurement)) / (tau + dt)
-        else:
-            d_meas = 0.0
-        d_term = -g.d * d_meas
-
-        base = u_ff + p_term + d_term
-        i_prev = self._i_term
-        increment = g.i * error * dt
-        candidate = i_prev + increment
-        integrating = True
-        if g.antiwindup == 'back_calculation':
-            i_term = self._back_calculate(g, base, candidate, dt)
-        elif g.antiwindup == 'conditional_integration':
-            i_term = candidate
-            if increment > 0.0 and base + candidate > g.u_max:
-                # Integrate up to the upper limit, never further, never backwards.
-                i_term = min(candidate, max(i_prev, g.u_max - base))
-                integrating = i_term > i_prev
-            elif increment < 0.0 and base + candidate < g.u_min:
-                i_term = max(candidate, min(i_prev, g.u_min - base))
-                integrating = i_term < i_prev
-        else:
-            i_term = candidate
-        i_term = _clamp(i_term, g.i_min, g.i_max)
-
-        u_unsat = base + i_term
-        u = _clamp(u_unsat, g.u_min, g.u_max)
-        for name, value in (('d_term', d_term), ('i_term', i_term), ('u_unsat', u_unsat)):
-            if not math.isfinite(value):
-                raise ValueError(
-                    f'Pid.update: non-finite {name} = {value!r} (inputs too large for gains)')
-
-        self._i_term = i_term
-        self._d_meas = d_meas
-        self._prev_measurement = measurement
-        self._has_previous = True
-        self._state = PidState(
-            error=error, p_term=p_term, i_term=i_term, d_term=d_term, u_unsat=u_unsat, u=u,
-            saturated=u != u_unsat, integrating=integrating)
-        return u
-
-    @staticmethod
-    def _back_calculate(g, base, candidate, dt):
-        """Solve I = candidate + dt/Tt (clamp(base + I) - (base + I)) for I (implicit)."""
-        if g.i == 0.0:
-            return candidate
-        unsat = base + candidate
-        if unsat > g.u_max:
-            limit = g.u_max
-        elif unsat < g.u_min:
-            limit = g.u_min
-        else:
-            return candidate
-        t_t = g.effective_tracking_time()
-        if not math.isfinite(t_t):
-            return candidate      # Ki so small that Kp/Ki overflows: no tracking to do
-        # Convex combination of the plain integral and the one that puts u_unsat on the
-        # limit (weights Tt and dt), so u_unsat stays on the saturated side and the implicit
-        # equation holds exactly; Tt == 0 gives the limit itself.
-        return (t_t * candidate + dt * (limit - base)) / (t_t + dt)
-
-
 class PidBank:
     """
-    N independent :class:`Pid` laws evaluated together, one :class:`PidGains` each.
+    N independent PID laws evaluated together, one :class:`PidGains` each.
 
-    Channel ``k`` of ``update(setpoints, measurements, dt, u_ff)`` computes exactly what
-    ``Pid(gains[k]).update(setpoints[k], measurements[k], dt, u_ff[k])`` would, with the same
-    IEEE operations in the same order (the module docstring's discrete law, anti-windup
-    modes, clamps, ``dt == 0`` rule and bumpless :meth:`set_gains`); ``test_pid_bank.py``
-    checks it against ``Pid``, which stays the reference implementation.  What differs:
+    Channel ``k`` of ``update(setpoints, measurements, dt, u_ff)`` follows the module
+    docstring's discrete law, anti-windup modes, clamps, ``dt == 0`` rule and bumpless
+    :meth:`set_gains`, with the same IEEE operations in the same order as the scalar
+    reference ``test/pid_reference.py`` (``test_pid_bank.py`` checks it).  Besides:
 
     * one ``dt`` for all channels, and every update advances every channel (so they share
       "has a previous measurement");
     * refusals name the channel: ``'PidBank.update: channel 3: setpoint = nan must be a
-      finite number'`` is ``Pid``'s message for that channel behind the prefix (a bad
-      ``dt``, shared by all channels, names none).  Input refusals are reported before
-      overflows, each for the lowest channel concerned, and the state is unchanged;
+      finite number'`` (a bad ``dt``, shared by all channels, names none).  Input refusals
+      are reported before overflows, each for the lowest channel concerned, and the state is
+      unchanged;
     * the channels' constants are unpacked once per gain set and the state is kept as lists
       of floats, so an update is one pass of plain float arithmetic over the channels: for
       the tens of channels of a hand this is several times faster than numpy, whose cost
       per call dominates at that size (``bench/core_step.py``).  :attr:`states` builds the
       per-channel :class:`PidState` records, :attr:`i_terms`, :attr:`outputs` and
       :attr:`errors` give arrays;
-    * :meth:`set_gains` refuses one transfer that ``Pid`` accepts (see there), so no
-      non-finite value ever comes out of a bank;
-    * overflow gives ``inf`` / ``nan`` as in ``Pid``; results are checked for finiteness.
+    * an update or gain set that would give a non-finite value is refused (see
+      :meth:`update` and :meth:`set_gains`), so no non-finite value ever comes out of a bank.
 
     Safe to call from several threads (one lock around its state).
     """
@@ -377,7 +224,7 @@ class PidBank:
 
     @property
     def states(self) -> Tuple[PidState, ...]:
-        """State of the last update per channel, as :attr:`Pid.state` would report it."""
+        """State of the last update per channel (or the idle state after construction/reset)."""
         with self._lock:
             rows = zip(self._error, self._p_term, self._i_term, self._d_term, self._u_unsat,
                        self._u, self._integrating)
@@ -419,8 +266,8 @@ class PidBank:
         for g in gains:
             t_t = g.effective_tracking_time()
             if g.antiwindup == 'back_calculation':
-                # Pid._back_calculate does more than return the candidate only with Ki > 0
-                # and a finite Tt.
+                # Back-calculation changes the plain integral only with Ki > 0 and a finite
+                # Tt (a Ki so small that Kp/Ki overflows leaves nothing to track).
                 mode = _TRACK if g.i > 0.0 and math.isfinite(t_t) else _PLAIN
             elif g.antiwindup == 'conditional_integration':
                 mode = _CONDITIONAL
@@ -434,13 +281,12 @@ class PidBank:
 
     def set_gains(self, gains: Sequence[PidGains]) -> None:
         """
-        Validate all new gains, then swap them in at once, bumplessly (as :meth:`Pid.set_gains`).
+        Validate all new gains, then swap them in at once, bumplessly (module docstring).
 
         Raise ValueError naming the channel if any gains are invalid, the count differs, or a
-        bumpless transfer would give a non-finite integral term; then nothing changes.  One
-        refusal more than :meth:`Pid.set_gains`: a non-finite ``u_unsat`` (Ki == 0 and a Kp so
-        large that ``Kp e`` overflows), which ``Pid`` accepts and would then report, and
-        return from a ``dt == 0`` update, as an infinite output when ``u_max`` is infinite.
+        bumpless transfer would give a non-finite integral term or a non-finite ``u_unsat``
+        (Ki == 0 and a Kp so large that ``Kp e`` overflows: a ``dt == 0`` update would return
+        it, as an infinite output when ``u_max`` is infinite); then nothing changes.
         """
         gains = self._validated(gains, 'PidBank.set_gains')
         if len(gains) != self._n:
@@ -596,7 +442,7 @@ class PidBank:
         if not math.isfinite(sum(u_unsats)):
             self._refuse_inputs(sp, meas, dt, ff)
             for k, u_unsat in enumerate(u_unsats):
-                if not math.isfinite(u_unsat):   # the lowest such channel, in Pid's order
+                if not math.isfinite(u_unsat):   # the lowest such channel, terms in order
                     for name, value in (('d_term', d_terms[k]), ('i_term', i_terms[k]),
                                         ('u_unsat', u_unsat)):
                         if not math.isfinite(value):
@@ -613,14 +459,14 @@ class PidBank:
         return list(us)
 
     def _refuse_inputs(self, sp, meas, dt, ff):
-        """Raise Pid's input refusal for the lowest channel with a bad input, if any."""
+        """Raise the input refusal for the lowest channel with a bad input, if any."""
         dt_ok = _is_real(dt) and math.isfinite(dt)
         isfinite = math.isfinite
         bad = [k for k in range(self._n)
                if not (isfinite(sp[k]) and isfinite(meas[k]) and (ff is None or isfinite(ff[k])))]
         if dt_ok and dt >= 0.0 and not bad:
             return
-        # A bad dt makes channel 0 refuse, at its first bad input in Pid's order.
+        # A bad dt makes channel 0 refuse, at its first bad input in the order below.
         k = bad[0] if dt_ok and dt >= 0.0 else 0
         for name, value in (('setpoint', float(sp[k])), ('measurement', float(meas[k])),
                             ('dt', dt), ('u_ff', 0.0 if ff is None else float(ff[k]))):

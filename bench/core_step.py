@@ -28,8 +28,10 @@ import gc
 import math
 import os
 import platform
+import subprocess
 import sys
 import time
+import types
 
 import numpy as np
 
@@ -97,9 +99,14 @@ def _inputs(model, steps, seed=1):
 class StepCase:
     """One controller stepping through its own inputs, timed step by step."""
 
-    def __init__(self, core, config, mode, pid_impl, total):
-        """Build the controller (with the scalar loop for the baseline) and its inputs."""
-        controller, hand, params, _, reference = core
+    def __init__(self, core, config, mode, pid_impl, total, controller=None):
+        """
+        Build the controller (with the scalar loop for the baseline) and its inputs.
+
+        ``controller``: the module of ``ArAcController`` (default: this checkout's).
+        """
+        default, hand, params, _, reference = core
+        controller = controller or default
         self.config, self.mode, self.pid_impl = config, mode, pid_impl
         model = hand.HandModel.from_parameters(params.load_parameters(params.config_path(config)))
         self.joints = len(model.joints)
@@ -130,7 +137,9 @@ class StepCase:
 
     def label(self):
         """Return the row label: config, joints, mode and PID implementation."""
-        pid_impl = '-' if self.mode == 'feedforward' else self.pid_impl
+        pid_impl = self.pid_impl
+        if self.mode == 'feedforward':      # no PID: name only where the controller is from
+            pid_impl = '-' + pid_impl[pid_impl.find(' @ '):] if ' @ ' in pid_impl else '-'
         return (self.config, str(self.joints), self.mode, pid_impl)
 
 
@@ -200,8 +209,7 @@ def machine():
     }
 
 
-def main(argv=None):
-    """Parse the flags, time every case and print the table."""
+def _parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
     parser.add_argument('--steps', type=int, default=20000,
                         help='timed steps per case (default 20000, at least 10000 for the '
@@ -213,84 +221,150 @@ def main(argv=None):
     parser.add_argument('--no-gc', action='store_true',
                         help='disable the garbage collector while timing (default: leave it '
                              'enabled, as in a node)')
+    parser.add_argument('--against', metavar='REV',
+                        help='also time core/controller.py as it is at git revision REV (the '
+                             'rest of the core from this checkout), interleaved with this '
+                             "checkout's: a before/after in the same run")
     parser.add_argument('--markdown', action='store_true',
                         help='print a markdown report (machine, table, verdict) instead of '
                              'a plain table')
     args = parser.parse_args(argv)
     if args.steps < args.rounds or args.rounds < 1 or args.warmup < 0:
         parser.error('need --steps >= --rounds >= 1 and --warmup >= 0')
+    return args
 
-    core = _core()
+
+def _controller_at(rev):
+    """Load ``agonist_ros/core/controller.py`` of git revision ``rev`` as a module."""
+    path = f'{rev}:agonist_ros/core/controller.py'
+    proc = subprocess.run(['git', '-C', ROOT, 'show', path], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f'--against {rev}: git show {path} failed: {proc.stderr.strip()}')
+    name = f'controller_at_{rev}'
+    module = types.ModuleType(name)
+    module.__file__ = path
+    sys.modules[name] = module      # dataclasses look their module up there
+    exec(compile(proc.stdout, path, 'exec'), module.__dict__)
+    return module
+
+
+def _step_cases(core, total, against):
+    """Return the step cases: every config and mode, each PID, and the --against controller."""
     controller = core[0]
-    per_round = args.steps // args.rounds
-    steps = per_round * args.rounds
-    total = args.warmup + steps
+    other = None if against is None else _controller_at(against)
     cases = []
     for config in CONFIGS:
         for mode in controller.MODES:
             cases.append(StepCase(core, config, mode, 'PidBank', total))
+            if other is not None:
+                cases.append(StepCase(core, config, mode, f'PidBank @ {against}', total,
+                                      controller=other))
             if mode != 'feedforward':
                 cases.append(StepCase(core, config, mode, 'scalar loop', total))
-    calls = _call_cases(core)
+    return cases
 
-    for case in cases + calls:
+
+def _time(cases, args):
+    """Warm every case up, then time them in interleaved rounds; return the GC collections."""
+    per_round = args.steps // args.rounds
+    for case in cases:
         case.run(args.warmup, record=False)
     gc_was = gc.isenabled()
     if args.no_gc:
         gc.disable()
     collections = sum(s['collections'] for s in gc.get_stats())
     for _ in range(args.rounds):
-        for case in cases + calls:
+        for case in cases:
             case.run(per_round, record=True)
     collections = sum(s['collections'] for s in gc.get_stats()) - collections
     if args.no_gc and gc_was:
         gc.enable()
+    return collections
 
-    # The baseline computes the same thing: check it, so the comparison is fair.
+
+def _check_baselines(cases):
+    """
+    Refuse a scalar-loop baseline that computes otherwise than the bank (an unfair row).
+
+    Return a note per ``--against`` case: whether its last cycle equals this checkout's bit
+    for bit.
+    """
     by_key = {(c.config, c.mode, c.pid_impl): c for c in cases}
+    notes = []
     for (config, mode, impl), case in by_key.items():
+        mine = by_key[(config, mode, 'PidBank')].last
         if impl == 'scalar loop':
-            bank_u = by_key[(config, mode, 'PidBank')].last.u
-            if not np.allclose(case.last.u, bank_u, rtol=1e-12, atol=1e-15):
+            if not np.allclose(case.last.u, mine.u, rtol=1e-12, atol=1e-15):
                 raise SystemExit(f'{config} {mode}: PidBank and the scalar loop disagree')
+        elif impl != 'PidBank':
+            same = repr(case.last) == repr(mine)
+            notes.append(f'{config} {mode}: last cycle of {impl} '
+                         f'{"identical to" if same else "DIFFERS from"} this checkout')
+    return notes
 
+
+def _rows(cases):
     rows = []
-    for case in cases + calls:
+    for case in cases:
         ns = np.array(case.samples, dtype=float)
         rows.append(case.label() + (f'{np.median(ns) / 1e3:.1f}',
                                     f'{np.percentile(ns, 99) / 1e3:.1f}',
                                     f'{ns.mean() / 1e3:.1f}', str(ns.size)))
-    header = ('config', 'joints', 'mode', 'PID', 'median us', 'p99 us', 'mean us', 'samples')
-    gc_note = (f'GC {"disabled" if args.no_gc else "enabled"} while timing, '
-               f'{collections} collections during the timed steps')
-    verdict = []
+    return rows
+
+
+def _verdict(cases):
+    parts = []
     for case in cases:
         if case.config == 'squse_hand' and case.pid_impl == 'PidBank':
             med = float(np.median(case.samples)) / 1e3
-            verdict.append(f'{case.mode} {med:.1f} us '
-                           f'({"met" if med <= GOAL_US else "NOT met"})')
-    verdict = f'goal squse_hand step <= {GOAL_US:.0f} us median: ' + '; '.join(verdict)
+            parts.append(f'{case.mode} {med:.1f} us ({"met" if med <= GOAL_US else "NOT met"})')
+    return f'goal squse_hand step <= {GOAL_US:.0f} us median: ' + '; '.join(parts)
 
-    if args.markdown:
-        for key, value in machine().items():
-            print(f'- {key}: {value}')
-        print(f'- command: `{" ".join(["bench/core_step.py"] + (argv or sys.argv[1:]))}`')
-        print(f'- {steps} timed steps per case after {args.warmup} warm-up steps, '
-              f'{args.rounds} interleaved rounds; {gc_note}')
-        print()
-        print('| ' + ' | '.join(header) + ' |')
-        print('|' + '|'.join('---:' if h.endswith(('us', 'samples', 'joints')) else '---'
-                             for h in header) + '|')
-        for row in rows:
-            print('| ' + ' | '.join(row) + ' |')
-        print()
-        print(f'**{verdict}**')
-    else:
-        widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header))]
-        for row in [header] + rows:
-            print('  '.join(cell.ljust(w) for cell, w in zip(row, widths)))
-        print(gc_note)
-        print(verdict)
+
+HEADER = ('config', 'joints', 'mode', 'PID', 'median us', 'p99 us', 'mean us', 'samples')
+
+
+def _print_markdown(rows, notes, verdict, context):
+    for key, value in machine().items():
+        print(f'- {key}: {value}')
+    for line in context + notes:
+        print(f'- {line}')
+    print()
+    print('| ' + ' | '.join(HEADER) + ' |')
+    print('|' + '|'.join('---:' if h.endswith(('us', 'samples', 'joints')) else '---'
+                         for h in HEADER) + '|')
+    for row in rows:
+        print('| ' + ' | '.join(row) + ' |')
+    print()
+    print(f'**{verdict}**')
+
+
+def _print_plain(rows, notes, verdict, context):
+    widths = [max(len(r[i]) for r in rows + [HEADER]) for i in range(len(HEADER))]
+    for row in [HEADER] + rows:
+        print('  '.join(cell.ljust(w) for cell, w in zip(row, widths)))
+    for line in context[1:] + notes:
+        print(line)
+    print(verdict)
+
+
+def main(argv=None):
+    """Parse the flags, time every case and print the table."""
+    args = _parse(argv)
+    core = _core()
+    steps = args.steps // args.rounds * args.rounds
+    cases = _step_cases(core, args.warmup + steps, args.against)
+    calls = _call_cases(core)
+    collections = _time(cases + calls, args)
+    notes = _check_baselines(cases)
+    context = [
+        f'command: `{" ".join(["bench/core_step.py"] + list(argv or sys.argv[1:]))}`',
+        f'{steps} timed steps per case after {args.warmup} warm-up steps, {args.rounds} '
+        f'interleaved rounds; GC {"disabled" if args.no_gc else "enabled"} while timing, '
+        f'{collections} collections during the timed steps']
+    printer = _print_markdown if args.markdown else _print_plain
+    printer(_rows(cases + calls), notes, _verdict(cases), context)
     return 0
 
 

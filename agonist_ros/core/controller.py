@@ -35,7 +35,8 @@ from dataclasses import dataclass, replace
 import math
 from typing import List, Optional, Sequence, Tuple
 
-from agonist_ros.core.coordination import AR_FLOOR
+from agonist_ros.core.coordination import (
+    angles_to_ar, ar_row, clip_pressures, group_row, tendon_pressures)
 from agonist_ros.core.floats import plain_floats
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.pid import PidBank, PidGains, PidState
@@ -231,14 +232,12 @@ class ArAcController:
         self._p_max = float(model.p_max)
         self._limits = [(float(s.theta_min), float(s.theta_max)) for s in specs]
         self._delay = [float(s.delay) for s in specs]
-        # Per joint, what the solve needs: theta_min, range and Ar floor (first pass), then
-        # its group's master, its Ac if it is the master (None otherwise), the master's Ac,
-        # its flexor and its group's extensor (actuator indices).
-        self._ar_rows = [(float(s.theta_min), float(s.theta_max) - float(s.theta_min),
-                          AR_FLOOR if shared[k] else 0.0) for k, s in enumerate(specs)]
+        # Per joint, the constants of eq. 7 and of eq. 11-17 (the model validated them).
+        self._ar_rows = [ar_row(s.theta_min, s.theta_max, shared[k])
+                         for k, s in enumerate(specs)]
         self._joint_rows = [
-            (master_of[k], ac_given[k] if master_of[k] == k else None, ac_given[master_of[k]],
-             model.actuator_index(s.flexor), extensor_of[k])
+            group_row(master_of[k], ac_given[k] if master_of[k] == k else None,
+                      ac_given[master_of[k]], model.actuator_index(s.flexor), extensor_of[k])
             for k, s in enumerate(specs)]
 
     @property
@@ -341,37 +340,16 @@ class ArAcController:
                           false_j, false_j, false_j, False, False, True)
 
     def _solve(self, t: float, u: List[float]):
-        """Eq. 7 -> eq. 11-17 -> delay -> saturation, one pass over the joints."""
-        ar = []
-        ar_limited = []
-        add_ar, add_limited = ar.append, ar_limited.append
-        for uk, (theta_min, span, floor) in zip(u, self._ar_rows):
-            raw = (uk - theta_min) / span
-            a = floor if raw < floor else (1.0 if raw > 1.0 else raw)
-            add_ar(a)
-            add_limited(a != raw)
-        rows = self._joint_rows
+        """Eq. 7 -> eq. 11-17 with the activation delays -> saturation (coordination.py)."""
+        ar, ar_limited = angles_to_ar(u, self._ar_rows)
         active = self._active(t)
-        pressures = [0.0] * self._n_act
-        ac = []
-        add_ac = ac.append
-        for (master, ac_own, ac_master, flexor, extensor), a, on in zip(rows, ar, active):
-            pe = ar[master] * ac_master          # the group's shared extensor (eq. 11)
-            # Non-masters are always in shared groups, so their Ar >= AR_FLOOR > 0.
-            ac_k = ac_own if ac_own is not None else pe / a      # eq. 14-15
-            add_ac(ac_k)
-            if on:
-                pressures[flexor] = (1.0 - a) * ac_k               # eq. 12, 16-17
-                if ac_own is not None:
-                    pressures[extensor] = pe
+        pressures, ac = tendon_pressures(ar, self._joint_rows, active, self._n_act)
         # pressures are bounded by Ac, so only a non-finite entry makes the sum non-finite
         if not math.isfinite(sum(pressures)):   # cannot happen with a valid model
             raise ControllerError(f'non-finite pressure computed: {pressures!r}')
-        p_max = self._p_max
-        clipped = [0.0 if x < 0.0 else (p_max if x > p_max else x) for x in pressures]
-        saturated = [c != x for c, x in zip(clipped, pressures)]
-        joint_sat = [lim or saturated[row[3]] or saturated[row[4]]
-                     for lim, row in zip(ar_limited, rows)]
+        clipped, saturated = clip_pressures(pressures, self._p_max)
+        joint_sat = [lim or saturated[flexor] or saturated[extensor]
+                     for lim, (_, _, _, flexor, extensor) in zip(ar_limited, self._joint_rows)]
         return tuple(clipped), saturated, ar, ac, joint_sat, active
 
 

@@ -10,6 +10,15 @@ The equations of the paper (section 3), each with its defined behaviour at the e
 * eq. 8-17 one extensor shared by a tendon group of n joints, Ac given on the master joint
   (:func:`solve_tendon_group`).
 
+Each equation is computed in one place, a function that runs once per control cycle on lists
+of floats for every joint of a hand (:func:`angles_to_ar` for eq. 5 and 7,
+:func:`tendon_pressures` for eq. 3-4 and 11-17, :func:`clip_pressures` for saturation), with
+per-joint constants prepared once (:func:`ar_row`, :func:`group_row`; plain tuples, which a
+loop unpacks faster than any tuple subclass). These take their inputs as valid (checked once,
+when the rows were built) and do nothing but the arithmetic, because the controller calls
+them on every cycle. The scalar functions above check their inputs, refuse bad ones with
+:class:`CoordinationError`, and then call them.
+
 Edge behaviour (documented here once, tested in ``test/test_coordination.py``):
 
 * A target (or PID output u) outside ``[theta_min, theta_max]`` is clamped into the range;
@@ -27,7 +36,7 @@ Edge behaviour (documented here once, tested in ``test/test_coordination.py``):
 
 from dataclasses import dataclass
 import math
-from typing import Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -56,16 +65,49 @@ def _check_range(theta_min: float, theta_max: float) -> None:
             f'theta_min = {theta_min!r} must be < theta_max = {theta_max!r}')
 
 
+#: Per joint, what eq. 5 / 7 need: ``(theta_min, theta_max - theta_min, floor)``.
+ArRow = Tuple[float, float, float]
+#: Per joint, what eq. 11-17 need: ``(master, ac_own, ac_master, flexor, extensor)``.
+GroupRow = Tuple[int, Optional[float], float, int, int]
+
+
+def ar_row(theta_min: float, theta_max: float, shared: bool = False) -> ArRow:
+    """
+    Return what eq. 5 / 7 need of a joint; refuse a non-finite or empty range.
+
+    ``(theta_min, span, floor)``: ``span = theta_max - theta_min`` (rad) and the smallest
+    Ar, :data:`AR_FLOOR` in a shared-extensor group (``shared``), else 0.
+    """
+    _check_range(theta_min, theta_max)
+    return (float(theta_min), float(theta_max) - float(theta_min),
+            AR_FLOOR if shared else 0.0)
+
+
+def angles_to_ar(values: Sequence[float],
+                 rows: Sequence[ArRow]) -> Tuple[List[float], List[bool]]:
+    """
+    Return Ar per joint by eq. 5 (``values`` are angles) or eq. 7 (PID outputs u), and flags.
+
+    ``Ar = (value - theta_min) / (theta_max - theta_min)`` clamped into ``[floor, 1]``; the
+    flag is True where the clamp or the floor changed it. ``values`` are finite floats, one
+    per row (unchecked: the per-cycle path).
+    """
+    ars = []
+    limited = []
+    add_ar, add_limited = ars.append, limited.append
+    for value, (theta_min, span, floor) in zip(values, rows):
+        raw = (value - theta_min) / span
+        ar = floor if raw < floor else (1.0 if raw > 1.0 else raw)
+        add_ar(ar)
+        add_limited(ar != raw)
+    return ars, limited
+
+
 def theta_to_ar(theta: float, theta_min: float, theta_max: float) -> Tuple[float, bool]:
     """Map an angle to Ar by eq. 5; return ``(Ar, clamped)`` with Ar in [0, 1]."""
     theta = _finite('theta', theta)
-    _check_range(theta_min, theta_max)
-    ar = (theta - theta_min) / (theta_max - theta_min)
-    if ar < 0.0:
-        return 0.0, True
-    if ar > 1.0:
-        return 1.0, True
-    return ar, False
+    (ar,), (clamped,) = angles_to_ar([theta], [ar_row(theta_min, theta_max)])
+    return ar, clamped
 
 
 def u_to_ar(u: float, theta_min: float, theta_max: float) -> Tuple[float, bool]:
@@ -93,7 +135,8 @@ def pressures_from_ar_ac(ar: float, ac: float) -> Tuple[float, float]:
     if not 0.0 <= ar <= 1.0:
         raise CoordinationError(f'Ar = {ar!r} must be within [0, 1]')
     ac = _check_ac(ac)
-    return ar * ac, (1.0 - ar) * ac
+    (pf, pe), _ = tendon_pressures([ar], [group_row(0, ac, ac, 0, 1)], [True], 2)
+    return pe, pf
 
 
 def ar_ac_from_pressures(pe: float, pf: float) -> Tuple[float, float]:
@@ -123,6 +166,44 @@ class GroupSolution:
     floored: Tuple[bool, ...]
 
 
+def group_row(master: int, ac_own: Optional[float], ac_master: float, flexor: int,
+              extensor: int) -> GroupRow:
+    """
+    Return what eq. 11-17 need of a joint (indices into the hand's joints and actuators).
+
+    ``master``: the joint whose Ac is given in this joint's group; ``ac_own``: this joint's
+    Ac if it is that master, else None; ``ac_master``: the master's Ac (MPa, > 0, checked
+    by the caller); ``flexor``: this joint's flexor; ``extensor``: its group's extensor.
+    """
+    return (master, ac_own, ac_master, flexor, extensor)
+
+
+def tendon_pressures(ars: Sequence[float], rows: Sequence[GroupRow], active: Sequence[bool],
+                     n_actuators: int) -> Tuple[List[float], List[float]]:
+    """
+    Return the pressures per actuator and Ac per joint of eq. 3-4 and 11-17 (MPa).
+
+    For every group, with Ar of its master ``m``: ``Pe = Ar_m Ac_m`` (eq. 11) on the shared
+    extensor, ``Pf_m = (1 - Ar_m) Ac_m`` (eq. 12), and for every other joint ``Ac_j = Pe /
+    Ar_j`` (eq. 13-15) and ``Pf_j = (1 - Ar_j) Ac_j`` (eq. 16-17); a lone pair is eq. 3-4.
+    A joint that is not ``active`` leaves its flexor (and, for a master, the extensor) at 0.
+    ``ars`` come from :func:`angles_to_ar` (a non-master's Ar >= :data:`AR_FLOOR` > 0); no
+    saturation here (:func:`clip_pressures`). Unchecked: the per-cycle path.
+    """
+    pressures = [0.0] * n_actuators
+    acs = []
+    add_ac = acs.append
+    for (master, ac_own, ac_master, flexor, extensor), ar, on in zip(rows, ars, active):
+        pe = ars[master] * ac_master                          # eq. 11
+        ac = ac_own if ac_own is not None else pe / ar        # eq. 13-15
+        add_ac(ac)
+        if on:
+            pressures[flexor] = (1.0 - ar) * ac               # eq. 12, 16-17
+            if ac_own is not None:
+                pressures[extensor] = pe
+    return pressures, acs
+
+
 def solve_tendon_group(ars: Sequence[float], master: int, ac_master: float) -> GroupSolution:
     """
     Solve a tendon group: n flexor joints sharing one extensor (eq. 8-17).
@@ -148,14 +229,22 @@ def solve_tendon_group(ars: Sequence[float], master: int, ac_master: float) -> G
             raise CoordinationError(f'Ar[{k}] = {ar!r} must be within [0, 1]')
         used.append(max(ar, floor))
         floored.append(ar < floor)
-    pe = used[master] * ac_master
-    acs = []
-    flexors = []
-    for k, ar in enumerate(used):
-        ac_k = ac_master if k == master else pe / ar
-        acs.append(ac_k)
-        flexors.append((1.0 - ar) * ac_k)
-    return GroupSolution(pe, tuple(flexors), tuple(acs), tuple(used), tuple(floored))
+    rows = [group_row(master, ac_master if k == master else None, ac_master, k, n)
+            for k in range(n)]
+    pressures, acs = tendon_pressures(used, rows, [True] * n, n + 1)
+    return GroupSolution(pressures[n], tuple(pressures[:n]), tuple(acs), tuple(used),
+                         tuple(floored))
+
+
+def clip_pressures(pressures: Sequence[float],
+                   p_max: float) -> Tuple[List[float], List[bool]]:
+    """
+    Clip finite pressures into ``[0, p_max]``; return the clipped list and a flag per value.
+
+    Unchecked (the per-cycle path): :func:`saturate` refuses non-finite values first.
+    """
+    clipped = [0.0 if p < 0.0 else (p_max if p > p_max else p) for p in pressures]
+    return clipped, [c != p for c, p in zip(clipped, pressures)]
 
 
 def saturate(pressures: np.ndarray, p_max: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -172,5 +261,6 @@ def saturate(pressures: np.ndarray, p_max: float) -> Tuple[np.ndarray, np.ndarra
     if not np.all(np.isfinite(arr)):
         bad = int(np.flatnonzero(~np.isfinite(arr))[0])
         raise CoordinationError(f'pressure[{bad}] = {float(arr[bad])!r} is not finite')
-    clipped = np.clip(arr, 0.0, p_max)
-    return clipped, clipped != arr
+    clipped, flags = clip_pressures(arr.ravel().tolist(), p_max)
+    return (np.array(clipped, dtype=float).reshape(arr.shape),
+            np.array(flags, dtype=bool).reshape(arr.shape))

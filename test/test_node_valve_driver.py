@@ -28,6 +28,7 @@ from lifecycle_msgs.msg import State
 from node_harness import diagnostics_of, Graph, values_of, wait_until
 import pytest
 import rclpy
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -501,6 +502,16 @@ def test_configure_failure_leaves_the_node_unconfigured(context, params, words, 
         assert node.valve_bus is None
     finally:
         node.destroy_node()
+
+
+def test_p_max_above_the_muscles_rating_is_refused(context):
+    """The rating bounds p_max (its descriptor range); the layout's full scale bounds it too."""
+    overrides = [Parameter('actuators', value=['a', 'b']), Parameter('autostart', value=False),
+                 Parameter('can.channel', value=f'vd-{uuid.uuid4().hex}'),
+                 Parameter('layout.full_scale_mpa', value=0.5), Parameter('p_max', value=0.25)]
+    with pytest.raises(InvalidParameterValueException,
+                       match=r'p_max out of range Min: 0\.0, Max: 0\.2, value: 0\.25'):
+        ValveDriverNode(context=context, parameter_overrides=overrides)
 
 
 def test_udp_multicast_never_leaves_the_host(context):

@@ -24,8 +24,7 @@ import math
 import re
 from typing import Any, Dict, Mapping, Optional, Tuple
 
-#: Rated pressure of the low-pressure McKibben muscles (paper Table 1), MPa.
-RATED_PRESSURE = 0.2
+from agonist_ros.core.ratings import RATED_PRESSURE
 
 _NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
 JOINT_KEYS = ('flexor', 'extensor', 'theta_min', 'theta_max', 'ac', 'delay', 'target')

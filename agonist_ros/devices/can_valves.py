@@ -25,12 +25,14 @@ import time
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core.floats import plain_floats
+from agonist_ros.core.ratings import RATED_PRESSURE
 from agonist_ros.devices.receive_filter import apply_receive_filter
 import can
 import numpy as np
 
-#: Default full scale of the 16-bit setpoint: the muscles' rated maximum (docs/can_protocol.md).
-DEFAULT_FULL_SCALE_MPA = 0.2
+#: Default full scale of the 16-bit setpoint, the encoder's range (docs/can_protocol.md): the
+#: muscles' rating, so the counts span exactly the pressures that may be commanded.
+DEFAULT_FULL_SCALE_MPA = RATED_PRESSURE
 #: Largest count of a 16-bit channel; counts 0..COUNTS_MAX map linearly to 0..full scale.
 COUNTS_MAX = 0xFFFF
 #: Bytes per channel on the wire (unsigned 16 bit).

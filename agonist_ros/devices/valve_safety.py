@@ -20,7 +20,7 @@ import threading
 from typing import Any, Optional, Sequence, Tuple
 
 from agonist_ros.core.floats import plain_floats
-from agonist_ros.devices.can_valves import DEFAULT_FULL_SCALE_MPA
+from agonist_ros.core.ratings import RATED_PRESSURE
 import numpy as np
 
 
@@ -84,7 +84,8 @@ class SafetyGate:
     """
     Validate, clamp and watchdog pressure commands for ``n_channels`` valves.
 
-    ``p_max`` (MPa) must satisfy ``0 < p_max <= full_scale`` (the encodable range),
+    ``p_max`` (MPa) must satisfy ``0 < p_max <= full_scale`` (the encoder's range; by default
+    the muscles' rating, which is also the raw CAN layout's default full scale),
     ``safe_pressure`` must lie in ``[0, p_max]`` (0.0 = vent), ``command_timeout`` > 0 s.
     The watchdog trips when ``now - t_last_valid >= command_timeout``. Thread-safe: the
     command subscription and the output timer may run in different threads.
@@ -92,7 +93,7 @@ class SafetyGate:
 
     def __init__(self, n_channels: int, p_max: float, safe_pressure: float = 0.0,
                  command_timeout: float = 0.5,
-                 full_scale: float = DEFAULT_FULL_SCALE_MPA) -> None:
+                 full_scale: float = RATED_PRESSURE) -> None:
         if isinstance(n_channels, bool) or not isinstance(n_channels, (int, np.integer)) \
                 or n_channels < 1:
             raise ValueError(f'n_channels must be an integer >= 1, got {n_channels!r}')
@@ -102,7 +103,7 @@ class SafetyGate:
         p_max = _finite_number('p_max', p_max)
         if not 0.0 < p_max <= full_scale:
             raise ValueError(f'p_max = {p_max} MPa is outside (0, {full_scale}] MPa '
-                             '(0 < p_max <= full scale)')
+                             '(0 < p_max <= full scale, the largest encodable pressure)')
         safe_pressure = _finite_number('safe_pressure', safe_pressure)
         if not 0.0 <= safe_pressure <= p_max:
             raise ValueError(f'safe_pressure = {safe_pressure} MPa is outside [0, {p_max}] MPa '

@@ -35,6 +35,7 @@ import threading
 import time
 from typing import Dict, Optional, Sequence
 
+from agonist_ros.core.ratings import RATED_PRESSURE
 from agonist_ros.devices.can_valves import (
     BusHealth, DEFAULT_FULL_SCALE_MPA, RawLayout, ValveBus, ValveBusError)
 from agonist_ros.devices.valve_safety import GateState, SafetyGate
@@ -136,9 +137,10 @@ class ValveDriverNode(Node):
         self.declare_parameter('actuators', Parameter.Type.STRING_ARRAY, common.describe(
             'Actuator names, the order of /pressure_commands (sets the channel count)',
             read_only=True))
-        p_max = d(self, 'p_max', DEFAULT_FULL_SCALE_MPA, 'Largest pressure ever sent, MPa '
-                  '(muscles rated 0.2 MPa); commands are clamped to [0, p_max]', 0.0,
-                  DEFAULT_FULL_SCALE_MPA, read_only=True)
+        p_max = d(self, 'p_max', RATED_PRESSURE, 'Largest pressure ever sent, MPa; commands '
+                  "are clamped to [0, p_max]. At most the muscles' rating (this range) and "
+                  "layout.full_scale_mpa (the encoder's range, checked at configure)", 0.0,
+                  RATED_PRESSURE, read_only=True)
         d(self, 'safe_pressure', 0.0, 'Pressure of the safe state (watchdog, stop, deactivate, '
           'exit), MPa; 0 = vent', 0.0, p_max, read_only=True)
         d(self, 'command_timeout', 0.1, 'No valid command for this long -> safe pressure, s',

@@ -24,7 +24,7 @@ The coefficients follow from Table 3 at the rated pressure P0 = 0.2 MPa: the for
 
 from dataclasses import dataclass
 
-from agonist_ros.sim.parameters import P_RATED
+from agonist_ros.core.ratings import RATED_PRESSURE
 import numpy as np
 
 
@@ -45,13 +45,13 @@ def coefficients(max_force, contraction, p_threshold,
     if np.any(max_force <= 0.0) or np.any(contraction <= 0.0) or np.any(contraction >= 1.0):
         raise ValueError('muscle max_force must be > 0 and contraction within (0, 1)')
     if force_law == 'linear':
-        alpha = max_force / P_RATED
+        alpha = max_force / RATED_PRESSURE
         return MuscleCoefficients(alpha, alpha / contraction, np.zeros_like(alpha))
     p_threshold = np.asarray(p_threshold, dtype=float)
-    if np.any(p_threshold < 0.0) or np.any(p_threshold >= P_RATED):
-        raise ValueError(f'p_threshold = {p_threshold!r} MPa must be within [0, {P_RATED})')
-    gain = max_force / (P_RATED - p_threshold)
-    beta = (1.0 - np.sqrt(p_threshold / P_RATED)) / contraction
+    if np.any(p_threshold < 0.0) or np.any(p_threshold >= RATED_PRESSURE):
+        raise ValueError(f'p_threshold = {p_threshold!r} MPa must be within [0, {RATED_PRESSURE})')
+    gain = max_force / (RATED_PRESSURE - p_threshold)
+    beta = (1.0 - np.sqrt(p_threshold / RATED_PRESSURE)) / contraction
     return MuscleCoefficients(gain, beta, gain * p_threshold)
 
 

@@ -15,17 +15,14 @@ TypeError listing the known ones.
 from dataclasses import dataclass, fields, replace
 import math
 
-#: Rated pressure of the muscles and regulators (*paper* Table 1), MPa.
-P_RATED = 0.2
-
 
 @dataclass(frozen=True)
 class MuscleData:
     """One McKibben muscle as characterised in Table 3 (at the rated pressure)."""
 
     length: float            # m, maximum (natural, un-pressurised) length x0
-    contraction: float       # max contraction ratio at P_RATED (force 0 there)
-    max_force: float         # N, force at zero contraction and P_RATED
+    contraction: float       # max contraction ratio at RATED_PRESSURE (force 0 there)
+    max_force: float         # N, force at zero contraction and RATED_PRESSURE
 
 
 #: *paper* Table 3, 1-DOF joint model.

@@ -31,8 +31,9 @@ from typing import Mapping, Optional, Sequence, Union
 
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.params import config_path, load_parameters
+from agonist_ros.core.ratings import RATED_PRESSURE
 from agonist_ros.sim import muscle
-from agonist_ros.sim.parameters import (EXTENSOR_1DOF, FLEXOR_1DOF, P_RATED, sim_parameters,
+from agonist_ros.sim.parameters import (EXTENSOR_1DOF, FLEXOR_1DOF, sim_parameters,
                                         SimParameters)
 import numpy as np
 
@@ -43,8 +44,8 @@ class Layout:
 
     arms: np.ndarray          # G, (M, N) signed moment arms, m
     length: np.ndarray        # (M,) natural length x0, m
-    max_force: np.ndarray     # (M,) N at P_RATED, eps = 0
-    contraction: np.ndarray   # (M,) max contraction at P_RATED
+    max_force: np.ndarray     # (M,) N at RATED_PRESSURE, eps = 0
+    contraction: np.ndarray   # (M,) max contraction at RATED_PRESSURE
     threshold: np.ndarray     # (M,) pressure at which the passive rubber term is overcome
     pre_contraction: np.ndarray  # (M,) contraction at theta_mid
     inertia: np.ndarray       # (N,) kg m^2
@@ -210,7 +211,7 @@ class BatchPlant:
                              f'got shape {arr.shape}')
         if not np.all(np.isfinite(arr)):
             raise ValueError('set_commands: pressures must be finite')
-        self.command[...] = np.clip(arr, 0.0, P_RATED)
+        self.command[...] = np.clip(arr, 0.0, RATED_PRESSURE)
 
     def advance(self, duration: float) -> None:
         """Integrate ``duration`` seconds in fixed steps (a remainder carries to the next call)."""

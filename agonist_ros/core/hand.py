@@ -221,6 +221,7 @@ class HandModel:
 
     # -- validation ---------------------------------------------------------------------
     def _validate(self) -> Tuple[TendonGroup, ...]:
+        """Check every rule (raise TopologyError naming the first broken one); return groups."""
         _names('joints', self.joints)
         _names('actuators', self.actuators)
         if not 0.0 < self.p_max <= RATED_PRESSURE:
@@ -228,41 +229,56 @@ class HandModel:
                                 f'{RATED_PRESSURE}] (the rated pressure of the muscles)')
         if len(self.specs) != len(self.joints):
             raise TopologyError(f'{len(self.specs)} joint specs for {len(self.joints)} joints')
-        flexor_of: Dict[str, str] = {}
-        extensor_users: Dict[str, list] = {}
+        flexor_of: Dict[str, str] = {}          # flexor -> its joint's name
+        extensor_users: Dict[str, list] = {}    # extensor -> indices of its joints
         for k, (name, s) in enumerate(zip(self.joints, self.specs)):
-            owner = f'joint.{name}'
             if s.name != name:
                 raise TopologyError(f'joint spec {k} is named {s.name!r}, expected {name!r}')
-            for role in ('flexor', 'extensor'):
-                act = getattr(s, role)
-                if act not in self.actuators:
-                    raise TopologyError(f'{owner}.{role} = {act!r} is not an actuator '
-                                        f'(actuators: {list(self.actuators)})')
-            if s.flexor == s.extensor:
-                raise TopologyError(f'{owner}: flexor and extensor are the same actuator '
-                                    f'{s.flexor!r}; an antagonistic pair needs two')
-            if s.flexor in flexor_of:
-                raise TopologyError(f'{owner}.flexor = {s.flexor!r} is already the flexor of '
-                                    f'joint {flexor_of[s.flexor]!r}; a flexor drives one joint')
+            self._check_pair(s, flexor_of)
             flexor_of[s.flexor] = name
             extensor_users.setdefault(s.extensor, []).append(k)
-            if not (math.isfinite(s.theta_min) and math.isfinite(s.theta_max)):
-                raise TopologyError(f'{owner}: theta_min/theta_max must be finite')
-            if not s.theta_min < s.theta_max:
-                raise TopologyError(f'{owner}: theta_min = {s.theta_min!r} must be < '
-                                    f'theta_max = {s.theta_max!r} rad')
-            if s.ac is not None and not (math.isfinite(s.ac) and 0.0 < s.ac <= self.p_max):
-                raise TopologyError(f'{owner}.ac = {s.ac!r} MPa must be within '
-                                    f'(0, p_max = {self.p_max}]')
-            if not (math.isfinite(s.delay) and s.delay >= 0.0):
-                raise TopologyError(f'{owner}.delay = {s.delay!r} s must be >= 0')
-            if s.target is not None and not math.isfinite(s.target):
-                raise TopologyError(f'{owner}.target = {s.target!r} must be finite')
-            for g in GAIN_KEYS:
-                v = getattr(s.gains, g)
-                if not (math.isfinite(v) and v >= 0.0):
-                    raise TopologyError(f'gains.{name}.{g} = {v!r} must be >= 0 and finite')
+            self._check_values(s)
+        self._check_actuator_use(flexor_of, extensor_users)
+        return self._tendon_groups(extensor_users)
+
+    def _check_pair(self, s: JointSpec, flexor_of: Mapping[str, str]) -> None:
+        """Check a joint's flexor and extensor: two actuators, its flexor no other joint's."""
+        owner = f'joint.{s.name}'
+        for role in ('flexor', 'extensor'):
+            act = getattr(s, role)
+            if act not in self.actuators:
+                raise TopologyError(f'{owner}.{role} = {act!r} is not an actuator '
+                                    f'(actuators: {list(self.actuators)})')
+        if s.flexor == s.extensor:
+            raise TopologyError(f'{owner}: flexor and extensor are the same actuator '
+                                f'{s.flexor!r}; an antagonistic pair needs two')
+        if s.flexor in flexor_of:
+            raise TopologyError(f'{owner}.flexor = {s.flexor!r} is already the flexor of '
+                                f'joint {flexor_of[s.flexor]!r}; a flexor drives one joint')
+
+    def _check_values(self, s: JointSpec) -> None:
+        """Check a joint's numbers: range, Ac within (0, p_max], delay, target, gains."""
+        owner = f'joint.{s.name}'
+        if not (math.isfinite(s.theta_min) and math.isfinite(s.theta_max)):
+            raise TopologyError(f'{owner}: theta_min/theta_max must be finite')
+        if not s.theta_min < s.theta_max:
+            raise TopologyError(f'{owner}: theta_min = {s.theta_min!r} must be < '
+                                f'theta_max = {s.theta_max!r} rad')
+        if s.ac is not None and not (math.isfinite(s.ac) and 0.0 < s.ac <= self.p_max):
+            raise TopologyError(f'{owner}.ac = {s.ac!r} MPa must be within '
+                                f'(0, p_max = {self.p_max}]')
+        if not (math.isfinite(s.delay) and s.delay >= 0.0):
+            raise TopologyError(f'{owner}.delay = {s.delay!r} s must be >= 0')
+        if s.target is not None and not math.isfinite(s.target):
+            raise TopologyError(f'{owner}.target = {s.target!r} must be finite')
+        for g in GAIN_KEYS:
+            v = getattr(s.gains, g)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise TopologyError(f'gains.{s.name}.{g} = {v!r} must be >= 0 and finite')
+
+    def _check_actuator_use(self, flexor_of: Mapping[str, str],
+                            extensor_users: Mapping[str, list]) -> None:
+        """Check that every actuator is used, as a flexor or as an extensor, not both."""
         for act in flexor_of:
             if act in extensor_users:
                 raise TopologyError(f'actuator {act!r} is the flexor of joint '
@@ -272,6 +288,9 @@ class HandModel:
         for act in self.actuators:
             if act not in used:
                 raise TopologyError(f'actuator {act!r} is not used by any joint')
+
+    def _tendon_groups(self, extensor_users: Mapping[str, list]) -> Tuple[TendonGroup, ...]:
+        """Return one group per extensor, with exactly one master joint (the one given Ac)."""
         groups = []
         for ext, members in extensor_users.items():
             masters = [k for k in members if self.specs[k].ac is not None]

@@ -1,5 +1,7 @@
 # agonist_ros: the two commands a newcomer runs here (`make demo`, `make test`).
-# Both create .venv from requirements.txt when it is missing or older than the pins.
+# Both create .venv from requirements.txt when it is missing or older than the pins or
+# setup.py / setup.cfg, with this checkout installed into it (editable), so every executable
+# of setup.py runs as .venv/bin/<name>.
 
 PYTHON ?= python3
 VENV := .venv
@@ -12,10 +14,16 @@ all: test
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt
+# The editable install goes through PEP 660 (--use-pep517), whose console scripts pip writes
+# to .venv/bin; setup.cfg's [develop] script_dir (lib/agonist_ros, for colcon) applies only to
+# `setup.py develop`. Its import hook comes after PYTHONPATH, so a colcon install on
+# PYTHONPATH (test/conftest.py's colcon_install) is what its processes import.
+$(STAMP): requirements.txt setup.py setup.cfg
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@touch $(VENV)/COLCON_IGNORE
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation \
+	  --use-pep517 -e .
 	@touch $(STAMP)
 
 # Lint (ament_flake8 / ament_pep257, as `colcon test` does) and every test layer.

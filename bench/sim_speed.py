@@ -5,17 +5,20 @@ Real-time factor of the simulator (agonist_ros.sim.plant), for docs/benchmarks.m
   over the batch, advanced in 5 ms chunks (the controller period) with new commands each chunk.
 * full hand (squse_hand, 17 joints, 25 muscles): one Plant advanced in 2 ms chunks (what the
   plant_sim node's timer does), real-time factor.
+
+Run from the repository root: ``.venv/bin/python bench/sim_speed.py [--seconds 5]``.
 """
 
 import argparse
 import time
 
-from agonist_ros.sim.plant import BatchPlant, Plant
+import benchlib
 import numpy as np
 
 
 def one_dof(batch: int, seconds: float) -> float:
     """Return simulated plant-seconds per wall second for a batch of 1-DOF trials."""
+    from agonist_ros.sim.plant import BatchPlant
     plant = BatchPlant.from_config('one_dof', seeds=range(batch))
     cmd = np.tile([0.1, 0.05], (batch, 1))
     t0 = time.perf_counter()
@@ -27,6 +30,7 @@ def one_dof(batch: int, seconds: float) -> float:
 
 def hand(seconds: float) -> float:
     """Return the real-time factor of one full hand advanced in 2 ms chunks."""
+    from agonist_ros.sim.plant import Plant
     plant = Plant.from_config('squse_hand')
     cmd = np.full(len(plant.actuators), 0.08)
     t0 = time.perf_counter()
@@ -41,6 +45,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument('--seconds', type=float, default=5.0, help='plant seconds per case')
     args = parser.parse_args(argv)
+    benchlib.use_checkout()
+    print('\n'.join(benchlib.machine()))
+    print(f'- {args.seconds:g} plant-s per case\n')
     print('| case | plant-s per wall-s |')
     print('|---|---|')
     for batch in (1, 20, 100):

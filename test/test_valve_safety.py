@@ -177,7 +177,7 @@ def test_after_a_watchdog_vent_only_a_newer_command_ends_it(gate):
     # published after the vent was due: the controller is alive, commands resume
     assert gate.submit(TIMEOUT + 0.03, [0.15] * 4, age=0.02).accepted
     assert gate.output(TIMEOUT + 0.03)[0].tolist() == [0.15] * 4
-    # an unknown age (no source timestamp) counts as published on arrival, as before
+    # an unknown age (no source timestamp) counts as published on arrival
     assert gate.output(2 * TIMEOUT + 0.01)[1] is GateState.WATCHDOG
     assert gate.submit(2 * TIMEOUT + 0.02, [0.12] * 4).accepted
 

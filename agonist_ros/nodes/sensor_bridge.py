@@ -2,7 +2,7 @@
 sensor_bridge: device samples -> calibrated joint angles on ``/joint_states`` (lifecycle).
 
 A thin shell over a :class:`~agonist_ros.devices.glove_stream.SensorBackend` chosen by the
-``backend`` parameter from :data:`BACKENDS` (``glove_stream`` now: the UDP stream of
+``backend`` parameter from :data:`BACKENDS` (``glove_stream``: the UDP stream of
 ``docs/sensor_stream.md``; a tracker backend adds one entry). The backend decodes and drops
 malformed and out-of-order packets in its own thread; this node maps channels to joints
 (``map.<joint>.channel|sign|offset|scale``), applies the jump guard and publishes.

@@ -84,6 +84,7 @@ def finish(proc, timeout):
     return out
 
 
+@pytest.mark.slow
 def test_bringup_runs_the_graph_for_the_duration_and_exits_cleanly(
         colcon_install, installed_env, observer):
     proc = start(colcon_install, installed_env, '--duration', '12')

@@ -47,6 +47,7 @@ def test_one_dof_calibration_cuts_feedforward_error(tmp_path):
     assert np.all(after <= before / 3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('delay', [None, 0.0])
 def test_finger_synergy_calibration_cuts_feedforward_error(tmp_path, delay):
     # delay None: the config's 0.5 s MP delay (section 6.2, second trial); 0.0: the first trial

@@ -12,6 +12,7 @@ def sweep():
     return protocols.ar_sweep(trials=1, duration=8.0)
 
 
+@pytest.mark.slow
 def test_sweep_linear_and_independent_of_ac_above_p_bar(sweep):
     r2 = analysis.r_squared(sweep.ar, sweep.theta[1, 0], sweep.theta_min, sweep.theta_max)
     assert r2 >= 0.98

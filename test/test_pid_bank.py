@@ -125,6 +125,7 @@ def update_inputs(draw, n):
     return sp, meas, draw(dts), ff
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None)
 @given(data=st.data(), n=st.integers(1, 5))
 def test_bank_equals_independent_scalar_pids(data, n):

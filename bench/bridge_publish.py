@@ -42,57 +42,56 @@ print(' '.join(repr(t) for t in times), flush=True)
 """
 
 
-def run_case(case, rate, count, n_joints):
-    """Return latencies (s) of one case, or raise RuntimeError."""
+def _floor_source(joints):
+    """Return the bare relay: (node, publisher, send one packet, close)."""
     from agonist_ros.nodes import common
-    from agonist_ros.nodes.sensor_bridge import SensorBridgeNode
-    from agonist_ros.sim.emulators import GloveEmulator
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
 
-    rclpy.init()
-    executor = SingleThreadedExecutor()
-    joints = [f'j{i}' for i in range(n_joints)]
-    sock = sender = node = None
-    if case == 'floor':
-        node = Node('bench_floor')
-        pub = node.create_publisher(JointState, '/joint_states', common.SENSOR_QOS)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.bind(('127.0.0.1', 0))
-        sock.settimeout(0.05)
-        halt = threading.Event()
+    n_joints = len(joints)
+    node = Node('bench_floor')
+    pub = node.create_publisher(JointState, '/joint_states', common.SENSOR_QOS)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(('127.0.0.1', 0))
+    sock.settimeout(0.05)
+    halt = threading.Event()
 
-        def relay():
-            while not halt.is_set():
-                try:
-                    sock.recvfrom(65535)
-                except socket.timeout:
-                    continue
-                msg = JointState(name=joints, position=[0.0] * n_joints)
-                pub.publish(msg)
+    def relay():
+        while not halt.is_set():
+            try:
+                sock.recvfrom(65535)
+            except socket.timeout:
+                continue
+            pub.publish(JointState(name=joints, position=[0.0] * n_joints))
 
-        threading.Thread(target=relay, daemon=True).start()
-        target = sock.getsockname()
-        out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        payload = bytes(20 + 4 * n_joints)
+    threading.Thread(target=relay, daemon=True).start()
+    target = sock.getsockname()
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    payload = bytes(20 + 4 * n_joints)
+    return node, pub, lambda: out.sendto(payload, target), halt.set
 
-        def send():
-            out.sendto(payload, target)
-    else:
-        node = SensorBridgeNode(parameter_overrides=[
-            Parameter('joints', value=joints), Parameter('glove.port', value=0),
-            Parameter('publish_from', value=case), Parameter('stale_timeout', value=10.0),
-            Parameter('jump_guard.max_step', value=0.0)])
-        pub = node._pub
-        host, port = node.address.rsplit(':', 1)
-        sender = GloveEmulator(host, int(port), n_joints)
 
-        def send():
-            sender.send_angles([0.0] * n_joints)
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+def _bridge_source(case, joints):
+    """Return sensor_bridge publishing from ``case``: (node, publisher, send, close)."""
+    from agonist_ros.nodes.sensor_bridge import SensorBridgeNode
+    from agonist_ros.sim.emulators import GloveEmulator
+    from rclpy.parameter import Parameter
+
+    node = SensorBridgeNode(parameter_overrides=[
+        Parameter('joints', value=joints), Parameter('glove.port', value=0),
+        Parameter('publish_from', value=case), Parameter('stale_timeout', value=10.0),
+        Parameter('jump_guard.max_step', value=0.0)])
+    host, port = node.address.rsplit(':', 1)
+    sender = GloveEmulator(host, int(port), len(joints))
+
+    def close():
+        node.close()
+        sender.close()
+    return node, node._pub, lambda: sender.send_angles([0.0] * len(joints)), close
+
+
+def _send_and_receive(pub, send, rate, count):
+    """Start the subscriber process, wait for it, send; return (send times, receive times)."""
     proc = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, str(count)],
                             stdout=subprocess.PIPE, text=True)
     try:
@@ -105,16 +104,30 @@ def run_case(case, rate, count, n_joints):
             time.sleep(0.01)
         time.sleep(0.5)
         sends = benchlib.pace(lambda k: send(), rate, count)
-        received = [float(t) for t in proc.stdout.readline().split()]
+        return sends, [float(t) for t in proc.stdout.readline().split()]
     finally:
         proc.kill()
         proc.wait()
+
+
+def run_case(case, rate, count, n_joints):
+    """Return latencies (s) of one case, or raise RuntimeError."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    rclpy.init()
+    executor = SingleThreadedExecutor()
+    joints = [f'j{i}' for i in range(n_joints)]
+    if case == 'floor':
+        node, pub, send, close = _floor_source(joints)
+    else:
+        node, pub, send, close = _bridge_source(case, joints)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    try:
+        sends, received = _send_and_receive(pub, send, rate, count)
+    finally:
         executor.shutdown()
-        if case == 'floor':
-            halt.set()
-        else:
-            node.close()
-            sender.close()
+        close()
         node.destroy_node()
         rclpy.try_shutdown()
     return np.array(received) - np.array(sends[:len(received)])

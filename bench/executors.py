@@ -43,79 +43,109 @@ def _modules():
     return config_path, load_parameters, GloveSender, bringup
 
 
+def _targets(yaml, joints):
+    """Return each joint's configured target (else 0 clamped into its range), rad."""
+    return np.array([yaml.get(f'joint.{j}.target', min(max(0.0, yaml.get(
+        f'joint.{j}.theta_min', -1.57)), yaml.get(f'joint.{j}.theta_max', 1.57)))
+        for j in joints])
+
+
+class _BringupGraph:
+    """The graph of ``bringup --sim`` on one executor, spun in a thread (see the docstring)."""
+
+    def __init__(self, executor_name: str, path: str, joints):
+        """Build and start the nodes of ``path`` with the bench's changes on one executor."""
+        _, _, _, bringup = _modules()
+        self._bringup = bringup
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, args=['bench', '--ros-args', '--params-file', path,
+                                           '--log-level', 'warn'])
+        plan = bringup.wiring(path, sim=True)
+        self.channel = plan['valve_driver']['can.channel']
+        self.glove_port = plan['sensor_bridge']['glove.port']
+        plan['plant_sim']['glove.port'] = bringup.free_udp_port()     # nobody listens there
+        plan['ar_ac_controller'].update({'mode': 'feedback', 'rate_hz': 1.0})
+        # P only, measurements alternating around the target: no windup, no saturation, so
+        # every packet changes the command
+        plan['ar_ac_controller'].update({f'gains.{j}.i': 0.0 for j in joints})
+        self.nodes = bringup.create_nodes(plan, context=self.ctx, executor=executor_name)
+        self.last_id = 0x200 + self.nodes[0].regulators.codec.n_frames - 1
+        self.executor = bringup.EXECUTORS[executor_name](self.ctx)
+        self.stop = threading.Event()
+        self.spinner = threading.Thread(target=bringup.spin,
+                                        args=(self.nodes, self.executor, self.stop), daemon=True)
+        self.spinner.start()
+
+    def close(self):
+        """Stop spinning, shut the nodes down and the context with them."""
+        self.stop.set()
+        self.spinner.join(timeout=5.0)
+        self._bringup.shutdown_nodes(self.nodes)
+        self.executor.shutdown()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def _new_command_frame(bus, deadline, last_id, previous):
+    """
+    Wait until ``deadline`` for a command that differs from ``previous``; return its timing.
+
+    Returns ``(time of its last frame or None, frame 0x200 of the newest command seen)``.
+    """
+    seen_new = False
+    while time.perf_counter() < deadline:
+        msg = bus.recv(max(0.0, deadline - time.perf_counter()))
+        if msg is None:
+            break
+        if msg.arbitration_id == 0x200 and not seen_new:
+            data = bytes(msg.data)
+            if data != previous:
+                previous, seen_new = data, True
+        if seen_new and msg.arbitration_id == last_id:
+            return time.perf_counter(), previous
+    return None, previous
+
+
+def _play(bus, sender, targets, last_id, rate_hz, warmup, packets, timeout):
+    """Send the packets at ``rate_hz``; return (latencies s, missed, CPU s per wall s)."""
+    latencies, missed, previous = [], 0, None
+    period = 1.0 / rate_hz
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    next_send = time.perf_counter()
+    for k in range(warmup + packets):
+        while bus.recv(0.0) is not None:       # drop resends queued meanwhile
+            pass
+        t_send = time.perf_counter()
+        sender.send(k, t_send, (targets + 0.02 * (-1) ** k).tolist())
+        got, previous = _new_command_frame(bus, t_send + timeout, last_id, previous)
+        if k >= warmup:
+            if got is None:
+                missed += 1
+            else:
+                latencies.append(got - t_send)
+        next_send += period
+        time.sleep(max(0.0, next_send - time.perf_counter()))
+    cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    return np.array(latencies), missed, cpu
+
+
 def measure(executor_name: str, config: str, rate_hz: float, packets: int,
             warmup: int, timeout: float):
     """Return (latencies in s, missed, cpu s per wall s) for one executor and config."""
-    config_path, load_parameters, GloveSender, bringup = _modules()
+    config_path, load_parameters, GloveSender, _ = _modules()
     path = config_path(config)
     yaml = load_parameters(path)
     joints = list(yaml['joints'])
-    targets = np.array([yaml.get(f'joint.{j}.target', min(max(0.0, yaml.get(
-        f'joint.{j}.theta_min', -1.57)), yaml.get(f'joint.{j}.theta_max', 1.57)))
-        for j in joints])
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, args=['bench', '--ros-args', '--params-file', path,
-                                  '--log-level', 'warn'])
-    plan = bringup.wiring(path, sim=True)
-    channel = plan['valve_driver']['can.channel']
-    glove_port = plan['sensor_bridge']['glove.port']
-    plan['plant_sim']['glove.port'] = bringup.free_udp_port()     # nobody listens there
-    plan['ar_ac_controller'].update({'mode': 'feedback', 'rate_hz': 1.0})
-    # P only, measurements alternating around the target: no windup, no saturation, so
-    # every packet changes the command
-    plan['ar_ac_controller'].update({f'gains.{j}.i': 0.0 for j in joints})
-    nodes = bringup.create_nodes(plan, context=ctx, executor=executor_name)
-    n_frames = nodes[0].regulators.codec.n_frames
-    last_id = 0x200 + n_frames - 1
-    executor = bringup.EXECUTORS[executor_name](ctx)
-    stop = threading.Event()
-    spinner = threading.Thread(target=bringup.spin, args=(nodes, executor, stop), daemon=True)
-    spinner.start()
-    bus = can.Bus(interface='virtual', channel=channel)
-    sender = GloveSender('127.0.0.1', glove_port)
-    latencies, missed = [], 0
-    previous = None
-    period = 1.0 / rate_hz
+    graph = _BringupGraph(executor_name, path, joints)
+    bus = can.Bus(interface='virtual', channel=graph.channel)
+    sender = GloveSender('127.0.0.1', graph.glove_port)
     try:
         time.sleep(0.5)          # nodes up, plant_sim settled
-        cpu0, wall0 = time.process_time(), time.perf_counter()
-        next_send = time.perf_counter()
-        for k in range(warmup + packets):
-            while bus.recv(0.0) is not None:       # drop resends queued meanwhile
-                pass
-            t_send = time.perf_counter()
-            sender.send(k, t_send, (targets + 0.02 * (-1) ** k).tolist())
-            got = None
-            deadline = t_send + timeout
-            seen_new = False
-            while time.perf_counter() < deadline:
-                msg = bus.recv(max(0.0, deadline - time.perf_counter()))
-                if msg is None:
-                    break
-                if msg.arbitration_id == 0x200 and not seen_new:
-                    data = bytes(msg.data)
-                    if data != previous:
-                        previous, seen_new = data, True
-                if seen_new and msg.arbitration_id == last_id:
-                    got = time.perf_counter()
-                    break
-            if k >= warmup:
-                if got is None:
-                    missed += 1
-                else:
-                    latencies.append(got - t_send)
-            next_send += period
-            time.sleep(max(0.0, next_send - time.perf_counter()))
-        cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+        return _play(bus, sender, _targets(yaml, joints), graph.last_id, rate_hz, warmup,
+                     packets, timeout)
     finally:
-        stop.set()
-        spinner.join(timeout=5.0)
-        bringup.shutdown_nodes(nodes)
-        executor.shutdown()
-        rclpy.try_shutdown(context=ctx)
+        graph.close()
         bus.shutdown()
         sender.close()
-    return np.array(latencies), missed, cpu
 
 
 def main(argv=None) -> int:
@@ -151,6 +181,12 @@ def main(argv=None) -> int:
                 r[0].extend(lat.tolist())
                 r[1] += missed
                 r[2].append(cpu)
+    _print_rows(results)
+    return 0
+
+
+def _print_rows(results):
+    """Print one table row per (config, executor): latency percentiles, missed, CPU."""
     for (config, name), (lat, missed, cpu) in results.items():
         lat = np.array(lat) * 1e3
         if lat.size:
@@ -159,7 +195,6 @@ def main(argv=None) -> int:
         else:
             stats = '- | - | -'
         print(f'| {config} | {name} | {stats} | {missed} | {np.mean(cpu):.2f} |')
-    return 0
 
 
 if __name__ == '__main__':

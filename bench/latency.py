@@ -50,8 +50,8 @@ measured never competes with the other for the CPUs; the percentiles pool the bl
 
 Sample size. At 500 Hz 10000 packets per chain are counted by default (20 s, 10 blocks), so
 the p99 is the 100th slowest packet. On a shared machine a stall makes 20-40 consecutive
-packets late in whichever chain is running; with 2200 packets (the default until 2026-12-15)
-one such burst set the p99 on its own. The results say how many packets took longer than
+packets late in whichever chain is running; with 2200 packets one such burst sets the p99
+on its own. The results say how many packets took longer than
 2 ms and in how many bursts; ``--save DIR`` writes every packet's latency and plots it
 against time, where a stall shows as a column and a spread tail as a band.
 """
@@ -457,43 +457,53 @@ def run_case(config: Config, rates: Sequence[float], executor: str,
             session.ready = session.wait_ready()
             session.graph.freeze()
         for rate in rates:
-            n_warm = int(round(warmup * rate))
-            shares = [samples[rate] // blocks + (b < samples[rate] % blocks)
-                      for b in range(blocks)]
-            lat = {chain: [] for chain in chains}
-            sent = {chain: [] for chain in chains}   # send times (s, time.time) per block
-            busy = {chain: [0.0, 0.0] for chain in chains}   # CPU s, wall s
-            stalls = dict.fromkeys(chains, 0)   # bench sender held up > 2 periods
-            for b, share in enumerate(shares):
-                for chain in (chains if b % 2 == 0 else chains[::-1]):
-                    session = sessions[chain]
-                    session.graph.thaw()
-                    cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
-                    lat[chain].append(session.send(rate, n_warm + share)[n_warm:])
-                    sent[chain].append(session.sends[n_warm:])
-                    stalls[chain] += benchlib.stalls(sent[chain][-1], rate)
-                    busy[chain][0] += session.graph.cpu_seconds() - cpu0
-                    busy[chain][1] += time.monotonic() - wall0
-                    session.graph.freeze()
-                    session.graph.check_alive()
-            for chain in chains:
-                values = np.concatenate(lat[chain])
-                got = values[np.isfinite(values)]
-                # A missed packet took longer than the timeout: it counts as the timeout in
-                # p50 / p99 (so they are not flattered by dropping it); max is of the frames.
-                stats = benchlib.percentiles(np.where(np.isfinite(values), values, timeout), 1e3)
-                stats['max'] = benchlib.percentiles(got, 1e3)['max']
-                out[(rate, chain)] = {
-                    'n': len(values), 'missed': int(len(values) - got.size),
-                    'cpu': busy[chain][0] / busy[chain][1], 'ready_s': sessions[chain].ready,
-                    'stalls': stalls[chain],
-                    'sends': np.concatenate(sent[chain]), 'latencies': values,
-                    **stats}
+            for chain, r in _measure_rate(sessions, rate, samples[rate], blocks, warmup,
+                                          timeout).items():
+                out[(rate, chain)] = r
     finally:
         for chain, session in sessions.items():
             killed[chain] = session.close()
     for (rate, chain), r in out.items():
         r['killed'] = killed[chain]
+    return out
+
+
+def _measure_rate(sessions: Dict[str, Session], rate: float, samples: int, blocks: int,
+                  warmup: float, timeout: float) -> Dict[str, Dict[str, object]]:
+    """Run the interleaved blocks of one rate (see :func:`run_case`); return results per chain."""
+    chains = tuple(sessions)
+    n_warm = int(round(warmup * rate))
+    shares = [samples // blocks + (b < samples % blocks) for b in range(blocks)]
+    lat = {chain: [] for chain in chains}
+    sent = {chain: [] for chain in chains}   # send times (s, time.time) per block
+    busy = {chain: [0.0, 0.0] for chain in chains}   # CPU s, wall s
+    stalls = dict.fromkeys(chains, 0)   # bench sender held up > 2 periods
+    for b, share in enumerate(shares):
+        for chain in (chains if b % 2 == 0 else chains[::-1]):
+            session = sessions[chain]
+            session.graph.thaw()
+            cpu0, wall0 = session.graph.cpu_seconds(), time.monotonic()
+            lat[chain].append(session.send(rate, n_warm + share)[n_warm:])
+            sent[chain].append(session.sends[n_warm:])
+            stalls[chain] += benchlib.stalls(sent[chain][-1], rate)
+            busy[chain][0] += session.graph.cpu_seconds() - cpu0
+            busy[chain][1] += time.monotonic() - wall0
+            session.graph.freeze()
+            session.graph.check_alive()
+    out = {}
+    for chain in chains:
+        values = np.concatenate(lat[chain])
+        got = values[np.isfinite(values)]
+        # A missed packet took longer than the timeout: it counts as the timeout in
+        # p50 / p99 (so they are not flattered by dropping it); max is of the frames.
+        stats = benchlib.percentiles(np.where(np.isfinite(values), values, timeout), 1e3)
+        stats['max'] = benchlib.percentiles(got, 1e3)['max']
+        out[chain] = {
+            'n': len(values), 'missed': int(len(values) - got.size),
+            'cpu': busy[chain][0] / busy[chain][1], 'ready_s': sessions[chain].ready,
+            'stalls': stalls[chain],
+            'sends': np.concatenate(sent[chain]), 'latencies': values,
+            **stats}
     return out
 
 
@@ -580,8 +590,7 @@ def parse_cases(names: Sequence[str]) -> Dict[str, List[float]]:
     return out
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Run the cases and print the table (and the verdict against the goal)."""
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description=__doc__.strip().split('\n')[0],
         epilog=__doc__.strip().split('\n', 2)[2],
@@ -613,40 +622,27 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--save', default=None, metavar='DIR',
                         help="write every packet's send time and latency (latency.npz) and a "
                              'plot of latency against time per case (latency.png) into DIR')
-    args = parser.parse_args(argv)
-    if args.blocks < 1:
-        parser.error(f'--blocks must be >= 1, got {args.blocks}')
-    try:
-        plan = parse_cases(args.cases)
-    except ValueError as exc:
-        parser.error(str(exc))
-    benchlib.isolate_ros_graph()
-    rates = sorted({r for rs in plan.values() for r in rs})
-    samples = {r: args.samples or DEFAULT_SAMPLES.get(r, int(round(4.4 * r))) for r in rates}
-    logdir = args.logs or tempfile.mkdtemp(prefix='agonist_latency_')
-    os.makedirs(logdir, exist_ok=True)
-    t_start = time.monotonic()
-    if args.markdown:
-        print('\n'.join(benchlib.machine()))
-        base = int(os.environ['ROS_DOMAIN_ID'])
-        print(f'- executor: {args.executor} in all six processes; ROS_DOMAIN_ID '
-              f'{base} (floor) and {base + 1 if base < 232 else base - 1} (nodes), '
-              'localhost discovery')
-        print(f'- per rate and chain: {args.blocks} blocks, chains alternating, each after '
-              f'{args.warmup:g} s not counted; '
-              + ', '.join(f'{samples[r]} packets at {r:g} Hz' for r in rates)
-              + f'; timeout {args.timeout * 1e3:g} ms; bench bus read '
-              + (f'every {args.recorder_poll * 1e3:g} ms' if args.recorder_poll > 0
-                 else 'per frame'))
-        print()
-    results = {}
+    return parser
+
+
+def _print_setup(args, samples: Dict[float, int], rates: Sequence[float]) -> None:
+    """Print the machine and how the run is made (``--markdown``)."""
+    print('\n'.join(benchlib.machine()))
     base = int(os.environ['ROS_DOMAIN_ID'])
-    domains = (base, base + 1 if base < 232 else base - 1)
-    for name, config_rates in plan.items():
-        res = run_case(Config(name), config_rates, args.executor, samples, args.warmup,
-                       args.timeout, logdir, args.recorder_poll, args.blocks, domains)
-        for (rate, chain), r in res.items():
-            results[(name, rate, chain)] = r
+    print(f'- executor: {args.executor} in all six processes; ROS_DOMAIN_ID '
+          f'{base} (floor) and {base + 1 if base < 232 else base - 1} (nodes), '
+          'localhost discovery')
+    print(f'- per rate and chain: {args.blocks} blocks, chains alternating, each after '
+          f'{args.warmup:g} s not counted; '
+          + ', '.join(f'{samples[r]} packets at {r:g} Hz' for r in rates)
+          + f'; timeout {args.timeout * 1e3:g} ms; bench bus read '
+          + (f'every {args.recorder_poll * 1e3:g} ms' if args.recorder_poll > 0
+             else 'per frame'))
+    print()
+
+
+def _print_table(plan, results) -> None:
+    """Print one row per config, rate and chain, then the verdict at 500 Hz per config."""
     print('| config | rate Hz | chain | samples | missed | p50 ms | p99 ms | max ms | '
           'p50 / floor | CPU s/s |')
     print('|---|---:|---|---:|---:|---:|---:|---:|---:|---:|')
@@ -669,9 +665,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     f'({"<=" if ratio <= GOAL_P50_RATIO else ">"} {GOAL_P50_RATIO}), p99 '
                     f'{r["p99"]:.3f} ms ({"<=" if r["p99"] <= GOAL_P99_MS else ">"} '
                     f'{GOAL_P99_MS:g} ms): {"met" if ok else "MISSED"}')
-    killed = sorted({f'{k[2]}:{n}' for k, r in results.items() for n in r['killed']})
     print()
     print('\n'.join(verdicts))
+
+
+def _print_notes(args, results, t_start: float, logdir: str) -> None:
+    """Print the slow packets, the sender's stalls, the saved files and the run's cost."""
+    killed = sorted({f'{k[2]}:{n}' for k, r in results.items() for n in r['killed']})
     slow = []
     for (name, rate, chain), r in results.items():
         if rate == 500.0:
@@ -691,6 +691,36 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               + ', '.join(save(args.save, results, args.timeout)))
     print(f'- total run time {time.monotonic() - t_start:.0f} s; processes killed after the '
           f'SIGINT timeout: {", ".join(killed) if killed else "none"}; logs in {logdir}')
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the cases and print the table (and the verdict against the goal)."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.blocks < 1:
+        parser.error(f'--blocks must be >= 1, got {args.blocks}')
+    try:
+        plan = parse_cases(args.cases)
+    except ValueError as exc:
+        parser.error(str(exc))
+    benchlib.isolate_ros_graph()
+    rates = sorted({r for rs in plan.values() for r in rs})
+    samples = {r: args.samples or DEFAULT_SAMPLES.get(r, int(round(4.4 * r))) for r in rates}
+    logdir = args.logs or tempfile.mkdtemp(prefix='agonist_latency_')
+    os.makedirs(logdir, exist_ok=True)
+    t_start = time.monotonic()
+    if args.markdown:
+        _print_setup(args, samples, rates)
+    results = {}
+    base = int(os.environ['ROS_DOMAIN_ID'])
+    domains = (base, base + 1 if base < 232 else base - 1)
+    for name, config_rates in plan.items():
+        res = run_case(Config(name), config_rates, args.executor, samples, args.warmup,
+                       args.timeout, logdir, args.recorder_poll, args.blocks, domains)
+        for (rate, chain), r in res.items():
+            results[(name, rate, chain)] = r
+    _print_table(plan, results)
+    _print_notes(args, results, t_start, logdir)
     return 0
 
 

@@ -78,8 +78,8 @@ CONFIGS = ('one_dof', 'squse_hand')
 RATES = (100.0, 500.0)
 DEFAULT_CASES = tuple(f'{c}@{r:g}' for c in CONFIGS for r in RATES)
 #: samples counted per rate (after the warm-up). At 500 Hz 10000, so that the p99 rests on
-#: the 100 slowest packets: with 2200 it was the 22nd slowest, and one stall of a shared
-#: machine (20-40 packets late in a row) set it on its own (docs/benchmarks.md, latency).
+#: the 100 slowest packets: with 2200 it is the 22nd slowest, and one stall of a shared
+#: machine (20-40 packets late in a row) sets it on its own (docs/benchmarks.md, latency).
 DEFAULT_SAMPLES = {100.0: 550, 500.0: 10000}
 #: slow packets less than this apart (s) count as one burst (a stall of the machine)
 BURST_GAP = 0.02

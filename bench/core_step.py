@@ -185,7 +185,7 @@ def _call_cases(core):
 
 
 def machine():
-    """Return what the numbers depend on: CPU, cores, Python, numpy, BLAS env, date."""
+    """Return what the numbers depend on: CPU, cores, Python, numpy, BLAS env, load, date."""
     cpu = 'unknown'
     try:
         with open('/proc/cpuinfo') as f:
@@ -205,6 +205,7 @@ def machine():
         'python': f'{platform.python_implementation()} {platform.python_version()}',
         'numpy': np.__version__,
         'OPENBLAS_CORETYPE': os.environ.get('OPENBLAS_CORETYPE', 'not set'),
+        'load average at the start': ', '.join(f'{x:.2f}' for x in os.getloadavg()),
         'date': datetime.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z'),
     }
 

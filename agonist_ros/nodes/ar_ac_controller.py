@@ -16,7 +16,7 @@ idle wake-ups competing with the measurement callbacks).
 Latency: a cycle publishes ``/pressure_commands`` first, from preallocated layouts with the
 data as ``array.array`` (no per-element conversion); ``~/state`` follows, at most at
 ``state_rate_hz`` (the latest cycle's row; 0 = every cycle), because it costs about as much
-as the command and nothing waits for it (docs/benchmarks.md, latency).
+as the command and nothing waits for it (docs/benchmarks_log.md, latency).
 """
 
 import array

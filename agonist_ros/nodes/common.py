@@ -49,7 +49,7 @@ def publisher_events() -> PublisherEventCallbacks:
 
     rclpy gives every publisher and subscription two default QoS-event handlers (incompatible
     QoS, incompatible type), each a waitable that the SingleThreadedExecutor adds to its wait
-    set again on every wake, about 3 us each per wake here (bench: docs/benchmarks.md,
+    set again on every wake, about 3 us each per wake here (bench: docs/benchmarks_log.md,
     latency). The controller and the valve driver wake for every measurement, and sensor
     bridge's executor thread shares the GIL with its receive thread, so their publishers and
     subscriptions go without; a peer with incompatible QoS is still reported by the peer's own

@@ -74,7 +74,7 @@ def test_make_bench_quick(tmp_path):
 
 
 @pytest.mark.parametrize('script', ['core_step', 'sim_speed', 'executors', 'bridge_publish',
-                                    'latency', 'floor_relay'])
+                                    'latency', 'floor_relay', 'bus_load'])
 def test_bench_script_explains_itself(script):
     out = _run([sys.executable, f'bench/{script}.py', '--help'], cwd=REPO)
     assert 'usage' in out.lower()

@@ -156,10 +156,12 @@ def test_a_calibration_that_does_not_fit_the_mounting_is_a_warning(rig):
                         axes={'hinge': (0, 1, 0)}).calibration('hinge').zero))})
 
     def warned():
+        # (a stall of this test's feeder can add a "records frozen" warning: look past it)
         r.feed(-0.2, 0.05)
-        return [s for s in r.diag() if s.level == DiagnosticStatus.WARN]
+        return [s for s in r.diag() if s.level == DiagnosticStatus.WARN
+                and 'rotation not about the calibrated hinge axis (> 5 deg)' in s.message]
     warn = wait_until(warned, 5.0, period=0.0)
-    assert warn and 'rotation not about the calibrated hinge axis (> 5 deg)' in warn[-1].message
+    assert warn, [s.message for s in r.diag()][-5:]
     assert float(values_of(warn[-1])['joint.hinge.swing_deg']) > 5.0
 
 

@@ -49,7 +49,7 @@ from hypothesis import strategies as st
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.fuzz
+pytestmark = [pytest.mark.fuzz, pytest.mark.slow]
 
 #: Examples per test and run unless AGONIST_FUZZ_EXAMPLES says otherwise.
 EXAMPLES = 200

@@ -50,7 +50,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-pytestmark = pytest.mark.fault
+pytestmark = [pytest.mark.fault, pytest.mark.graph]
 
 DEG = math.pi / 180.0
 #: p_max of the graph under attack: below the wire's full scale, so a leak is visible.
@@ -818,7 +818,12 @@ def test_the_stop_latch_survives_a_crash_of_the_driver(rig):
     assert wait_for(lambda: len(rig.listener.since(t_restart)) > 20, 20.0), \
         'the restarted driver sends nothing\n' + rig.procs.logs()
     t_up = rig.listener.since(t_restart)[0][0]
-    assert wait_for(lambda: time.monotonic() > t_up + 1.0, 2.0)
+    # the controller's commands reach the restarted driver (its own count), and for 0.5 s
+    # after that every frame still vents
+    rig.wait_status('valve_driver', lambda s: int(status_values(s).get('commands', 0)) > 20,
+                    t_restart, 20.0)
+    t_fed = time.monotonic()
+    assert wait_for(lambda: time.monotonic() > t_fed + 0.5, 1.0)
     revived = [(t - t_up, v) for t, v in rig.listener.since(t_restart) if not is_vent(v)]
     assert not revived, ('the valves re-pressurised after a crash with the stop latched '
                          f'(s after the first frame, MPa): {revived[:5]}')

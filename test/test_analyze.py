@@ -52,7 +52,7 @@ def test_cli_prints_the_table_and_saves_the_plot(tmp_path, capsys):
     _write_trial(tmp_path / 'bag', True)
     assert analyze.main([str(tmp_path / 'bag'), '--out', str(tmp_path / 'plots')]) == 0
     out = capsys.readouterr().out
-    assert '| feedback | hinge | 0.15 | -30 | -28.0 | -2.00 |' in out
+    assert '| 1 | step | feedback | hinge | 0.15 | unknown | -30 | -28.0 | -2.00 |' in out
     assert (tmp_path / 'plots' / 'bag_steps.png').stat().st_size > 10_000
 
 

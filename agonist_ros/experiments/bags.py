@@ -23,6 +23,8 @@ TRIAL_TOPICS = {
     '/pressure_states': 'std_msgs/msg/Float64MultiArray',
     '/ar_ac_controller/state': 'std_msgs/msg/Float64MultiArray',
     '/plant_sim/ground_truth': 'sensor_msgs/msg/JointState',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+    '/parameter_events': 'rcl_interfaces/msg/ParameterEvent',
 }
 
 _TYPESTORE = None

@@ -14,6 +14,7 @@ EXECUTABLES = {
     'plant_sim': 'agonist_ros.nodes.plant_sim:main',
     'bringup': 'agonist_ros.nodes.bringup:main',
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
+    'send_targets': 'agonist_ros.nodes.send_targets:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
 }

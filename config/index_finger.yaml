@@ -81,3 +81,30 @@ plant_sim:
     real_time_factor: 1.0           # simulated s per wall s
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
+
+# Named postures (rad), each sent as one command, confirmed from /ar_ac_controller/state:
+#   ros2 run agonist_ros send_targets --config index_finger --posture power_grasp
+# trial_runner --protocol finger_posture --posture NAME steps to one of them.
+send_targets:
+  ros__parameters:
+    posture:
+      open:                         # full extension
+        dip: 0.0
+        pip: 0.0
+        mp: 0.0
+      paper_6_2:                    # section 6.2: DIP -25, PIP -30, MP -40 deg
+        dip: -0.4363323129985824
+        pip: -0.5235987755982988
+        mp: -0.6981317007977318
+      power_grasp:                  # DIP -50, PIP -70, MP -60 deg
+        dip: -0.8726646259971648
+        pip: -1.2217304763960306
+        mp: -1.0471975511965976
+      hook:                         # DIP -60, PIP -75, MP 0 deg (carrying a handle)
+        dip: -1.0471975511965976
+        pip: -1.3089969389957472
+        mp: 0.0
+      pinch:                        # DIP -15, PIP -35, MP -30 deg (tip against the thumb)
+        dip: -0.2617993877991494
+        pip: -0.6108652381980153
+        mp: -0.5235987755982988

@@ -65,3 +65,15 @@ plant_sim:
     real_time_factor: 1.0           # simulated s per wall s
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
+
+# Named postures (rad), each sent as one command, confirmed from /ar_ac_controller/state:
+#   ros2 run agonist_ros send_targets --config one_dof --posture step_60
+send_targets:
+  ros__parameters:
+    posture:
+      straight:
+        hinge: 0.0
+      step_30:                      # -30 deg, Fig. 10
+        hinge: -0.5235987755982988
+      step_60:                      # -60 deg, Fig. 11
+        hinge: -1.0471975511965976

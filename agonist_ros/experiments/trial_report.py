@@ -88,7 +88,7 @@ class Run:
         return np.where(idx >= 0, values[np.clip(idx, 0, None)], self.start)
 
     def metrics(self) -> Dict[str, float]:
-        """Return the step metrics (step, hold) or the tracking metrics (track) of the run."""
+        """Return the step metrics of a step or hold, the tracking metrics of a track."""
         if len(self.t) < 3:
             raise ValueError(f'run {self.label()} has {len(self.t)} samples: no angles '
                              f'during the run')
@@ -233,7 +233,7 @@ def describe_controller(run: Run, timeline, state: Optional[StateRows]) -> None:
         run.gains = None
         run.sources['gains'] = ('unknown: the bag holds no /parameter_events that set '
                                 f'gains.{j}.p/i/d before the run (record from the '
-                                'controller\'s start, or set them while recording)')
+                                "controller's start, or set them while recording)")
 
 
 # -- bags -> runs ----------------------------------------------------------------------------
@@ -343,7 +343,8 @@ def table(runs: Sequence[Run]) -> str:
     if tracks:
         lines = ['| run | mode | joint | Ac MPa | gains p/i/d | target range deg | duration s | '
                  'RMS error deg | max error deg | mean error (target - angle) deg | lag s | '
-                 'RMS error after the lag deg |', '|---|---|---|---|---|---|---|---|---|---|---|---|']
+                 'RMS error after the lag deg |',
+                 '|---|---|---|---|---|---|---|---|---|---|---|---|']
         for r in tracks:
             m = r.metrics()
             tg = np.degrees(r.target_at(r.t))
@@ -409,7 +410,8 @@ def plot(runs: Sequence[Run], path: pathlib.Path, title: str) -> pathlib.Path:
         ax.set_title(f'step to {math.degrees(target):.0f} deg')
     for ax, r in zip(axes[0][len(targets):], tracks):
         ax.plot(r.t, np.degrees(r.target_at(r.t)), 'k-', lw=0.8, label='target')
-        ax.plot(r.t, np.degrees(r.measured), styles.get(r.mode, '-'), label=f'{r.mode}, {r.joint}')
+        ax.plot(r.t, np.degrees(r.measured), styles.get(r.mode, '-'),
+                label=f'{r.mode}, {r.joint}')
         ax.set_title(f'tracking, run {runs.index(r) + 1}')
     for ax in axes[0]:
         ax.set_xlabel('time since the run started [s]')

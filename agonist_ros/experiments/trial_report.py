@@ -64,12 +64,14 @@ class Run:
     sources: Dict[str, str] = field(default_factory=dict)
     target_t: List[float] = field(default_factory=list)
     targets: List[float] = field(default_factory=list)
+    note: str = ''          # the protocol's condition, e.g. 'MP delay 0.5 s'
 
     def describe(self) -> dict:
         """Return what a bag stores of the run to find it again (no samples)."""
         out = {'mode': self.mode, 'joint': self.joint, 'ac': self.ac, 'target': self.target,
                'start': self.start, 't0_ns': self.t0_ns, 't1_ns': self.t1_ns,
-               'kind': self.kind, 'gains': self.gains, 'sources': self.sources}
+               'kind': self.kind, 'gains': self.gains, 'sources': self.sources,
+               'note': self.note}
         return out
 
     def label(self) -> str:
@@ -316,6 +318,10 @@ def _num(v: float, digits: int, signed: bool = False) -> str:
     return f'{v:+.{digits}f}' if signed else f'{v:.{digits}f}'
 
 
+def _mode(r: Run) -> str:
+    return f'{r.mode} ({r.note})' if r.note else r.mode
+
+
 def _gains(r: Run) -> str:
     return 'unknown' if r.gains is None else '/'.join(f'{g:g}' for g in r.gains)
 
@@ -333,7 +339,7 @@ def table(runs: Sequence[Run]) -> str:
             m = r.metrics()
             step = r.kind == 'step'
             lines.append(
-                f'| {runs.index(r) + 1} | {r.kind} | {r.mode} | {r.joint} | {_num(r.ac, 2)} | '
+                f'| {runs.index(r) + 1} | {r.kind} | {_mode(r)} | {r.joint} | {_num(r.ac, 2)} | '
                 f'{_gains(r)} | {math.degrees(r.target):.0f} | '
                 f'{math.degrees(m["final"]):.1f} | {math.degrees(m["steady_error"]):+.2f} | '
                 f'{_num(m["rise_time"], 2) if step else "-"} | '
@@ -349,7 +355,8 @@ def table(runs: Sequence[Run]) -> str:
             m = r.metrics()
             tg = np.degrees(r.target_at(r.t))
             lines.append(
-                f'| {runs.index(r) + 1} | {r.mode} | {r.joint} | {_num(r.ac, 2)} | {_gains(r)} | '
+                f'| {runs.index(r) + 1} | {_mode(r)} | {r.joint} | {_num(r.ac, 2)} | '
+                f'{_gains(r)} | '
                 f'{tg.min():.0f} .. {tg.max():.0f} | {r.t[-1]:.1f} | '
                 f'{math.degrees(m["rms_error"]):.2f} | {math.degrees(m["max_error"]):.2f} | '
                 f'{math.degrees(m["mean_error"]):+.2f} | {m["lag"]:.3f} | '
@@ -418,6 +425,31 @@ def plot(runs: Sequence[Run], path: pathlib.Path, title: str) -> pathlib.Path:
         ax.set_ylabel('joint angle [deg]')
         ax.grid(alpha=0.3)
         ax.legend(loc='best', fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_joints(runs: Sequence[Run], path: pathlib.Path, title: str) -> pathlib.Path:
+    """Save one panel per joint: every run's angle vs time and the joint's target."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    joints = list(dict.fromkeys(r.joint for r in runs))
+    fig, axes = plt.subplots(1, len(joints), figsize=(5.0 * len(joints), 4.0), squeeze=False)
+    for ax, joint in zip(axes[0], joints):
+        for r in (r for r in runs if r.joint == joint):
+            ax.plot(r.t, np.degrees(r.measured), label=_mode(r))
+        target = next(r.target for r in runs if r.joint == joint)
+        ax.axhline(math.degrees(target), color='k', lw=0.8, ls='--', label='target')
+        ax.set_title(f'{joint}: {math.degrees(target):.0f} deg')
+        ax.set_xlabel('time since the step [s]')
+        ax.set_ylabel(f'{joint} angle [deg]')
+        ax.grid(alpha=0.3)
+        ax.legend(loc='best', fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
     path = pathlib.Path(path)

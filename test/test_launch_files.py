@@ -103,46 +103,101 @@ def test_launch_file_starts_the_real_executables(name):
     assert started == LAUNCH_FILES[name]
 
 
-@pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
-def test_launch_arguments_are_declared_with_the_shipped_configs(name):
-    tree = _tree(name)
+def _module_value(tree, name):
+    """Return the literal value of a module-level ``name = ...`` assignment."""
+    node = next(n for n in tree.body if isinstance(n, ast.Assign)
+                and isinstance(n.targets[0], ast.Name) and n.targets[0].id == name)
+    return ast.literal_eval(node.value)
+
+
+def _declared_arguments(tree):
+    """Argument name -> description text, literal or from the OVERRIDES table."""
     declared = {}
     for call in _calls(tree, 'DeclareLaunchArgument'):
-        declared[_const(call.args[0])] = call
-    used = {_const(c.args[0]) for c in _calls(tree, 'LaunchConfiguration')}
-    assert used <= set(declared), f'{name} uses undeclared arguments {used - set(declared)}'
-    config = declared['config']
-    choices = _keyword(config, 'choices')
-    if isinstance(choices, ast.Name):   # a module-level list
-        choices = next(n.value for n in tree.body if isinstance(n, ast.Assign)
-                       and n.targets[0].id == choices.id)
-    assert [_const(e) for e in choices.elts] == list(CONFIG_NAMES)
-    assert _const(_keyword(config, 'default_value')) in CONFIG_NAMES
-    for config_name in CONFIG_NAMES:
-        assert (REPO / 'config' / f'{config_name}.yaml').is_file()
+        name = _const(call.args[0])
+        if name is None:             # DeclareLaunchArgument(arg, ...) for arg in OVERRIDES
+            for arg, (_, _, text) in _module_value(tree, 'OVERRIDES').items():
+                declared[arg] = text
+        else:
+            declared[name] = ast.unparse(_keyword(call, 'description'))
+    return declared
 
 
 @pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
-def test_parameters_come_from_the_package_share(name):
-    """The config file is <share>/config/<config>.yaml, as a list launch_ros concatenates."""
+def test_launch_arguments_are_declared_and_described(name):
+    """Every argument used is declared with a description (what --show-args prints)."""
     tree = _tree(name)
-    assigns = [n for n in ast.walk(tree) if isinstance(n, ast.Assign)
-               and isinstance(n.targets[0], ast.Name) and n.targets[0].id == 'params']
-    assert len(assigns) == 1, f'{name}: one `params = [...]` expected'
-    parts = assigns[0].value.elts
-    assert ast.unparse(parts[0]) == "FindPackageShare('agonist_ros')"
-    assert _const(parts[1]) == '/config/'
-    assert ast.unparse(parts[2]) == "LaunchConfiguration('config')"
-    assert _const(parts[3]) == '.yaml'
+    declared = _declared_arguments(tree)
+    used = {_const(c.args[0]) for c in _calls(tree, 'LaunchConfiguration')}
+    if None in used:                 # LaunchConfiguration(arg) for arg in OVERRIDES
+        used = (used - {None}) | set(_module_value(tree, 'OVERRIDES'))
+    assert used <= set(declared), f'{name} uses undeclared arguments {used - set(declared)}'
+    assert all(len(text) > 10 for text in declared.values()), declared
+    assert _module_value(tree, 'CONFIGS') == list(CONFIG_NAMES)
+    config = next(c for c in _calls(tree, 'DeclareLaunchArgument')
+                  if _const(c.args[0]) == 'config')
+    assert _const(_keyword(config, 'default_value')) in CONFIG_NAMES
+    assert _keyword(config, 'choices') is None     # a path is a valid value too
+    assert 'path' in ast.unparse(_keyword(config, 'description'))
 
 
-def _override_dict(entry, exe):
-    """Return the ast.Dict of an override: ``_node_specific('<exe>', {...}, context)``."""
-    assert isinstance(entry, ast.Call) and entry.func.id == '_node_specific', \
-        f'{exe}: overrides must be addressed to the node (_node_specific), got {ast.dump(entry)}'
-    assert _const(entry.args[0]) == exe, f'{exe}: override addressed to {_const(entry.args[0])}'
-    assert isinstance(entry.args[1], ast.Dict)
-    return entry.args[1]
+def test_hardware_launch_has_the_arguments_a_lab_changes():
+    declared = _declared_arguments(_tree('hardware.launch.py'))
+    assert {'config', 'can_interface', 'can_channel', 'can_bitrate', 'glove_host',
+            'glove_port', 'log_level'} <= set(declared)
+
+
+def _function(name, func, **globals_):
+    """Compile one function of a launch file on its own, with the given globals."""
+    tree = _tree(name)
+    node = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == func)
+    scope = dict(globals_)
+    exec(compile(ast.Module(body=[node], type_ignores=[]), name, 'exec'), scope)
+    return scope[func]
+
+
+@pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
+def test_config_is_a_shipped_name_or_a_yaml_path(name, tmp_path, monkeypatch):
+    import os
+    share = tmp_path / 'share'
+    config_file = _function(name, 'config_file', os=os, CONFIGS=list(CONFIG_NAMES),
+                            get_package_share_directory=lambda pkg: str(share / pkg))
+    assert config_file('index_finger') == str(share / 'agonist_ros/config/index_finger.yaml')
+    lab = tmp_path / 'calibrated_one_dof.yaml'
+    lab.write_text('/**: {ros__parameters: {}}\n')
+    assert config_file(str(lab)) == str(lab)
+    monkeypatch.setenv('HOME', str(tmp_path))
+    assert config_file('~/calibrated_one_dof.yaml') == str(lab)
+    monkeypatch.chdir(tmp_path)
+    assert config_file('calibrated_one_dof.yaml') == str(lab)
+    with pytest.raises(RuntimeError, match='no such parameters file .*one_dof, index_finger'):
+        config_file('no_such_hand')
+
+
+@pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
+def test_no_parameter_file_is_written(name):
+    """Only the config's path goes to `parameters`: launch_ros writes dicts to temp files."""
+    tree = _tree(name)
+    source = ast.unparse(tree)
+    assert 'tempfile' not in source and 'NamedTemporaryFile' not in source
+    assert not list(_calls(tree, 'open'))
+    for call in _calls(tree, 'Node'):
+        params = _keyword(call, 'parameters')
+        assert isinstance(params, ast.List) and [ast.unparse(e) for e in params.elts] == \
+            ['params'], ast.unparse(params)
+
+
+def _ros_argument_dicts(tree, exe):
+    """Yield the dicts given to ``_overrides('<exe>', {...})`` in a Node's ros_arguments."""
+    for call in _calls(tree, 'Node'):
+        if _const(_keyword(call, 'executable')) != exe:
+            continue
+        entry = _keyword(call, 'ros_arguments')
+        assert isinstance(entry, ast.Call), f'{exe}: no ros_arguments'
+        assert _const(entry.args[0]) == exe, \
+            f'{exe}: overrides addressed to {_const(entry.args[0])}'
+        if entry.func.id == '_overrides':
+            yield entry.args[1]
 
 
 @pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
@@ -151,14 +206,36 @@ def test_overridden_parameters_exist_in_the_nodes(name):
     assignments = _dict_assignments(tree)
     for call in _calls(tree, 'Node'):
         exe = _const(_keyword(call, 'executable'))
-        params = _keyword(call, 'parameters')
-        assert isinstance(params, ast.List) and params.elts, f'{exe}: no parameters'
-        assert isinstance(params.elts[0], ast.Name)   # the config YAML first
         declared = declared_parameters(exe)
-        for entry in params.elts[1:]:
-            entry = _override_dict(entry, exe)
+        for entry in _ros_argument_dicts(tree, exe):
             keys = _override_keys(entry, assignments)
             assert keys <= declared, f'{name}: {exe} does not declare {keys - declared}'
+    if name == 'hardware.launch.py':
+        for arg, (node, param, _) in _module_value(tree, 'OVERRIDES').items():
+            assert param in declared_parameters(node), f'{arg}: {node} has no {param}'
+
+
+def test_hardware_arguments_become_node_specific_ros_arguments():
+    """`-p <node>:<name>:=<value>` for every given argument, nothing for '' (the YAML's)."""
+    tree = _tree('hardware.launch.py')
+    given = {'log_level': 'warn', 'can_channel': 'can1', 'glove_port': '50001',
+             'can_interface': '', 'can_bitrate': '', 'glove_host': '', 'mode': ''}
+
+    class Config:
+
+        def __init__(self, arg):
+            self.arg = arg
+
+        def perform(self, context):
+            return given[self.arg]
+
+    ros_arguments = _function('hardware.launch.py', 'ros_arguments', LaunchConfiguration=Config,
+                              OVERRIDES=_module_value(tree, 'OVERRIDES'))
+    assert ros_arguments('valve_driver', None) == [
+        '--log-level', 'warn', '-p', 'valve_driver:can.channel:=can1']
+    assert ros_arguments('sensor_bridge', None) == [
+        '--log-level', 'warn', '-p', 'sensor_bridge:glove.port:=50001']
+    assert ros_arguments('ar_ac_controller', None) == ['--log-level', 'warn']
 
 
 def test_sim_bus_is_multicast_and_shared_by_driver_and_plant():
@@ -169,8 +246,7 @@ def test_sim_bus_is_multicast_and_shared_by_driver_and_plant():
     assert {'can.channel', 'can.port'} <= set(values)
     for call in _calls(tree, 'Node'):
         exe = _const(_keyword(call, 'executable'))
-        spreads = {v.id for e in _keyword(call, 'parameters').elts[1:]
-                   for d in [_override_dict(e, exe)]
+        spreads = {v.id for d in _ros_argument_dicts(tree, exe)
                    for k, v in zip(d.keys, d.values) if k is None}
         assert ('can_bus' in spreads) == (exe in ('valve_driver', 'plant_sim')), exe
 
@@ -201,6 +277,30 @@ def test_the_parameter_precedence_the_launch_overrides_rely_on(tmp_path, overrid
     rclpy.init(context=ctx, args=['--ros-args', '--params-file',
                                   str(REPO / 'config' / 'one_dof.yaml'),
                                   '--params-file', str(override)])
+    try:
+        node = Node('valve_driver', context=ctx,
+                    automatically_declare_parameters_from_overrides=True)
+        value = node.get_parameter('can.interface').value
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+    assert value == ('udp_multicast' if wins else 'socketcan')
+
+
+@pytest.mark.parametrize('override, wins', [('valve_driver:can.interface:=udp_multicast', True),
+                                            ('can.interface:=udp_multicast', False)])
+def test_the_precedence_of_a_node_specific_p_over_the_params_file(override, wins):
+    """
+    A ``-p <node>:<name>:=<value>`` beats the config's ``<node>:`` block; a plain one does not.
+
+    The launch files pass their wiring and arguments this way (no parameter file written),
+    and README's override examples rely on it.
+    """
+    import rclpy
+    from rclpy.node import Node
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file',
+                                  str(REPO / 'config' / 'one_dof.yaml'), '-p', override])
     try:
         node = Node('valve_driver', context=ctx,
                     automatically_declare_parameters_from_overrides=True)

@@ -15,6 +15,7 @@ EXECUTABLES = {
     'bringup': 'agonist_ros.nodes.bringup:main',
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
     'send_targets': 'agonist_ros.nodes.send_targets:main',
+    'calibrate_live': 'agonist_ros.nodes.calibrate_live:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
 }

@@ -26,7 +26,7 @@ the inverse of the fitted line).
 """
 
 import math
-from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 from agonist_ros.core.coordination import AR_FLOOR
 from agonist_ros.core.hand import HandModel
@@ -136,9 +136,14 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
                    delay: Optional[float] = None, duration: float = 6.0, seed: int = 0,
                    iterations: int = 10, tolerance: float = math.radians(0.2),
                    step: float = 0.05, max_change: float = 0.15,
-                   sim_overrides: Optional[Mapping[str, Any]] = None):
+                   sim_overrides: Optional[Mapping[str, Any]] = None,
+                   measure: Optional[Callable[[np.ndarray], np.ndarray]] = None):
     """
     Find per posture the Ar vector that holds ``goals`` (P, N, rad) in feedforward.
+
+    ``measure(ar_rows) -> angles`` (both (R, N)) gives the steady angles of commanded Ar
+    rows; by default :func:`steady_angles` on the simulator, on the live rig a function that
+    holds each row and reads the joints (``calibrate_live``).
 
     Damped Newton iterations from eq. 5, all postures in one batch: each iteration runs the
     current Ar rows and, per joint, the rows with that joint's Ar moved by ``step`` (a
@@ -167,8 +172,9 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
             up = probe[:, j] + step <= 1.0
             probe[:, j] = np.where(up, probe[:, j] + step, probe[:, j] - step)
             probes.append(probe)
-        th = steady_angles(params, np.concatenate([ar[todo], *probes]), ac, delay, duration,
-                           seed, sim_overrides)
+        rows = np.concatenate([ar[todo], *probes])
+        th = (steady_angles(params, rows, ac, delay, duration, seed, sim_overrides)
+              if measure is None else np.asarray(measure(rows), dtype=float))
         for r, i in enumerate(todo):
             theta = th[r]
             err = float(np.abs(goals[i] - theta).max())
@@ -206,7 +212,9 @@ def calibrate_synergy(config: Union[str, Mapping[str, Any]] = 'index_finger',
                       delay: Optional[float] = None, duration: float = 6.0, seed: int = 0,
                       tolerance: float = math.radians(0.2), iterations: int = 10,
                       sim_overrides: Optional[Mapping[str, Any]] = None,
-                      info: Optional[Dict[str, Any]] = None) -> Dict[str, float]:
+                      info: Optional[Dict[str, Any]] = None,
+                      measure: Optional[Callable[[np.ndarray], np.ndarray]] = None
+                      ) -> Dict[str, float]:
     """
     Return the effective ``theta_min`` / ``theta_max`` per joint along a posture family.
 
@@ -214,13 +222,14 @@ def calibrate_synergy(config: Union[str, Mapping[str, Any]] = 'index_finger',
     activation delay of the master joints as in the config unless ``ac`` / ``delay`` are
     given (a given ``delay`` is written into the result, since the calibration holds for the
     schedule it ran with). ``info``, if given, receives the Ar found, the steady angles, the
-    iterations and the fit residual per point and joint (rad).
+    iterations and the fit residual per point and joint (rad). ``measure``: as for
+    :func:`solve_postures` (the live rig instead of the simulator).
     """
     params = load_config(config)
     model, _, _ = _ranges(params)
     goals = synergy_postures(direction_deg, scales)
     ar, theta, its = solve_postures(params, goals, ac, delay, duration, seed, iterations,
-                                    tolerance, sim_overrides=sim_overrides)
+                                    tolerance, sim_overrides=sim_overrides, measure=measure)
     miss = np.abs(goals - theta)
     if np.any(miss > 5.0 * tolerance):
         raise ValueError(f'no Ar holds the postures within {math.degrees(5 * tolerance):.2f} '

@@ -8,8 +8,9 @@ bag some other recorder wrote (``ros2 bag record``), from the recorded topics al
 * the runs are cut where the joint's target *changes* (:func:`segment_targets`): a target
   published again unchanged continues its run; a change followed by at least ``min_hold``
   s of the same target is a ``step`` (or a ``hold`` when it moved the target by less than
-  ``min_step``); changes that come faster than that (a stream, a ramp, a sinusoid) form one
-  ``track`` run, measured with tracking metrics (RMS error, lag);
+  ``min_step``, or, right after a stream, by no more than ``min_step`` plus the stream's
+  largest change between two messages); changes that come faster than that (a stream, a
+  ramp, a sinusoid) form one ``track`` run, measured with tracking metrics (RMS error, lag);
 * mode, Ac and gains come from what the bag holds: ``/parameter_events`` of the controller
   (the value in force when the run starts, if the bag saw it set), then
   ``/ar_ac_controller/state`` (Ac per joint; feedforward is recognised by ``u = target``).
@@ -304,8 +305,12 @@ def _segment(path, joint, samples, targets, data, min_hold, min_step) -> List[Ru
         after = [s[joint] for t, s in samples if t0 < t <= t1 and joint in s]
         start = before[-1] if before else (after[0] if after else float('nan'))
         previous = values[first - 1] if first > 0 else start
+        step = min_step
+        if n > 0 and cuts[n - 1][0] == 'track':   # a stream's end: its own steps continue it
+            a, b = cuts[n - 1][1], cuts[n - 1][2]
+            step += max((abs(values[k + 1] - values[k]) for k in range(a, b)), default=0.0)
         run = Run('unknown', joint, float('nan'), values[last], start, t0_ns=t0, t1_ns=t1,
-                  kind=classify(kind, previous, values[first], min_step))
+                  kind=classify(kind, previous, values[first], step))
         describe_controller(run, timeline, state)
         runs.append(run)
     return runs

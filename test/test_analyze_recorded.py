@@ -131,10 +131,7 @@ def recorded_bag(colcon_install, installed_env, tmp_path_factory):
                              stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
-    node = Node('independent_recorder', context=ctx)
-    recorder = Recorder(node, path)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
+    node = recorder = ex = thread = None
     run = threading.Event()
     run.set()
 
@@ -142,16 +139,24 @@ def recorded_bag(colcon_install, installed_env, tmp_path_factory):
         while run.is_set():
             ex.spin_once(timeout_sec=0.02)
 
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
-    try:
+    try:                                  # everything after the graph's start is undone
+        node = Node('independent_recorder', context=ctx)
+        recorder = Recorder(node, path)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        thread = threading.Thread(target=spin, daemon=True)
+        thread.start()
         _user_session(node, ctx)
     finally:
         run.clear()
-        thread.join(timeout=5.0)
-        recorder.close()
-        ex.shutdown()
-        node.destroy_node()
+        if thread is not None:
+            thread.join(timeout=5.0)
+        if recorder is not None:
+            recorder.close()
+        if ex is not None:
+            ex.shutdown()
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown(context=ctx)
         graph.send_signal(subprocess.signal.SIGINT)
         try:

@@ -61,6 +61,9 @@ class Pair:
                 for t, j, b, a in ROW.findall(self.output)}
 
     def close(self):
+        if self.cal.poll() is None:
+            self.cal.kill()
+            self.cal.communicate()
         if self.graph.poll() is None:
             self.graph.send_signal(subprocess.signal.SIGINT)
             try:
@@ -120,9 +123,12 @@ def _true_angle_after_step(domain, target):
 
 def test_live_calibration_cuts_the_feedforward_error_to_a_third(
         colcon_install, installed_env, tmp_path):
-    one = Pair(colcon_install, installed_env, tmp_path, 'one_dof', 0)
-    finger = Pair(colcon_install, installed_env, tmp_path, 'index_finger', 1)
+    pairs = []
     try:
+        one = Pair(colcon_install, installed_env, tmp_path, 'one_dof', 0)
+        pairs.append(one)
+        finger = Pair(colcon_install, installed_env, tmp_path, 'index_finger', 1)
+        pairs.append(finger)
         assert one.wait(300) == 0, one.output
         errors = one.errors()
         assert set(errors) == {(-30, 'hinge'), (-60, 'hinge')}, one.output
@@ -147,5 +153,5 @@ def test_live_calibration_cuts_the_feedforward_error_to_a_third(
         assert {f'joint.{j}.theta_{e}' for j in ('dip', 'pip', 'mp') for e in ('min', 'max')} \
             <= set(fitted)
     finally:
-        one.close()
-        finger.close()
+        for pair in pairs:
+            pair.close()

@@ -114,15 +114,19 @@ def sim_graph(colcon_install, installed_env):
     exe = colcon_install / 'lib/agonist_ros/bringup'
     proc = subprocess.Popen([str(exe), '--config', 'one_dof'], env=installed_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    watcher = Watcher()
-    yield proc, watcher
-    watcher.close()
-    proc.send_signal(subprocess.signal.SIGINT)
+    watcher = None
     try:
-        proc.communicate(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate()
+        watcher = Watcher()
+        yield proc, watcher
+    finally:
+        if watcher is not None:
+            watcher.close()
+        proc.send_signal(subprocess.signal.SIGINT)
+        try:
+            proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
 
 
 @pytest.mark.graph

@@ -64,6 +64,10 @@ class Recorder:
         with self.lock:
             self.queue.append((topic, self.clock.now().nanoseconds, bytes(raw)))
 
+    def count(self, topic):
+        with self.lock:
+            return sum(1 for t, _, _ in self.queue if t == topic)
+
     def close(self):
         with self.lock:
             for topic, stamp, raw in self.queue:
@@ -120,6 +124,24 @@ def _user_session(node, ctx):
     time.sleep(1.5)
 
 
+def _wait_for_controller(node, ctx):
+    """Wait until the controller answers and its joint has had 3 s to reach -30 deg."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter_client import AsyncParameterClient
+    client = AsyncParameterClient(node, 'ar_ac_controller')
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        assert client.wait_for_services(timeout_sec=30.0), 'no /ar_ac_controller'
+        future = client.get_parameters(['mode'])
+        ex.spin_until_future_complete(future, timeout_sec=10.0)
+        assert future.done()
+    finally:
+        ex.remove_node(node)
+        ex.shutdown()
+    time.sleep(3.0)
+
+
 @pytest.fixture(scope='module')
 def recorded_bag(colcon_install, installed_env, tmp_path_factory):
     import rclpy
@@ -141,11 +163,19 @@ def recorded_bag(colcon_install, installed_env, tmp_path_factory):
 
     try:                                  # everything after the graph's start is undone
         node = Node('independent_recorder', context=ctx)
+        # Recording starts on a running graph whose joint holds the config's -30 deg target
+        # (as a user starts `ros2 bag record`): the nodes' start-up parameter events are
+        # not in the bag, and the first target, 0 deg, is a step.
+        _wait_for_controller(node, ctx)
         recorder = Recorder(node, path)
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         thread = threading.Thread(target=spin, daemon=True)
         thread.start()
+        deadline = time.monotonic() + 10.0
+        while recorder.count('/ar_ac_controller/state') < 20 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)                   # the other subscriptions matched as well
         _user_session(node, ctx)
     finally:
         run.clear()

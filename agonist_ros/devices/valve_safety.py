@@ -20,7 +20,7 @@ import threading
 from typing import Any, Optional, Sequence, Tuple
 
 from agonist_ros.core.floats import plain_floats
-from agonist_ros.devices.can_valves import DEFAULT_FULL_SCALE_MPA
+from agonist_ros.devices.can_codec import DEFAULT_FULL_SCALE_MPA
 import numpy as np
 
 
@@ -152,7 +152,7 @@ class SafetyGate:
                 age: Optional[float] = None) -> Verdict:
         self._update(now)
         if self._state is GateState.STOPPED:
-            return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
+            return self._refuse(f'stopped ({self._stop_reason}): latched until reset')
         t_pub = now
         if age is not None:
             if not math.isfinite(age):

@@ -2,8 +2,8 @@
 Device side of the wire protocols, for simulation and tests (no rclpy).
 
 * :class:`RegulatorEmulator` sits on a python-can bus as the pressure regulators do: it
-  decodes the ``raw`` setpoint frames (docs/can_protocol.md) and can answer with feedback
-  frames.
+  decodes the ``raw`` setpoint frames (docs/can_protocol.md), vents a board that hears no
+  command frame for ``device_timeout``, and can answer with feedback frames.
 * :class:`GloveEmulator` sends the glove stream (docs/sensor_stream.md) the way the glove
   PC's exporter does.
 
@@ -16,9 +16,9 @@ import threading
 import time
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
 
-from agonist_ros.devices.can_valves import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
+from agonist_ros.devices.can_bus import RECEIVE_ERROR_RATE_LIMIT
+from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
 from agonist_ros.devices.glove_stream import GloveSender, SEQ_MOD, UNIT_CODES
-from agonist_ros.devices.receive_filter import apply_receive_filter
 import can
 import numpy as np
 
@@ -27,12 +27,22 @@ class _RegulatorListener(can.Listener):
 
     def __init__(self, owner: 'RegulatorEmulator') -> None:
         self._owner = owner
+        self._window_start = -math.inf
+        self._window_errors = 0
 
     def on_message_received(self, msg: can.Message) -> None:
         self._owner._on_frame(msg)
 
     def on_error(self, exc: Exception) -> None:
+        # As the valve driver's bus does: a stray datagram is counted and the thread reads
+        # on at once; only errors faster than RECEIVE_ERROR_RATE_LIMIT (a dead socket) wait.
         self._owner._on_error(exc)
+        now = time.monotonic()
+        if now - self._window_start >= 0.1:
+            self._window_start, self._window_errors = now, 0
+        self._window_errors += 1
+        if self._window_errors > RECEIVE_ERROR_RATE_LIMIT * 0.1:
+            self._owner._wake.wait(self._owner._timeout)
 
 
 class RegulatorEmulator:
@@ -42,32 +52,48 @@ class RegulatorEmulator:
     ``bus_or_config`` is either an open ``can.BusABC`` (not owned: the caller shuts it down)
     or a mapping of :func:`can.Bus` keyword arguments (``{'interface': 'virtual',
     'channel': 'x'}``; owned and shut down by :meth:`close`). On a bus it opens, the emulator
-    installs a receive filter for the command IDs (as the boards' acceptance filters do;
-    :mod:`agonist_ros.devices.receive_filter`), so its own feedback frames, which
-    ``udp_multicast`` loops back, do not wake it; a caller's bus is left as given. Before the
-    first frame the commanded pressures are 0.0 (regulators vent at power-up). ``clock``
-    stamps frames.
+    sets python-can's receive filter to the command IDs (as the boards' acceptance filters
+    do), so its own feedback frames, which ``udp_multicast`` loops back, are not decoded; a
+    caller's bus is left as given. Before the first frame the commanded pressures are 0.0
+    (regulators vent at power-up). ``clock`` stamps frames.
+
+    ``device_timeout`` (s; 0 = none): the boards' setpoint timeout of docs/can_protocol.md.
+    Each command frame ID is one board: when no frame arrived on it for ``device_timeout``,
+    its channels vent (setpoint 0) until the next frame on that ID. The timeout is applied
+    whenever the setpoints are read (:meth:`commanded`), as a board applies it in its own
+    control loop; :attr:`device_timeouts` counts the boards that timed out and
+    :meth:`stats` says when (``last_device_timeout``, clock time of the reading that vented).
     """
 
     def __init__(self, bus_or_config: Union[can.BusABC, Mapping[str, Any]],
                  layout: RawLayout, n_channels: int, *, notifier_timeout: float = 0.1,
+                 device_timeout: float = 0.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.codec = RawCodec(layout, n_channels)
         self.layout = layout
         self.n_channels = self.codec.n_channels
+        if not (isinstance(device_timeout, (int, float)) and not isinstance(device_timeout, bool)
+                and math.isfinite(device_timeout) and device_timeout >= 0.0):
+            raise ValueError(f'device_timeout must be a finite number >= 0 s (0 = none), got '
+                             f'{device_timeout!r}')
+        self.device_timeout = float(device_timeout)
         #: where the bus drops frames other than commands ('' on a caller's bus)
         self.receive_filter = ''
         if isinstance(bus_or_config, can.BusABC):
             self.bus, self._owns_bus = bus_or_config, False
         elif isinstance(bus_or_config, Mapping):
-            self.bus, self._owns_bus = can.Bus(**dict(bus_or_config)), True
+            config = dict(bus_or_config)
+            self.bus, self._owns_bus = can.Bus(**config), True
             first = layout.command_base_id
             try:
-                self.receive_filter = apply_receive_filter(
-                    self.bus, range(first, first + self.codec.n_frames))
+                self.bus.set_filters([{'can_id': i, 'can_mask': 0x1FFFFFFF}
+                                      for i in range(first, first + self.codec.n_frames)])
             except BaseException:
                 self.bus.shutdown()
                 raise
+            self.receive_filter = ('kernel (CAN_RAW_FILTER): command IDs'
+                                   if config.get('interface') == 'socketcan'
+                                   else 'receive thread: command IDs')
         else:
             raise ValueError('bus_or_config must be a can.BusABC or a mapping of can.Bus '
                              f'arguments, got {type(bus_or_config).__name__}')
@@ -75,8 +101,17 @@ class RegulatorEmulator:
         self._cond = threading.Condition()
         self._commanded = np.zeros(self.n_channels)
         self._last_frame_time: Optional[float] = None
+        n_frames = self.codec.n_frames
+        #: per command frame (board): clock time of its last frame, None before the first
+        self._board_time: list = [None] * n_frames
+        self._board_vented = [False] * n_frames
+        self._board_channels = [[a for a in range(self.n_channels)
+                                 if layout.slot_of(a) // layout.channels_per_frame == k]
+                                for k in range(n_frames)]
+        self._timeouts = 0
+        self._last_timeout: Optional[float] = None
         self._frames = 0
-        self._frames_by_index = [0] * self.codec.n_frames
+        self._frames_by_index = [0] * n_frames
         self._malformed = 0
         self._foreign = 0
         self._errors = 0
@@ -103,6 +138,8 @@ class RegulatorEmulator:
             for actuator, value in frame.channels:
                 self._commanded[actuator] = value
             self._last_frame_time = stamp
+            self._board_time[frame.frame_index] = stamp
+            self._board_vented[frame.frame_index] = False
             self._frames += 1
             self._frames_by_index[frame.frame_index] += 1
             self._cond.notify_all()
@@ -111,12 +148,33 @@ class RegulatorEmulator:
         with self._cond:
             self._errors += 1
             self._last_error = f'receive failed: {type(exc).__name__}: {exc}'
-        self._wake.wait(self._timeout)
 
     def commanded(self) -> Tuple[np.ndarray, Optional[float]]:
-        """(copy of the latest commanded pressures in MPa, clock time of the last frame)."""
+        """(copy of the pressures the boards apply now, MPa; clock time of the last frame)."""
         with self._cond:
+            if self.device_timeout > 0.0:
+                self._apply_device_timeout(self._clock())
             return self._commanded.copy(), self._last_frame_time
+
+    def _apply_device_timeout(self, now: float) -> None:
+        for k, last in enumerate(self._board_time):
+            if last is not None and not self._board_vented[k] \
+                    and now - last >= self.device_timeout:
+                self._board_vented[k] = True
+                self._commanded[self._board_channels[k]] = 0.0
+                self._timeouts += 1
+                self._last_timeout = now
+
+    def timeout_state(self) -> Tuple[int, int]:
+        """Return (device timeouts so far, boards vented now) as of the last reading."""
+        with self._cond:
+            return self._timeouts, sum(self._board_vented)
+
+    @property
+    def device_timeouts(self) -> int:
+        """Return how often a board vented for want of command frames (device_timeout)."""
+        with self._cond:
+            return self._timeouts
 
     def stats(self) -> Dict[str, Any]:
         """Frame counters: ``frames``, ``frames_by_index``, ``malformed``, ``foreign``, ..."""
@@ -125,7 +183,10 @@ class RegulatorEmulator:
                     'malformed': self._malformed, 'foreign': self._foreign,
                     'receive_errors': self._errors, 'last_error': self._last_error,
                     'receive_filter': self.receive_filter,
-                    'last_frame_time': self._last_frame_time}
+                    'last_frame_time': self._last_frame_time,
+                    'device_timeouts': self._timeouts,
+                    'last_device_timeout': self._last_timeout,
+                    'boards_vented': sum(self._board_vented)}
 
     def wait_for_frames(self, count: int, timeout: float) -> bool:
         """Block until at least ``count`` good frames arrived in total, or ``timeout`` s."""

@@ -1,26 +1,18 @@
-"""Raw regulator protocol: layout, codec, ValveBus and the regulator emulator (virtual CAN)."""
+"""Raw regulator protocol: the layout and the codec (pure; docs/can_protocol.md)."""
 
 import array
 import math
-import time
-import uuid
 
-from agonist_ros.devices.can_valves import (
-    BusHealth, BYTE_ORDERS, COUNTS_MAX, KIND_DLC, KIND_ERROR_FRAME, KIND_ID_TYPE, KIND_REMOTE,
-    KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout, ValveBus, ValveBusError)
-from agonist_ros.sim.emulators import RegulatorEmulator
+from agonist_ros.devices.can_codec import (
+    BYTE_ORDERS, COUNTS_MAX, KIND_DLC, KIND_ERROR_FRAME, KIND_ID_TYPE, KIND_REMOTE,
+    KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout)
 import can
 from hypothesis import given, settings
 from hypothesis import strategies as st
 import numpy as np
 import pytest
-from waiting import wait_until
 
 FS = 0.2
-
-
-def _channel():
-    return f'agonist-test-{uuid.uuid4().hex}'
 
 
 # -- layout ---------------------------------------------------------------------------------
@@ -328,228 +320,6 @@ def test_feedback_disabled_layout():
     assert err.value.kind == KIND_UNKNOWN_ID
     with pytest.raises(ValueError, match='feedback is disabled'):
         codec.encode_feedback([0.0] * 4)
-
-
-# -- ValveBus + RegulatorEmulator on a virtual bus ------------------------------------------
-@pytest.fixture
-def rig():
-    channel = _channel()
-    layout = RawLayout()
-    emulator = RegulatorEmulator({'interface': 'virtual', 'channel': channel}, layout, 6)
-    valves = ValveBus(layout, 6, 'virtual', channel, bitrate=500000)
-    valves.open()
-    yield valves, emulator, channel
-    valves.close()
-    emulator.close()
-
-
-def test_send_reaches_the_emulator(rig):
-    valves, emulator, _ = rig
-    assert valves.health is BusHealth.OK
-    target = [0.0, 0.05, 0.1, 0.15, 0.2, 0.2]
-    assert valves.send(target) is True
-    assert emulator.wait_for_frames(2, timeout=2.0)
-    commanded, stamp = emulator.commanded()
-    np.testing.assert_allclose(commanded, target, atol=FS / COUNTS_MAX)
-    assert stamp is not None
-    assert emulator.stats()['frames_by_index'] == [1, 1]
-    assert valves.status().frames_sent == 2
-
-
-def test_emulator_feedback_reaches_valve_bus(rig):
-    valves, emulator, _ = rig
-    assert valves.latest_feedback() is None
-    t0 = time.monotonic()
-    actual = [0.01, 0.02, 0.03, 0.04, 0.05, 0.06]
-    emulator.send_feedback(actual)
-    assert wait_until(lambda: valves.status().feedback_frames >= 2)
-    fb = valves.latest_feedback()
-    np.testing.assert_allclose(fb.pressures, actual, atol=FS / COUNTS_MAX)
-    assert fb.latest_stamp >= t0 and fb.oldest_stamp >= t0
-    assert np.all(np.isfinite(fb.stamps))
-
-
-def test_partial_feedback_leaves_nan(rig):
-    valves, _, channel = rig
-    with can.Bus(interface='virtual', channel=channel) as regulator:
-        regulator.send(_fb(data=bytes([0, 0x80] * 4)))  # frame 0 only
-        assert wait_until(lambda: valves.status().feedback_frames >= 1)
-    fb = valves.latest_feedback()
-    np.testing.assert_allclose(fb.pressures[:4], 0x8000 * FS / COUNTS_MAX)
-    assert np.isnan(fb.pressures[4:]).all() and math.isnan(fb.oldest_stamp)
-
-
-def test_malformed_feedback_is_counted_not_fatal(rig):
-    valves, emulator, channel = rig
-    with can.Bus(interface='virtual', channel=channel) as other:
-        other.send(_fb(data=bytes(3)))                       # wrong DLC
-        other.send(_fb(arbitration_id=0x281, data=bytes(6)))
-        other.send(_fb(arbitration_id=0x123))                # foreign device: filtered
-        other.send(_fb(is_extended_id=True))                 # wrong id type
-        assert wait_until(lambda: valves.status().malformed_frames == 3
-                          and valves.status().foreign_frames == 0)
-    status = valves.status()
-    assert status.malformed_by_kind == {KIND_DLC: 2, KIND_ID_TYPE: 1}
-    assert status.health is BusHealth.OK and valves.latest_feedback() is None
-    emulator.send_feedback([0.1] * 6)
-    assert wait_until(lambda: valves.status().feedback_frames == 2)
-
-
-def test_dead_bus_reports_error_and_reconnect_recovers(rig):
-    valves, emulator, _ = rig
-    valves.bus.shutdown()  # the interface goes away under the driver
-    assert valves.send([0.1] * 6) is False
-    status = valves.status()
-    assert status.health is BusHealth.ERROR
-    assert 'closed' in status.last_error and status.send_failures == 1
-    assert valves.send([0.1] * 6) is False  # no further attempts while in ERROR
-    assert valves.status().send_failures == 1
-    assert valves.maybe_reconnect(now=10.0) is True
-    status = valves.status()
-    assert status.health is BusHealth.OK and status.last_error == ''
-    assert status.reconnects == 1
-    assert valves.send([0.05] * 6) is True
-    assert emulator.wait_for_frames(2, timeout=2.0)
-    np.testing.assert_allclose(emulator.commanded()[0], 0.05, atol=FS / COUNTS_MAX)
-    emulator.send_feedback([0.07] * 6)
-    assert wait_until(lambda: valves.status().feedback_frames >= 2)
-
-
-def test_receive_thread_failure_sets_error_without_sending(rig):
-    valves, _, _ = rig
-    valves.bus.shutdown()
-    assert wait_until(lambda: valves.health is BusHealth.ERROR)
-    status = valves.status()
-    assert status.receive_errors >= 1 and 'receive failed' in status.last_error
-    assert valves.maybe_reconnect(now=0.0) is True
-    assert valves.health is BusHealth.OK
-
-
-def test_reconnect_backoff_doubles_up_to_the_cap():
-    channel = _channel()
-    attempts = []
-    fail = {'on': False}
-
-    def factory(**kwargs):
-        attempts.append(kwargs)
-        if fail['on']:
-            raise can.CanInitializationError('no such device')
-        return can.Bus(**kwargs)
-
-    valves = ValveBus(RawLayout(), 4, 'virtual', channel, backoff_initial=0.5,
-                      backoff_max=2.0, bus_factory=factory)
-    try:
-        valves.open()
-        fail['on'] = True
-        valves.bus.shutdown()
-        valves.send([0.0] * 4)
-        assert valves.health is BusHealth.ERROR
-        tried = []
-        for now in np.arange(0.0, 8.01, 0.1):
-            before = len(attempts)
-            assert valves.maybe_reconnect(float(now)) is False
-            if len(attempts) > before:
-                tried.append(round(float(now), 1))
-        # immediately, then after 0.5, 1, 2, 2, 2 s (capped)
-        assert tried == [0.0, 0.5, 1.5, 3.5, 5.5, 7.5]
-        status = valves.status()
-        assert status.reconnect_attempts == 6 and status.health is BusHealth.ERROR
-        assert 'no such device' in status.last_error
-        fail['on'] = False
-        assert valves.maybe_reconnect(7.6) is False  # still waiting for 9.5
-        assert valves.maybe_reconnect(9.5) is True
-        assert valves.health is BusHealth.OK
-        assert valves.maybe_reconnect(9.6) is False  # nothing to do when OK
-    finally:
-        valves.close()
-    assert all(a['channel'] == channel for a in attempts)
-
-
-def test_open_failure_is_clear():
-    valves = ValveBus(RawLayout(), 4, 'no_such_interface', 'can9')
-    with pytest.raises(ValveBusError) as err:
-        valves.open()
-    assert 'no_such_interface' in str(err.value) and 'can9' in str(err.value)
-    assert valves.health is BusHealth.ERROR
-    assert valves.send([0.0] * 4) is False
-
-
-def test_closed_bus_send_and_close_idempotent():
-    valves = ValveBus(RawLayout(), 4, 'virtual', _channel())
-    assert valves.health is BusHealth.CLOSED
-    assert valves.send([0.0] * 4) is False
-    with pytest.raises(ValueError, match='pressure\\[0\\]'):
-        valves.send([math.nan, 0.0, 0.0, 0.0])  # encoding errors raise even when closed
-    valves.open()
-    valves.close()
-    valves.close()
-    assert valves.health is BusHealth.CLOSED and valves.bus is None
-
-
-def test_close_stops_the_notifier_thread_promptly():
-    with ValveBus(RawLayout(), 4, 'virtual', _channel(), notifier_timeout=0.05) as valves:
-        notifier = valves._notifier
-        t0 = time.monotonic()
-    assert time.monotonic() - t0 < 1.0
-    assert notifier.stopped
-
-
-@pytest.mark.parametrize('kwargs, words', [
-    ({'backoff_initial': 0.0}, ['backoff_initial', '0.0']),
-    ({'backoff_initial': 2.0, 'backoff_max': 1.0}, ['backoff_max', 'backoff_initial']),
-    ({'send_timeout': math.nan}, ['send_timeout']),
-    ({'bitrate': 0}, ['bitrate', '0']),
-])
-def test_valve_bus_validation(kwargs, words):
-    with pytest.raises(ValueError) as err:
-        ValveBus(RawLayout(), 4, 'virtual', 'x', **kwargs)
-    for word in words:
-        assert word in str(err.value)
-
-
-def test_emulator_on_a_caller_owned_bus_and_malformed_commands():
-    channel = _channel()
-    with can.Bus(interface='virtual', channel=channel) as bus, \
-            can.Bus(interface='virtual', channel=channel) as driver:
-        emulator = RegulatorEmulator(bus, RawLayout(), 4)
-        driver.send(can.Message(arbitration_id=0x200, data=bytes(5), is_extended_id=False))
-        driver.send(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False))
-        for msg in RawCodec(RawLayout(), 4).encode_commands([0.2, 0.0, 0.1, 0.0]):
-            driver.send(msg)
-        assert emulator.wait_for_frames(1, timeout=2.0)
-        assert wait_until(lambda: emulator.stats()['malformed'] == 1)
-        stats = emulator.stats()
-        assert stats['foreign'] == 1 and 'dlc' in stats['last_error']
-        np.testing.assert_allclose(emulator.commanded()[0], [0.2, 0.0, 0.1, 0.0],
-                                   atol=FS / COUNTS_MAX)
-        emulator.close()
-        driver.send(can.Message(arbitration_id=0x200, data=bytes(8), is_extended_id=False))
-    # the caller's bus was not shut down by the emulator
-    assert emulator.stats()['frames'] == 1
-
-
-def test_emulator_feedback_clamps_like_a_sensor_and_refuses_nan(rig):
-    valves, emulator, _ = rig
-    emulator.send_feedback([-0.01, 0.3, 0.1, 0.1, 0.1, 0.1])
-    assert wait_until(lambda: valves.status().feedback_frames >= 2)
-    assert valves.latest_feedback().pressures[:2].tolist() == [0.0, FS]
-    with pytest.raises(ValueError, match='actual_pressures\\[2\\]'):
-        emulator.send_feedback([0.0, 0.0, math.nan, 0.0, 0.0, 0.0])
-
-
-def test_hand_sized_layout_end_to_end():
-    channel = _channel()
-    layout = RawLayout(byte_order='big', channel_map=tuple(reversed(range(25))))
-    with RegulatorEmulator({'interface': 'virtual', 'channel': channel}, layout, 25) as emu, \
-            ValveBus(layout, 25, 'virtual', channel) as valves:
-        target = np.linspace(0.0, FS, 25)
-        assert valves.send(target)
-        assert emu.wait_for_frames(7, timeout=2.0)
-        np.testing.assert_allclose(emu.commanded()[0], target, atol=FS / COUNTS_MAX)
-        emu.send_feedback(target[::-1])
-        assert wait_until(lambda: valves.status().feedback_frames >= 7)
-        np.testing.assert_allclose(valves.latest_feedback().pressures, target[::-1],
-                                   atol=FS / COUNTS_MAX)
 
 
 def test_iter_commands_gives_the_encoded_frames_and_refuses_before_the_first():

@@ -1,0 +1,578 @@
+"""
+The output to the pressure regulators: the interface the valve driver uses, and the CAN bus.
+
+* :class:`ValveOutput` is what the valve driver's core and node use of an output (open,
+  close, ``send(pressures) -> bool``, health, :meth:`~ValveOutput.status`,
+  :meth:`~ValveOutput.latest_feedback`, :meth:`~ValveOutput.maybe_reconnect`). Every output
+  (the raw CAN layout here, a CANopen one next to it) implements it.
+* :class:`ValveBus` is the raw layout (:mod:`agonist_ros.devices.can_codec`) on one python-can
+  bus: ``send()`` from the caller's thread, feedback decoded in python-can's
+  :class:`can.Notifier` thread, health (OK / ERROR + reason) and a reopen with exponential
+  backoff that the caller drives by passing its clock's time (``maybe_reconnect(now)``).
+
+Failure rules (docs/can_protocol.md, "Bus behaviour"): only a failing send marks the bus down.
+A receive error (an undecodable datagram on ``udp_multicast``, a socket error in the receive
+thread) is counted and reported (:attr:`BusStatus.receive_errors`) and never stops a send.
+While the bus is down every :meth:`ValveBus.send` still tries (with a zero timeout), and the
+first send that goes out brings the bus back up.
+
+The bus also listens on its own command IDs: a frame there that this bus did not send is
+counted as a foreign sender (:attr:`BusStatus.foreign_sender_frames`) — CAN has no
+authentication and the regulators obey any sender. Interfaces that deliver a bus's own frames
+back to it (``udp_multicast``, or ``receive_own_messages``) are matched against a record of
+the frames sent.
+
+Nothing here imports rclpy.
+"""
+
+import abc
+import collections
+from dataclasses import dataclass, field
+import enum
+import math
+import threading
+import time
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+
+from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
+import can
+import numpy as np
+
+#: Receive errors faster than this (per second, over a 0.1 s window) are taken as a dead
+#: receive path: the receive thread then waits ``notifier_timeout`` before it reads again.
+#: Below it (a stray datagram, a flood of them at a few hundred per second) it reads on at once.
+RECEIVE_ERROR_RATE_LIMIT = 500.0
+#: Frames sent whose loopback is still awaited (udp_multicast): far more than a socket's
+#: receive buffer holds, so a frame of ours is never taken for a foreign one.
+SENT_RECORD = 4096
+#: Interfaces that always deliver a bus's own frames back to it (python-can 4.6: the
+#: udp_multicast socket joins its group with IP_MULTICAST_LOOP on).
+LOOPBACK_INTERFACES = frozenset({'udp_multicast'})
+
+
+class ValveBusError(RuntimeError):
+    """The CAN bus could not be opened (the message names interface, channel and cause)."""
+
+
+class BusHealth(enum.Enum):
+    """Health of a :class:`ValveOutput`."""
+
+    CLOSED = 'closed'
+    OK = 'ok'
+    ERROR = 'error'
+
+
+@dataclass(frozen=True)
+class BusStatus:
+    """A consistent snapshot of an output's health and counters."""
+
+    health: BusHealth
+    #: why the output is down (the failed send or open); '' while OK
+    last_error: str
+    frames_sent: int
+    send_failures: int
+    feedback_frames: int
+    malformed_frames: int
+    #: frames with other IDs (only on an interface that cannot filter them out)
+    foreign_frames: int
+    malformed_by_kind: Dict[str, int] = field(default_factory=dict)
+    #: errors of the receive thread (undecodable datagrams, socket errors); never stop a send
+    receive_errors: int = 0
+    last_receive_error: str = ''
+    #: clock time of the last receive error (NaN: none yet)
+    last_receive_error_time: float = math.nan
+    #: frames on this output's command IDs that it did not send
+    foreign_sender_frames: int = 0
+    #: arbitration ID and clock time of the last of them (None / NaN: none yet)
+    last_foreign_sender_id: Optional[int] = None
+    last_foreign_sender_time: float = math.nan
+    #: feedback values above ``feedback_limit`` (channel samples)
+    feedback_over_limit: int = 0
+    #: (actuator index, MPa) of the last of them
+    last_over_limit: Optional[Tuple[int, float]] = None
+    reconnects: int = 0
+    reconnect_attempts: int = 0
+    #: sends that went out while the output was down (brought it back up)
+    recoveries: int = 0
+    next_retry: Optional[float] = None
+    #: where frames other than the ones decoded are dropped
+    receive_filter: str = ''
+
+
+@dataclass(frozen=True)
+class FeedbackSnapshot:
+    """Latest regulator-reported pressures (copies; NaN where a channel never reported)."""
+
+    pressures: np.ndarray
+    #: per-channel receive time (the output's clock), NaN if never received
+    stamps: np.ndarray
+    latest_stamp: float
+    #: oldest per-channel stamp; NaN while some channel has never reported
+    oldest_stamp: float
+
+
+class ValveOutput(abc.ABC):
+    """
+    What the valve driver needs of an output to the regulators (thread-safe).
+
+    ``n_channels`` actuators, pressures in MPa. The driver calls :meth:`send` from its
+    executor thread (commands, resends, the safe output) and :meth:`maybe_reconnect` once per
+    period with its clock's time; :meth:`status` and :meth:`latest_feedback` may be called
+    from any thread.
+    """
+
+    #: number of actuators
+    n_channels: int
+    #: largest pressure the output can encode, MPa (the driver's p_max must not exceed it)
+    full_scale_mpa: float
+
+    @abc.abstractmethod
+    def open(self) -> None:  # noqa: A003
+        """Open the output; raise :class:`ValveBusError` (health ERROR) if it cannot."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Close the output (idempotent); health CLOSED."""
+
+    @abc.abstractmethod
+    def send(self, pressures: Sequence[float]) -> bool:
+        """
+        Send one setpoint per actuator; True if all went out.
+
+        Raises ``ValueError`` for values the output cannot encode (the safety gate clamps
+        first). A failed send marks the output down (health ERROR, reason in
+        :meth:`status`); a send that goes out while down brings it back up.
+        """
+
+    @property
+    @abc.abstractmethod
+    def health(self) -> BusHealth:
+        """Return the current health."""
+
+    @abc.abstractmethod
+    def status(self) -> BusStatus:
+        """Return a snapshot of health and counters."""
+
+    @abc.abstractmethod
+    def latest_feedback(self) -> Optional[FeedbackSnapshot]:
+        """Return the latest reported pressures, or None if none was ever received."""
+
+    @abc.abstractmethod
+    def maybe_reconnect(self, now: float) -> bool:
+        """While down, reopen when the backoff has elapsed at ``now``; True on success."""
+
+    @property
+    @abc.abstractmethod
+    def hardware_id(self) -> str:
+        """Return where the output is, for diagnostics (``interface:channel``)."""
+
+    @abc.abstractmethod
+    def describe(self) -> str:
+        """Return a one-line description for the start-up log."""
+
+
+class _Listener(can.Listener):
+
+    def __init__(self, owner: 'ValveBus', generation: int, wake: threading.Event) -> None:
+        self._owner = owner
+        self._generation = generation
+        self._wake = wake
+        self._window_start = -math.inf
+        self._window_errors = 0
+        self._window_limit = RECEIVE_ERROR_RATE_LIMIT * 0.1
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._owner._on_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        # Handled here, so the Notifier thread does not die with a traceback. A dead receive
+        # path fails at once on every read: past the rate limit the thread waits (close() and
+        # reconnect set ``wake`` to end the wait at once); a stray datagram does not.
+        self._owner._on_receive_error(self._generation, exc)
+        now = time.monotonic()
+        if now - self._window_start >= 0.1:
+            self._window_start, self._window_errors = now, 0
+        self._window_errors += 1
+        if self._window_errors > self._window_limit:
+            self._wake.wait(self._owner.notifier_timeout)
+
+
+def _same_frame(a: can.Message, b: can.Message) -> bool:
+    return (a.arbitration_id == b.arbitration_id and a.is_extended_id == b.is_extended_id
+            and a.data == b.data)
+
+
+class ValveBus(ValveOutput):
+    """
+    One python-can bus to the regulators: send setpoints, collect feedback, track health.
+
+    ``interface``/``channel``/``bitrate``/``bus_kwargs`` go to :func:`can.Bus` (``socketcan``
+    ``can0`` on the lab PC; ``virtual`` or ``udp_multicast`` here). ``clock`` stamps received
+    feedback, receive errors and foreign frames; pass the node clock's seconds to compare
+    with the ``now`` values given to :meth:`maybe_reconnect`. ``feedback_limit`` (MPa): feedback
+    values above it are counted (:attr:`BusStatus.feedback_over_limit`). ``loopback``: the
+    interface delivers this bus's own frames back to it (None: ``udp_multicast``, or
+    ``receive_own_messages`` in ``bus_kwargs``). All public methods are thread-safe.
+    """
+
+    def __init__(self, layout: RawLayout, n_channels: int, interface: str, channel: Any,
+                 bitrate: Optional[int] = None, bus_kwargs: Optional[Mapping[str, Any]] = None,
+                 *, send_timeout: float = 0.01, backoff_initial: float = 0.5,
+                 backoff_max: float = 8.0, notifier_timeout: float = 0.1,
+                 clock: Callable[[], float] = time.monotonic,
+                 feedback_limit: Optional[float] = None, loopback: Optional[bool] = None,
+                 bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
+        self.codec = RawCodec(layout, n_channels)
+        self.layout = layout
+        self.n_channels = self.codec.n_channels
+        self.full_scale_mpa = layout.full_scale_mpa
+        if not isinstance(interface, str) or not interface:
+            raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
+        if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int)
+                                    or not 1 <= bitrate <= 8_000_000):
+            raise ValueError(f'bitrate must be an integer in [1, 8000000] bit/s, got {bitrate!r}')
+        for name, value in (('send_timeout', send_timeout), ('backoff_initial', backoff_initial),
+                            ('backoff_max', backoff_max), ('notifier_timeout', notifier_timeout)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f'{name} must be a finite number > 0 s, got {value!r}')
+        if backoff_max < backoff_initial:
+            raise ValueError(f'backoff_max = {backoff_max} s must be >= backoff_initial = '
+                             f'{backoff_initial} s')
+        if feedback_limit is not None and not (isinstance(feedback_limit, (int, float))
+                                               and math.isfinite(feedback_limit)):
+            raise ValueError(f'feedback_limit must be a finite number (MPa), got '
+                             f'{feedback_limit!r}')
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self.send_timeout = float(send_timeout)
+        self.backoff_initial = float(backoff_initial)
+        self.backoff_max = float(backoff_max)
+        self.notifier_timeout = float(notifier_timeout)
+        self.feedback_limit = math.inf if feedback_limit is None else float(feedback_limit)
+        if loopback is None:
+            loopback = (interface in LOOPBACK_INTERFACES
+                        or bool(self.bus_kwargs.get('receive_own_messages', False)))
+        self.loopback = bool(loopback)
+        self._clock = clock
+        self._bus_factory = bus_factory or can.Bus
+
+        self._lock = threading.Lock()       # state and counters
+        self._io_lock = threading.RLock()   # bus object lifetime vs send
+        self._bus: Optional[can.BusABC] = None
+        self._notifier: Optional[can.Notifier] = None
+        self._wake: Optional[threading.Event] = None
+        self._generation = 0
+        self._health = BusHealth.CLOSED
+        self._last_error = ''
+        self._frames_sent = 0
+        self._send_failures = 0
+        self._feedback_frames = 0
+        self._malformed = 0
+        self._foreign = 0
+        n = self.codec.n_frames
+        fb0 = self.codec.layout.feedback_base_id
+        #: arbitration IDs the feedback decoder accepts (empty: feedback disabled)
+        self._feedback_ids = frozenset(() if fb0 is None else range(fb0, fb0 + n))
+        c0 = self.codec.layout.command_base_id
+        #: this bus's command IDs: a frame there that it did not send is a foreign sender
+        self._command_ids = frozenset(range(c0, c0 + n))
+        self._sent: collections.deque = collections.deque(maxlen=SENT_RECORD)
+        self._malformed_by_kind: Dict[str, int] = {}
+        self._receive_errors = 0
+        self._last_receive_error = ''
+        self._last_receive_error_time = math.nan
+        self._foreign_sender = 0
+        self._foreign_sender_id: Optional[int] = None
+        self._foreign_sender_time = math.nan
+        self._over_limit = 0
+        self._last_over_limit: Optional[Tuple[int, float]] = None
+        self._reconnects = 0
+        self._reconnect_attempts = 0
+        self._recoveries = 0
+        self._next_retry: Optional[float] = None
+        self._interval = self.backoff_initial
+        self._fb_pressures = np.full(self.n_channels, np.nan)
+        self._fb_stamps = np.full(self.n_channels, np.nan)
+        where = 'kernel (CAN_RAW_FILTER)' if interface == 'socketcan' else 'receive thread'
+        self._receive_filter = f'{where}: feedback + command IDs'
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def open(self) -> None:  # noqa: A003
+        """
+        Open the bus and start the feedback Notifier; raise :class:`ValveBusError` on failure.
+
+        On failure the health is ERROR with the reason, so :meth:`maybe_reconnect` can retry.
+        """
+        with self._io_lock:
+            self._teardown()
+            try:
+                self._start()
+            except ValveBusError as exc:
+                self._set_error(str(exc))
+                raise
+            with self._lock:
+                self._health = BusHealth.OK
+                self._last_error = ''
+
+    def close(self) -> None:
+        """Stop the Notifier and shut the bus down (idempotent)."""
+        with self._io_lock:
+            self._teardown()
+            with self._lock:
+                self._health = BusHealth.CLOSED
+                self._next_retry = None
+
+    def __enter__(self) -> 'ValveBus':
+        self.open()
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+    @property
+    def hardware_id(self) -> str:
+        """Return ``interface:channel`` (the diagnostics' hardware_id)."""
+        return f'{self.interface}:{self.channel}'
+
+    def describe(self) -> str:
+        """Return e.g. ``socketcan 'can0' (7 frames from 0x200)``."""
+        return (f'{self.interface} {self.channel!r} ({self.codec.n_frames} frames from '
+                f'0x{self.layout.command_base_id:X})')
+
+    def _start(self) -> None:
+        kwargs = dict(self.bus_kwargs)
+        if self.bitrate is not None:
+            kwargs['bitrate'] = self.bitrate
+        try:
+            bus = self._bus_factory(interface=self.interface, channel=self.channel, **kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+        ids = sorted(self._feedback_ids | self._command_ids)
+        try:
+            # Exact IDs, standard and extended alike: a wrong ID type still reaches the
+            # decoder and is counted. On socketcan python-can puts them into the kernel.
+            bus.set_filters([{'can_id': i, 'can_mask': 0x1FFFFFFF} for i in ids])
+        except (can.CanError, OSError, ValueError) as exc:
+            bus.shutdown()
+            raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+        with self._lock:
+            self._generation += 1
+            generation = self._generation
+            self._sent.clear()
+        wake = threading.Event()
+        try:
+            notifier = can.Notifier(bus, [_Listener(self, generation, wake)],
+                                    timeout=self.notifier_timeout)
+        except (ValueError, RuntimeError) as exc:
+            bus.shutdown()
+            raise ValveBusError(f'cannot start the CAN receive thread on {self.interface!r} '
+                                f'{self.channel!r}: {exc}') from exc
+        self._bus, self._notifier, self._wake = bus, notifier, wake
+
+    def _teardown(self) -> None:
+        bus, notifier, wake = self._bus, self._notifier, self._wake
+        self._bus = self._notifier = self._wake = None
+        with self._lock:
+            self._generation += 1  # late errors from the old thread are ignored
+        if wake is not None:
+            wake.set()
+        if notifier is not None:
+            notifier.stop(timeout=self.notifier_timeout * 5 + 1.0)
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError) as exc:
+                with self._lock:
+                    self._last_error = self._last_error or f'shutdown: {exc}'
+
+    # -- commands ----------------------------------------------------------------------------
+    def send(self, pressures: Sequence[float]) -> bool:
+        """
+        Send one command frame set; True if every frame went out.
+
+        Raises ``ValueError`` for pressures the layout cannot encode (non-finite, outside
+        ``[0, full_scale_mpa]``, wrong length): the safety gate must clamp first. Returns False
+        without sending while no bus is open (CLOSED, or an open that failed). Otherwise it
+        sends, also while in ERROR (then with a zero timeout): python-can's ``CanError`` /
+        ``CanOperationError`` / ``OSError`` return False with health ERROR (reason in
+        :meth:`status`); a frame set that goes out while in ERROR returns the health to OK.
+        """
+        frames = self.codec.iter_commands(pressures)   # raises here if it cannot encode
+        with self._io_lock:
+            bus = self._bus
+            if bus is None:
+                return False
+            down = self._health is not BusHealth.OK
+            timeout = 0.0 if down else self.send_timeout
+            loopback, sent, lock = self.loopback, self._sent, self._lock
+            for i, msg in enumerate(frames):
+                if loopback:
+                    with lock:   # recorded first: the loopback may arrive before send returns
+                        sent.append(msg)
+                try:
+                    bus.send(msg, timeout=timeout)
+                except (can.CanError, OSError) as exc:
+                    with lock:
+                        if loopback and sent and sent[-1] is msg:
+                            sent.pop()
+                        self._frames_sent += i
+                        self._send_failures += 1
+                    self._set_error(f'send of frame 0x{msg.arbitration_id:X} failed: '
+                                    f'{type(exc).__name__}: {exc}')
+                    return False
+            with lock:
+                self._frames_sent += self.codec.n_frames
+                if down:
+                    self._health = BusHealth.OK
+                    self._recoveries += 1
+                    self._next_retry = None
+                    self._interval = self.backoff_initial
+            return True
+
+    # -- recovery ----------------------------------------------------------------------------
+    def maybe_reconnect(self, now: float) -> bool:
+        """
+        If in ERROR and the backoff has elapsed at time ``now``, reopen; True on success.
+
+        The first attempt after an error is immediate; after each failed attempt the next one
+        waits ``backoff_initial``, then twice that, ... up to ``backoff_max``. After a success
+        the next attempt waits ``backoff_initial`` again (a flapping bus cannot spin).
+        """
+        with self._io_lock:
+            with self._lock:
+                if self._health is not BusHealth.ERROR:
+                    return False
+                if self._next_retry is not None and now < self._next_retry:
+                    return False
+                self._reconnect_attempts += 1
+                reason = self._last_error
+            self._teardown()
+            try:
+                self._start()
+            except ValveBusError as exc:
+                with self._lock:
+                    self._last_error = f'{exc} (after: {reason})'
+                    self._next_retry = now + self._interval
+                    self._interval = min(self._interval * 2.0, self.backoff_max)
+                return False
+            with self._lock:
+                self._health = BusHealth.OK
+                self._last_error = ''
+                self._reconnects += 1
+                self._next_retry = now + self.backoff_initial
+                self._interval = self.backoff_initial
+            return True
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def health(self) -> BusHealth:
+        """Return the current health."""
+        with self._lock:
+            return self._health
+
+    @property
+    def bus(self) -> Optional[can.BusABC]:
+        """Return the python-can BusABC in use (None while closed); for tests, diagnostics."""
+        return self._bus
+
+    def status(self) -> BusStatus:
+        """Snapshot of health, last error and counters."""
+        with self._lock:
+            return BusStatus(
+                health=self._health, last_error=self._last_error,
+                frames_sent=self._frames_sent, send_failures=self._send_failures,
+                feedback_frames=self._feedback_frames, malformed_frames=self._malformed,
+                foreign_frames=self._foreign, malformed_by_kind=dict(self._malformed_by_kind),
+                receive_errors=self._receive_errors,
+                last_receive_error=self._last_receive_error,
+                last_receive_error_time=self._last_receive_error_time,
+                foreign_sender_frames=self._foreign_sender,
+                last_foreign_sender_id=self._foreign_sender_id,
+                last_foreign_sender_time=self._foreign_sender_time,
+                feedback_over_limit=self._over_limit, last_over_limit=self._last_over_limit,
+                reconnects=self._reconnects, reconnect_attempts=self._reconnect_attempts,
+                recoveries=self._recoveries, next_retry=self._next_retry,
+                receive_filter=self._receive_filter)
+
+    def latest_feedback(self) -> Optional[FeedbackSnapshot]:
+        """Latest reported pressures, or None if no feedback frame was ever decoded."""
+        with self._lock:
+            if self._feedback_frames == 0:
+                return None
+            stamps = self._fb_stamps.copy()
+            pressures = self._fb_pressures.copy()
+        oldest = float('nan') if np.isnan(stamps).any() else float(stamps.min())
+        return FeedbackSnapshot(pressures=pressures, stamps=stamps,
+                                latest_stamp=float(np.nanmax(stamps)), oldest_stamp=oldest)
+
+    def _set_error(self, reason: str) -> None:
+        with self._lock:
+            self._health = BusHealth.ERROR
+            self._last_error = reason
+
+    # -- Notifier thread ---------------------------------------------------------------------
+    def _on_frame(self, msg: can.Message) -> None:
+        aid = msg.arbitration_id
+        if not msg.is_error_frame and aid not in self._feedback_ids:
+            if aid in self._command_ids:
+                self._on_command_frame(msg)
+            else:   # other traffic (an interface that cannot filter)
+                with self._lock:
+                    self._foreign += 1
+            return
+        try:
+            frame = self.codec.decode_feedback(msg)
+        except ProtocolError as exc:
+            with self._lock:
+                if exc.kind == KIND_UNKNOWN_ID:
+                    self._foreign += 1
+                else:
+                    self._malformed += 1
+                    kinds = self._malformed_by_kind
+                    kinds[exc.kind] = kinds.get(exc.kind, 0) + 1
+            return
+        stamp = self._clock()
+        limit = self.feedback_limit
+        with self._lock:
+            for actuator, value in frame.channels:
+                self._fb_pressures[actuator] = value
+                self._fb_stamps[actuator] = stamp
+                if value > limit:
+                    self._over_limit += 1
+                    self._last_over_limit = (actuator, value)
+            self._feedback_frames += 1
+
+    def _on_command_frame(self, msg: can.Message) -> None:
+        # A frame on a command ID: our own looped back, or a foreign sender's.
+        with self._lock:
+            sent = self._sent
+            if self.loopback and sent:
+                if _same_frame(sent[0], msg):   # the usual case: in the order sent
+                    sent.popleft()
+                    return
+                for i, mine in enumerate(sent):
+                    if _same_frame(mine, msg):
+                        for _ in range(i + 1):   # the ones before it were lost on the way
+                            sent.popleft()
+                        return
+            self._foreign_sender += 1
+            self._foreign_sender_id = msg.arbitration_id
+        stamp = self._clock()
+        with self._lock:
+            self._foreign_sender_time = stamp
+
+    def _on_receive_error(self, generation: int, exc: Exception) -> None:
+        stamp = self._clock()
+        cause = exc.__cause__
+        text = f'{type(exc).__name__}: {exc}' + (
+            f' ({type(cause).__name__}: {cause})' if cause is not None else '')
+        with self._lock:
+            if generation != self._generation:
+                return
+            self._receive_errors += 1
+            self._last_receive_error = text
+            self._last_receive_error_time = stamp

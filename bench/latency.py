@@ -108,9 +108,9 @@ class Config:
         from agonist_ros.core.controller import ArAcController, ControllerConfig
         from agonist_ros.core.hand import HandModel
         from agonist_ros.core.params import config_path, load_parameters
-        from agonist_ros.devices.can_valves import RawCodec, RawLayout
+        from agonist_ros.devices.can_codec import RawCodec
+        from agonist_ros.devices.can_params import layout_from_parameters
         from agonist_ros.devices.glove_stream import ChannelMap
-        from agonist_ros.nodes.valve_driver import LAYOUT_DEFAULTS
         self.name = name
         self.path = config_path(name)
         params = load_parameters(self.path)
@@ -133,8 +133,7 @@ class Config:
             for k, j in enumerate(self.joints) for f, d in defaults.items()},
             self.joints, prefix='map')
         driver = load_parameters(self.path, 'valve_driver')
-        layout = {k: driver.get(f'layout.{k}', v) for k, v in LAYOUT_DEFAULTS.items()}
-        self._codec = RawCodec(RawLayout.from_dict(layout), len(self.actuators))
+        self._codec = RawCodec(layout_from_parameters(driver), len(self.actuators))
         self._t = 1000.0     # well past every activation delay
 
     def controller_overrides(self) -> Dict[str, object]:
@@ -166,7 +165,7 @@ def _record(group: str, port: int, poll: float, conn) -> None:
     """
     Read the bench bus in a process of its own: keep every 0x200 frame (stamp, payload).
 
-    A kernel receive filter (``agonist_ros.devices.receive_filter``) passes frame 0x200 only.
+    python-can's receive filter passes frame 0x200 only (in this process's reading thread).
 
     Answers ``'get'`` on ``conn`` with every frame so far and stops on anything else. With
     ``poll`` > 0 it reads whatever arrived every ``poll`` seconds (a frame's time is the
@@ -174,11 +173,10 @@ def _record(group: str, port: int, poll: float, conn) -> None:
     """
     bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
                   receive_own_messages=False)
-    # Only frame 0x200 is timed: the kernel drops the others (the hand's nodes send 7 frames
-    # per packet, the floor 1), so the reader does the same work in both chains.
-    benchlib.use_checkout()
-    from agonist_ros.devices.receive_filter import apply_receive_filter
-    apply_receive_filter(bus, [COMMAND_ID])
+    # Only frame 0x200 is timed; python-can drops the others as it reads them (the hand's
+    # nodes send 7 frames per packet, the floor 1). Every frame's time is the kernel's stamp,
+    # so when this process reads them does not enter the latency.
+    bus.set_filters([{'can_id': COMMAND_ID, 'can_mask': 0x1FFFFFFF}])
     frames: List[Tuple[float, bytes]] = []
     lock = threading.Lock()
     running = threading.Event()

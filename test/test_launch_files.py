@@ -68,7 +68,7 @@ def _override_keys(dict_node, assignments):
 
 
 def declared_parameters(executable):
-    """Parameter names a node's module declares with a literal name."""
+    """Parameter names a node's module declares: literal names and the shared tables it uses."""
     module = executables()[executable].split(':')[0]
     source = (REPO / pathlib.Path(*module.split('.'))).with_suffix('.py').read_text()
     names = set()
@@ -77,7 +77,7 @@ def declared_parameters(executable):
             continue
         f = call.func
         fname = f.id if isinstance(f, ast.Name) else getattr(f, 'attr', None)
-        if fname == 'declare_parameter' and call.args:
+        if fname in ('declare_parameter', 'ParamSpec') and call.args:
             name = _const(call.args[0])
         elif fname in ('d', 'declare') and len(call.args) >= 2:
             name = _const(call.args[1])
@@ -85,6 +85,11 @@ def declared_parameters(executable):
             continue
         if isinstance(name, str):
             names.add(name)
+    # parameter groups declared from a shared table (agonist_ros.devices.can_params)
+    from agonist_ros.devices import can_params
+    for table in ('CAN_PARAMETERS', 'LAYOUT_PARAMETERS'):
+        if f'can_params.{table}' in source:
+            names |= {spec.name for spec in getattr(can_params, table)}
     return names
 
 

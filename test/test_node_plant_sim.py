@@ -5,9 +5,9 @@ import time
 import uuid
 
 from agonist_ros.core.params import config_path
-from agonist_ros.devices.can_valves import RawCodec, RawLayout
+from agonist_ros.devices.can_codec import RawCodec, RawLayout
 from agonist_ros.devices.glove_stream import GloveReceiver
-from agonist_ros.nodes.plant_sim import bus_kwargs, PlantSimNode
+from agonist_ros.nodes.plant_sim import PlantSimNode
 import can
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
@@ -59,6 +59,11 @@ class Rig:
         self.ex.add_node(self.node)
         self.ex.add_node(self.peer)
         self._run = True
+        self._feed_lock = threading.Lock()
+        self._feed = [0.0] * len(self.node.plant.actuators)
+        self._feeding = threading.Event()
+        self._feeding.set()
+        self._feeder = None
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
 
@@ -75,11 +80,33 @@ class Rig:
             self.ex.spin_once(timeout_sec=0.01)
 
     def command(self, pressures):
-        """Send one raw setpoint cycle, as the valve driver does."""
-        for msg in self.codec.encode_commands(pressures):
+        """Command ``pressures`` from now on: resent at 100 Hz, as the valve driver does."""
+        with self._feed_lock:
+            self._feed = list(pressures)
+        self._send_cycle()
+        if self._feeder is None:
+            self._feeder = threading.Thread(target=self._feed_loop, daemon=True)
+            self._feeder.start()
+
+    def stop_commands(self):
+        """Stop sending command frames (a driver that died)."""
+        self._feeding.clear()
+        if self._feeder is not None:
+            self._feeder.join(timeout=2.0)
+
+    def _send_cycle(self):
+        with self._feed_lock:
+            frames = self.codec.encode_commands(self._feed)
+        for msg in frames:
             self.bus.send(msg)
 
+    def _feed_loop(self):
+        while self._feeding.wait(0.0) and self._run:
+            self._send_cycle()
+            time.sleep(0.01)
+
     def close(self):
+        self.stop_commands()
         self._run = False
         self.thread.join(timeout=5.0)
         self.node.destroy_node()
@@ -189,6 +216,9 @@ def test_initial_angles_and_read_only_topology():
     ({'config': ''}, 'config'),
     ({'actuators': ['a', 'b', 'c']}, 'differs'),
     ({'initial_angles': [0.1, 0.2]}, 'angles'),
+    ({'layout.byte_order': 'middle'}, "parameter 'layout.byte_order' = 'middle'"),
+    ({'layout.channel_map': [0, 0]}, "parameter 'layout.channel_map' = \\[0, 0\\]"),
+    ({'can.interface': 'nope'}, "parameter 'can.interface' = 'nope' is not a python-can"),
 ])
 def test_bad_configuration_is_refused_with_a_reason(overrides, match):
     ctx = rclpy.Context()
@@ -201,7 +231,27 @@ def test_bad_configuration_is_refused_with_a_reason(overrides, match):
         rclpy.try_shutdown(context=ctx)
 
 
-def test_udp_multicast_never_leaves_the_host():
-    kw = bus_kwargs('udp_multicast', '239.74.163.2', 40000)
-    assert kw['hop_limit'] == 0 and kw['port'] == 40000
-    assert bus_kwargs('virtual', 'x', 40000) == {'interface': 'virtual', 'channel': 'x'}
+def test_the_boards_vent_when_the_command_frames_stop(one_dof):
+    """
+    device_timeout (default 0.25 s): no frame on a board's ID -> its channels vent.
+
+    The measured pressure (the feedback frames) then falls with the valve's lag. (The
+    simulated table has no gravity and the muscles no rest force: the joint stays where it
+    was, but nothing holds it any more.)
+    """
+    rig = one_dof
+    assert wait_for(lambda: rig.truth, 2.0)
+    rig.command([0.2, 0.1])
+    seen = []
+    assert wait_for(lambda: seen.append(feedback_pressures(rig)) or (
+        seen[-1] is not None and seen[-1][0] > 0.19), 3.0), seen[-3:]
+    rig.stop_commands()
+    assert wait_for(lambda: seen.append(feedback_pressures(rig)) or (
+        seen[-1] is not None and max(seen[-1]) < 0.01), 3.0), seen[-3:]
+
+    def vented():
+        return [s for s in rig.diags if s.level == DiagnosticStatus.WARN
+                and {kv.key: kv.value for kv in s.values}.get('boards_vented') == '1']
+    assert wait_for(vented, 3.0), [(s.level, s.message) for s in rig.diags[-3:]]
+    assert 'vented: no command frame for device_timeout 0.25 s' in vented()[0].message
+    assert rig.node.regulators.device_timeouts == 1

@@ -7,8 +7,9 @@ a node's own block overrides it. Nested mappings are flattened with ``.`` exactl
 rcl's YAML parser does (``joint: {mp: {ac: 0.2}}`` and ``joint.mp.ac: 0.2`` are the same).
 """
 
+from dataclasses import dataclass
 import os
-from typing import Any, Dict, Mapping
+from typing import Any, Dict, Mapping, Optional
 
 import yaml
 
@@ -78,3 +79,29 @@ def config_path(name_or_path: str) -> str:
             f'unknown config {name_or_path!r} (shipped: {", ".join(CONFIG_NAMES)}; '
             f'or give a path to a parameters YAML)')
     return path
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """
+    One parameter's declaration: name, default, description, range, read-only.
+
+    The table of a parameter group (``can.*``, ``layout.*``) is a tuple of these, declared
+    by every node that uses the group (``agonist_ros.nodes.common.declare_table``).
+    ``default`` None declares a parameter without a value of type ``array``
+    (``'integer_array'``, ``'string_array'``, ``'double_array'``): unset unless given.
+    """
+
+    name: str
+    default: Any
+    description: str
+    lo: Optional[float] = None
+    hi: Optional[float] = None
+    read_only: bool = True
+    array: str = ''
+
+    def __post_init__(self) -> None:
+        if self.default is None and self.array not in ('integer_array', 'string_array',
+                                                       'double_array'):
+            raise ValueError(f'{self.name}: a parameter without a default needs its array '
+                             f'type, got {self.array!r}')

@@ -96,6 +96,33 @@ def declare(node, name: str, default, description: str, lo=None, hi=None,
     return node.declare_parameter(name, default, desc).value
 
 
+_ARRAY_TYPES = {'integer_array': Parameter.Type.INTEGER_ARRAY,
+                'string_array': Parameter.Type.STRING_ARRAY,
+                'double_array': Parameter.Type.DOUBLE_ARRAY}
+
+
+def declare_table(node, specs: Iterable) -> Dict[str, object]:
+    """
+    Declare every :class:`~agonist_ros.core.params.ParamSpec` of ``specs``; return the values.
+
+    A parameter declared without a default and not given is returned as None.
+    """
+    values: Dict[str, object] = {}
+    for spec in specs:
+        if spec.default is None:
+            node.declare_parameter(spec.name, _ARRAY_TYPES[spec.array], describe(
+                spec.description, spec.lo, spec.hi, spec.read_only))
+            try:
+                value = node.get_parameter(spec.name).value
+            except ParameterUninitializedException:
+                value = None
+            values[spec.name] = None if value is None else list(value)
+        else:
+            values[spec.name] = declare(node, spec.name, spec.default, spec.description,
+                                        spec.lo, spec.hi, spec.read_only)
+    return values
+
+
 def multiarray(values: Sequence[float], label: str) -> Float64MultiArray:
     """Return a 1-D Float64MultiArray whose dim[0] carries ``label`` and the size."""
     msg = Float64MultiArray()

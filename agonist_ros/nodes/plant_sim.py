@@ -6,13 +6,18 @@ It speaks the real wire protocols, so the real valve_driver and sensor_bridge ru
 * the pressure regulators: a :class:`~agonist_ros.sim.emulators.RegulatorEmulator` on the
   CAN bus (``can.interface`` / ``can.channel`` / ``can.port``, raw layout ``layout.*``)
   decodes the setpoint frames; the setpoints drive the plant; feedback frames with the
-  actual muscle pressures go back at ``feedback_rate_hz``;
+  actual muscle pressures go back at ``feedback_rate_hz``; a board that hears no command
+  frame for ``device_timeout`` vents its channels (docs/can_protocol.md), logged as a
+  warning and counted in diagnostics;
 * the musculoskeletal plant (:class:`~agonist_ros.sim.plant.Plant`) integrated in a
   dedicated thread, locked to the wall clock times ``real_time_factor`` in chunks of
   ``step`` seconds;
 * the joint sensor: the :class:`~agonist_ros.sim.sensor.SensorModel` (rate ``glove.rate_hz``,
   noise, latency, quantisation) read out and sent as the UDP glove stream
   (docs/sensor_stream.md) to ``glove.host:glove.port``, channel k = joint k, in rad.
+
+The ``can.*`` and ``layout.*`` parameters are declared from the same tables as valve_driver's
+(:mod:`agonist_ros.devices.can_params`).
 
 Which hand: the ``config`` parameter (one_dof | index_finger | squse_hand | a YAML path),
 set by the ``plant_sim:`` block of each shipped config, so ``--params-file
@@ -32,7 +37,8 @@ import threading
 import time
 from typing import Dict, List
 
-from agonist_ros.devices.can_valves import RawLayout
+from agonist_ros.core.params import ParamSpec
+from agonist_ros.devices import can_params
 from agonist_ros.nodes import common
 from agonist_ros.sim.emulators import GloveEmulator, RegulatorEmulator
 from agonist_ros.sim.parameters import GLOVE, SimParameters, TRACKER
@@ -58,17 +64,34 @@ SIM_FIELDS = tuple(f.name for f in fields(SimParameters)
                    if f.type in (float, 'float'))
 
 
-def bus_kwargs(interface: str, channel: str, port: int) -> Dict:
-    """
-    Return :func:`can.Bus` arguments for a bus parameter set.
-
-    ``udp_multicast`` always gets ``hop_limit=0`` (frames never leave this host) and the
-    given ``port``; other interfaces ignore the port.
-    """
-    kwargs = {'interface': interface, 'channel': channel}
-    if interface == 'udp_multicast':
-        kwargs.update(port=int(port), hop_limit=0)
-    return kwargs
+#: The shared topology and the plant's own parameters (declared from these tables).
+TOPOLOGY = (
+    ParamSpec('joints', None, 'Joint names (shared topology; must match the plant)',
+              array='string_array'),
+    ParamSpec('actuators', None, 'Actuator names (shared topology; must match the plant)',
+              array='string_array'),
+    ParamSpec('seed', 0, 'Seed of the actuator spread and the sensor noise', 0, 2 ** 31 - 1),
+    ParamSpec('real_time_factor', 1.0, 'Simulated seconds per wall second (1 = real time, '
+              '> 1 faster)', *RTF_RANGE, read_only=False),
+    ParamSpec('step', 0.002, 'Integration chunk between clock checks, s (the plant steps '
+              'internally at its own dt)', 1e-4, 0.05),
+    ParamSpec('max_lag', 0.05, 'Lag behind the clock (wall s) beyond which simulated time is '
+              'dropped', 0.005, 10.0),
+    ParamSpec('ground_truth_rate_hz', 100.0, 'Rate of ~/ground_truth, Hz (simulated time)',
+              1.0, 5000.0),
+    ParamSpec('initial_angles', None, 'Initial joint angles, rad (unset: 0 clipped to the '
+              'range)', array='double_array'),
+)
+#: The simulated devices' own parameters (the sensor's follow the plant's data set).
+DEVICES = (
+    ParamSpec('feedback_rate_hz', 100.0, 'Rate of the pressure feedback frames, Hz (0: none)',
+              0.0, 2000.0),
+    ParamSpec('device_timeout', 0.25, 'Each regulator board (one command frame ID) vents its '
+              'channels when no command frame came on its ID for this long, s '
+              '(docs/can_protocol.md; 0 = hold the last setpoint)', 0.0, 10.0),
+    ParamSpec('glove.host', '127.0.0.1', 'Where sensor_bridge listens for the glove stream'),
+    ParamSpec('glove.port', 50000, 'UDP port of the sensor_bridge glove stream', 1, 65535),
+)
 
 
 class PlantSimNode(Node):
@@ -113,75 +136,38 @@ class PlantSimNode(Node):
         config = d(self, 'config', '', 'Which plant: one_dof | index_finger | squse_hand | '
                    'path to a parameters YAML (the shipped configs set it)', read_only=True)
         if not config:
-            raise ValueError('parameter "config" is not set: start with --ros-args '
-                             '--params-file <share>/agonist_ros/config/'
-                             '<one_dof|index_finger|squse_hand>.yaml (or -p config:=one_dof)')
-        joints = self.declare_parameter('joints', Parameter.Type.STRING_ARRAY, common.describe(
-            'Joint names (shared topology; must match the plant)', read_only=True)).value
-        actuators = self.declare_parameter(
-            'actuators', Parameter.Type.STRING_ARRAY, common.describe(
-                'Actuator names (shared topology; must match the plant)',
-                read_only=True)).value
-        seed = d(self, 'seed', 0, 'Seed of the actuator spread and the sensor noise',
-                 0, 2 ** 31 - 1, read_only=True)
-        sim = {}
-        for name in SIM_FIELDS:
-            key = f'sim.{name}'
-            if key in overrides:
-                sim[name] = d(self, key, float(getattr(SimParameters(), name)),
-                              f'Simulator parameter {name} (agonist_ros.sim.parameters)',
-                              read_only=True)
+            raise common.ConfigError(
+                "parameter 'config' is not set: start with --ros-args --params-file "
+                '<share>/agonist_ros/config/<one_dof|index_finger|squse_hand>.yaml (or -p '
+                'config:=one_dof)')
+        p = common.declare_table(self, TOPOLOGY + can_params.CAN_PARAMETERS
+                                 + can_params.LAYOUT_PARAMETERS + DEVICES)
+        sim = {name: d(self, f'sim.{name}', float(getattr(SimParameters(), name)),
+                       f'Simulator parameter {name} (agonist_ros.sim.parameters)',
+                       read_only=True)
+               for name in SIM_FIELDS if f'sim.{name}' in overrides}
         self._config = config
-        self.plant = Plant.from_config(config, seed, **sim)   # a name or a YAML path
-        for what, given, mine in (('joints', joints, self.plant.joints),
-                                  ('actuators', actuators, self.plant.actuators)):
+        self.plant = Plant.from_config(config, p['seed'], **sim)   # a name or a YAML path
+        for what in ('joints', 'actuators'):
+            given, mine = p[what], getattr(self.plant, what)
             if given and tuple(given) != tuple(mine):
-                raise ValueError(f'parameter {what} = {list(given)} differs from the plant of '
-                                 f'config {config!r}: {list(mine)}')
+                raise common.ConfigError(f"parameter '{what}' = {list(given)} differs from "
+                                         f'the plant of config {config!r}: {list(mine)}')
+        if p['initial_angles']:
+            self.plant.reset(p['initial_angles'])     # raises ValueError naming the joints
+        self._rtf, self._step = p['real_time_factor'], p['step']
+        self._max_lag_allowed = p['max_lag']
+        self._gt_period = 1.0 / p['ground_truth_rate_hz']
+        fb = p['feedback_rate_hz']
+        self._feedback_period = 1.0 / fb if fb > 0.0 else math.inf
+        self._device_timeout = p['device_timeout']
+        bus = can_params.bus_arguments(p)
+        self._bus_args = {'interface': bus['interface'], 'channel': bus['channel'],
+                          **bus['bus_kwargs']}
+        self._layout = can_params.layout_from_parameters(p, len(self.plant.actuators))
         n = len(self.plant.joints)
-        self._rtf = d(self, 'real_time_factor', 1.0, 'Simulated seconds per wall second '
-                      '(1 = real time, > 1 faster)', *RTF_RANGE)
-        self._step = d(self, 'step', 0.002, 'Integration chunk between clock checks, s '
-                       '(the plant steps internally at its own dt)', 1e-4, 0.05, read_only=True)
-        self._max_lag_allowed = d(self, 'max_lag', 0.05, 'Lag behind the clock (wall s) '
-                                  'beyond which simulated time is dropped', 0.005, 10.0,
-                                  read_only=True)
-        self._gt_period = 1.0 / d(self, 'ground_truth_rate_hz', 100.0, 'Rate of '
-                                  '~/ground_truth, Hz (simulated time)', 1.0, 5000.0,
-                                  read_only=True)
-        initial = self.declare_parameter('initial_angles', Parameter.Type.DOUBLE_ARRAY,
-                                         common.describe('Initial joint angles, rad (empty: 0 '
-                                                         'clipped to the range)',
-                                                         read_only=True)).value
-        if initial is not None and len(initial):
-            self.plant.reset(list(initial))     # raises ValueError naming the joints
-        self._bus_args = bus_kwargs(
-            d(self, 'can.interface', 'virtual', 'python-can interface of the regulator bus',
-              read_only=True),
-            d(self, 'can.channel', 'agonist_ros', 'python-can channel (udp_multicast: the '
-              'multicast group)', read_only=True),
-            d(self, 'can.port', 43113, 'UDP port of a udp_multicast bus', 1, 65535,
-              read_only=True))
-        self._feedback_period = d(self, 'feedback_rate_hz', 100.0, 'Rate of the pressure '
-                                  'feedback frames, Hz (0: none)', 0.0, 2000.0, read_only=True)
-        layout = {}
-        defaults = RawLayout()
-        for key in ('command_base_id', 'feedback_base_id', 'channels_per_frame',
-                    'full_scale_mpa', 'byte_order', 'is_extended_id'):
-            default = getattr(defaults, key)
-            layout[key] = d(self, f'layout.{key}', default if default is not None else -1,
-                            f'Raw CAN layout: {key} (docs/can_protocol.md)', read_only=True)
-        cmap = self.declare_parameter('layout.channel_map', Parameter.Type.INTEGER_ARRAY,
-                                      common.describe('Raw CAN layout: wire slot of every '
-                                                      'actuator (empty: identity)',
-                                                      read_only=True)).value
-        layout['channel_map'] = list(cmap) if cmap is not None else []
-        self._layout = RawLayout.from_dict(layout)
         data = TRACKER if n == 1 else GLOVE
-        self._glove_target = (d(self, 'glove.host', '127.0.0.1', 'Where sensor_bridge listens '
-                                'for the glove stream', read_only=True),
-                              d(self, 'glove.port', 50000, 'UDP port of the sensor_bridge glove '
-                                'stream', 1, 65535, read_only=True))
+        self._glove_target = (p['glove.host'], p['glove.port'])
         self.sensor = SensorModel(
             n, d(self, 'glove.rate_hz', data.rate_hz, 'Sample rate of the simulated sensor, '
                  'Hz', 1.0, 5000.0, read_only=True),
@@ -191,9 +177,7 @@ class PlantSimNode(Node):
               read_only=True),
             d(self, 'sensor.quantisation', data.quantisation, 'Sensor resolution, rad',
               0.0, 0.1, read_only=True),
-            seed=seed + 1)
-        fb = self._feedback_period
-        self._feedback_period = 1.0 / fb if fb > 0.0 else math.inf
+            seed=p['seed'] + 1)
 
     def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
         """Check live sets; answer success for names this node does not own."""
@@ -215,9 +199,13 @@ class PlantSimNode(Node):
     def _open_devices(self) -> None:
         try:
             self.regulators = RegulatorEmulator(self._bus_args, self._layout,
-                                                len(self.plant.actuators))
+                                                len(self.plant.actuators),
+                                                device_timeout=self._device_timeout)
         except (can.CanError, OSError, ValueError) as exc:
-            raise ValueError(f'cannot open the CAN bus {self._bus_args}: {exc}') from exc
+            raise common.ConfigError(
+                f"cannot open the CAN bus of parameters 'can.interface' = "
+                f"{self._bus_args['interface']!r}, 'can.channel' = {self._bus_args['channel']!r}"
+                f': {type(exc).__name__}: {exc}') from exc
         try:
             self.glove = GloveEmulator(*self._glove_target, len(self.plant.joints))
         except (OSError, ValueError):
@@ -248,6 +236,7 @@ class PlantSimNode(Node):
         wall0, sim0 = time.monotonic(), sim
         next_feedback = next_truth = sim
         last_stamp = None
+        timeouts = vented = 0
         while not self._stop.is_set():
             now = time.monotonic()
             if self._rtf != rtf:                        # live change: re-base the clock
@@ -264,6 +253,8 @@ class PlantSimNode(Node):
                 target = sim0
             self._max_lag = max(self._max_lag, lag)
             commanded, _ = self.regulators.commanded()
+            if self._device_timeout > 0.0:
+                timeouts, vented = self._report_timeouts(timeouts, vented)
             try:
                 plant.set_commands(commanded)
             except ValueError as exc:
@@ -291,6 +282,17 @@ class PlantSimNode(Node):
                 self._send_feedback()
             wake = wall0 + (sim + step - sim0) / rtf
             self._stop.wait(max(0.0, wake - time.monotonic()))
+
+    def _report_timeouts(self, timeouts: int, vented: int):
+        now_timeouts, now_vented = self.regulators.timeout_state()
+        if now_timeouts > timeouts:
+            self.get_logger().warning(
+                f'regulators: no command frame for device_timeout {self._device_timeout} s on '
+                f'{now_timeouts - timeouts} board(s): venting their channels (setpoint 0 MPa); '
+                f'{now_vented} of {self.regulators.codec.n_frames} boards vented')
+        elif now_vented < vented and now_vented == 0:
+            self.get_logger().info('regulators: command frames again on every board')
+        return now_timeouts, now_vented
 
     def _error(self, counter: str, text: str) -> None:
         with self._lock:
@@ -339,20 +341,29 @@ class PlantSimNode(Node):
         self._window_start, self._window_sim, self._cost, self._max_lag = now, sim_t, 0.0, 0.0
         new_overruns = c['overruns'] - self._reported_overruns
         self._reported_overruns = c['overruns']
-        level, message = common.OK, f'running at x{achieved:.3g} real time'
+        warnings = []
         if c['glove_errors'] or c['feedback_errors'] or c['command_errors']:
-            level, message = common.WARN, last_error
+            warnings.append(last_error)
+        reg = self.regulators.stats()
+        if reg['boards_vented']:
+            warnings.append(f"{reg['boards_vented']} regulator board(s) vented: no command "
+                            f'frame for device_timeout {self._device_timeout} s')
         if new_overruns:
-            level, message = common.WARN, (
+            warnings.append(
                 f'behind the clock: {new_overruns} overruns in the last {wall:.2g} s, '
                 f'x{achieved:.3g} of x{self._rtf:g} real time, {dropped:.3g} s dropped so far')
-        reg = self.regulators.stats()
+        level = common.WARN if warnings else common.OK
+        message = '; '.join(warnings) or f'running at x{achieved:.3g} real time'
         pairs = [('config', self._config), ('sim_time', sim_t),
                  ('real_time_factor', self._rtf), ('achieved_real_time_factor', achieved),
                  ('load', load), ('max_lag_ms', max_lag * 1e3), ('dropped_sim_time', dropped),
                  ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
                  ('foreign_frames', reg['foreign']),
-                 ('receive_filter', reg['receive_filter'])] + list(c.items())
+                 ('receive_filter', reg['receive_filter']),
+                 ('receive_errors', reg['receive_errors']),
+                 ('device_timeout', self._device_timeout),
+                 ('device_timeouts', reg['device_timeouts']),
+                 ('boards_vented', reg['boards_vented'])] + list(c.items())
         self._pub_diag.publish(common.diagnostic_array(
             self, [common.status(self, level, message, pairs)]))
 
@@ -362,8 +373,10 @@ def main(args=None) -> int:
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
         'Parameters: config (one_dof | index_finger | squse_hand | YAML path; set by the '
         'shipped configs), seed, real_time_factor, step, max_lag, ground_truth_rate_hz, '
-        'initial_angles, can.{interface, channel, port}, layout.*, feedback_rate_hz, '
-        'glove.{host, port, rate_hz}, sensor.{noise_std, latency, quantisation}, sim.<field>.'),
+        'initial_angles, can.{interface, channel, bitrate, port}, layout.*, '
+        'feedback_rate_hz, device_timeout (the boards vent after this long without a command '
+        'frame; default 0.25 s, 0 = hold), glove.{host, port, rate_hz}, '
+        'sensor.{noise_std, latency, quantisation}, sim.<field>.'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('plant_sim', args)
     node = common.build_or_exit('plant_sim', PlantSimNode)

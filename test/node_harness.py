@@ -1,8 +1,10 @@
 """Helpers of the node-layer tests: an rclpy context, a spinning executor, waits, calls."""
 
+import struct
 import threading
 import time
 
+import can
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
 import rclpy
@@ -81,3 +83,147 @@ def diagnostics_of(messages, hardware_id):
 def values_of(status):
     """Return a DiagnosticStatus's key/values as a dict."""
     return {kv.key: kv.value for kv in status.values}
+
+
+# -- CAN observation and load discrimination (valve driver tests) ----------------------------
+class CanRecorder:
+    """
+    An independent listener of a python-can bus: (time, frame index, 4 slot values, MPa).
+
+    It decodes the documented raw layout itself (docs/can_protocol.md: little-endian u16
+    counts, ``full_scale`` at 65535, command IDs ``base + k``), so it checks the wire, not the
+    driver's codec. A frame's time is when it went on the bus (the bus's own stamp: the send
+    time on ``virtual``, the kernel's receive time on ``udp_multicast``) on the
+    ``time.monotonic()`` clock, not when this thread got to it. Datagrams python-can cannot
+    decode are counted (``undecodable``) and skipped.
+    """
+
+    def __init__(self, bus, base=0x200, full_scale=0.2, frames=16):
+        self._unpack = struct.Struct('<4H').unpack
+        self.bus, self.base, self.count = bus, base, full_scale / 0xFFFF
+        self.n_ids = frames
+        self.frames = []
+        self.undecodable = 0
+        self._lock = threading.Lock()
+        self._run = True
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self):
+        while self._run:
+            try:
+                msg = self.bus.recv(timeout=0.05)
+            except can.CanOperationError:
+                self.undecodable += 1
+                continue
+            if msg is None or msg.is_extended_id or len(msg.data) != 8 \
+                    or not self.base <= msg.arbitration_id < self.base + self.n_ids:
+                continue
+            t = time.monotonic() - (time.time() - msg.timestamp) if msg.timestamp else \
+                time.monotonic()
+            values = [c * self.count for c in self._unpack(bytes(msg.data))]
+            with self._lock:
+                self.frames.append((t, msg.arbitration_id - self.base, values))
+
+    def snapshot(self, since=-float('inf')):
+        """Return the frames at or after ``since`` (monotonic s)."""
+        with self._lock:
+            return [f for f in self.frames if f[0] >= since]
+
+    def latest(self, n):
+        """Return the pressures of the newest complete set of ``n`` actuators (or None)."""
+        out = [None] * n
+        for _, k, values in reversed(self.snapshot()):
+            for j, v in enumerate(values):
+                i = 4 * k + j
+                if i < n and out[i] is None:
+                    out[i] = v
+            if None not in out:
+                return out
+        return None
+
+    def first_vent_after(self, t0):
+        """Return the time of the first frame 0 at or after ``t0`` whose slots are all 0."""
+        for t, k, values in self.snapshot(t0):
+            if k == 0 and all(v == 0.0 for v in values):
+                return t
+        return None
+
+    def close(self):
+        self._run = False
+        self._thread.join(timeout=2.0)
+        self.bus.shutdown()
+
+
+class Commander(threading.Thread):
+    """
+    Publish ``values`` at ``rate`` Hz until stopped (a controller), keeping every publish time.
+
+    :meth:`max_gap` tells a stall of the test's own publisher from a fault of the node under
+    test: a watchdog that trips while the commander paused longer than the timeout is right.
+    """
+
+    def __init__(self, publish, values, rate=100.0):
+        super().__init__(daemon=True)
+        self.publish, self.values, self.period = publish, values, 1.0 / rate
+        self.halt = threading.Event()
+        self.times = []
+
+    def run(self):
+        while not self.halt.is_set():
+            self.times.append(time.monotonic())
+            self.publish(self.values)
+            self.halt.wait(self.period)
+
+    @property
+    def last_publish(self):
+        return self.times[-1] if self.times else None
+
+    @property
+    def count(self):
+        return len(self.times)
+
+    def max_gap(self, since=-float('inf')):
+        """Return the longest pause between two publishes at or after ``since``."""
+        times = [t for t in self.times if t >= since]
+        return max((b - a for a, b in zip(times, times[1:])), default=0.0)
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.halt.set()
+        self.join(timeout=2.0)
+
+
+class StallProbe(threading.Thread):
+    """
+    Wake every millisecond and keep the wake-up times: how long this process stalled.
+
+    A stall of the test process (the machine busy, a garbage collection) delays the node under
+    test too when it runs in this process; a time bound missed during such a stall is not the
+    node's fault. :meth:`max_stall` returns the longest gap between two wake-ups in a window.
+    """
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.halt = threading.Event()
+        self.times = []
+
+    def run(self):
+        while not self.halt.is_set():
+            self.times.append(time.monotonic())
+            time.sleep(0.001)
+
+    def max_stall(self, t0, t1):
+        times = [t for t in self.times if t0 - 0.1 <= t <= t1 + 0.1]
+        return max((b - a for a, b in zip(times, times[1:])), default=float('inf'))
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.halt.set()
+        self.join(timeout=2.0)

@@ -348,8 +348,10 @@ class ValveBus(ValveOutput):
         try:
             bus = self._bus_factory(interface=self.interface, channel=self.channel, **kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
+            cause = exc.__cause__ or exc.__context__
+            why = f' ({type(cause).__name__}: {cause})' if cause is not None else ''
             raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
-                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}{why}') from exc
         ids = sorted(self._feedback_ids | self._command_ids)
         try:
             # Exact IDs, standard and extended alike: a wrong ID type still reaches the

@@ -1,69 +1,56 @@
 """
 valve_driver: pressure commands -> CAN frames to the regulators (lifecycle node).
 
-A thin shell over :mod:`agonist_ros.devices`: every command passes
-:class:`~agonist_ros.devices.valve_safety.SafetyGate` (refuse malformed or stale, clamp to
-``[0, p_max]``, watchdog, stop latch) and goes out through
-:class:`~agonist_ros.devices.can_valves.ValveBus` (the ``raw`` layout of
-``docs/can_protocol.md``, feedback decoded in python-can's Notifier thread).
+A thin shell: :class:`~agonist_ros.devices.valve_driver_core.ValveDriverCore` decides what
+goes to the valves when (safety gate, watchdog, one stop latch kept in a file, resend
+schedule, what ``/pressure_states`` carries, diagnostics) and
+:class:`~agonist_ros.devices.can_bus.ValveBus` carries it (the ``raw`` layout of
+``docs/can_protocol.md``, feedback decoded in python-can's Notifier thread). This node
+declares the parameters, wires the subscription, timers and services to core calls, sends
+what the core returns and publishes.
 
-Lifecycle: ``on_configure`` opens the bus (FAILURE with the reason if it cannot);
-``on_activate`` subscribes ``/pressure_commands`` and starts the resend timer;
-``on_deactivate``, ``on_shutdown`` and process exit send the safe pressure (vent).
-With ``autostart`` (default) the node configures and activates itself.
+Lifecycle: ``on_configure`` builds the core and opens the bus (a configuration it cannot use
+fails the transition, and with ``autostart`` ends the process with one line; a bus that
+cannot be opened does not: the driver reports ERROR and reopens it with backoff);
+``/pressure_states``, ``~/applied_pressures`` and ``/diagnostics`` run from then on, also
+while inactive. ``on_activate`` subscribes ``/pressure_commands``; ``on_deactivate``,
+``on_shutdown`` and process exit send the safe pressure (vent). With ``autostart`` (default)
+the node configures and activates itself.
 
-Stale commands (``reject_stale_commands``): the command callback takes rmw's message info, and
-a command whose source timestamp is ``command_timeout`` or more old, or that was published
-before a watchdog vent became due, is refused, so a command delivered late (after its
-publisher died, or while this process stalled) cannot end a vent.
+Stale commands (``reject_stale_commands``): the command callback takes rmw's message info; a
+command's age is this host's clock minus its DDS source timestamp (the same clock: with ROS
+time active the age is unknown and not checked).
 
-Latency: a valid command is sent on the bus at once, in its subscription callback. The
-periodic work at ``rate_hz`` (watchdog, ``/pressure_states``, bus reconnect with backoff) runs
-in that same callback right after the frames went out, once per period on a fixed schedule.
-The timer restarts from every command's frame set with 1.5 periods to go: while commands come
-at least every period (with up to half a period of jitter) it never fires, so no wake-up at a
-random moment, or just before the next command, can delay that command. When commands are
-slower or stop, it fires 1.5 periods after the last frame set and then every period: it
-resends the gate's current output (regulators that expect cyclic setpoints stay fed; a frame
-set goes out at least every 1.5 periods), runs the watchdog (a watchdog or stop change is
-sent at once) and publishes ``/pressure_states``.
+Latency: a valid command is sent on the bus at once, in its subscription callback; the
+periodic work runs in that same callback right after the frames, once per period, and the
+timer waits 1.5 periods after every command, so no wake-up at a random moment delays one.
 """
 
 import math
 import sys
-import threading
 import time
-from typing import Dict, Optional, Sequence
+from typing import Optional, Tuple
 
-from agonist_ros.devices.can_valves import (
-    BusHealth, DEFAULT_FULL_SCALE_MPA, RawLayout, ValveBus, ValveBusError)
-from agonist_ros.devices.valve_safety import GateState, SafetyGate
+from agonist_ros.core.params import ParamSpec
+from agonist_ros.devices import can_params
+from agonist_ros.devices.can_bus import BusHealth, ValveBus, ValveBusError, ValveOutput
+from agonist_ros.devices.can_codec import DEFAULT_FULL_SCALE_MPA
+from agonist_ros.devices.valve_driver_core import (
+    default_latch_path, DriverConfig, ERROR, LatchFile, ValveDriverCore, WARN)
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
-import numpy as np
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-#: python-can's default multicast group (IPv4) for ``udp_multicast`` when no channel is given.
-UDP_MULTICAST_GROUP = '239.74.163.2'
-#: Channel used when ``can.channel`` is empty, per interface.
-DEFAULT_CHANNELS = {'virtual': 'agonist', 'socketcan': 'can0',
-                    'udp_multicast': UDP_MULTICAST_GROUP}
-#: ``layout.<key>`` parameters -> :meth:`RawLayout.from_dict` keys (docs/can_protocol.md).
-LAYOUT_DEFAULTS = {
-    'command_base_id': 0x200,
-    'feedback_base_id': 0x280,
-    'channels_per_frame': 4,
-    'full_scale_mpa': DEFAULT_FULL_SCALE_MPA,
-    'byte_order': 'little',
-    'is_extended_id': False,
-}
-WARN_PERIOD = 2.0   # s between repeated warnings of one kind
 #: The message info of a command whose executor passes none: no source timestamp, no age.
 _NO_INFO = {'source_timestamp': 0, 'publication_sequence_number': 0}
+_LEVEL = {'ok': common.OK, WARN: common.WARN, ERROR: common.ERROR}
+#: Every parameter of the node (``--help``, README), in declaration order.
+PARAMETERS = ('autostart', 'actuators', 'p_max', 'safe_pressure', 'command_timeout',
+              'rate_hz', 'reject_stale_commands', 'feedback_timeout', 'feedback_tolerance',
+              'stop_latch_file') + tuple(
+    s.name for s in can_params.CAN_PARAMETERS + can_params.LAYOUT_PARAMETERS)
 
 
 class ValveDriverNode(Node):
@@ -75,168 +62,161 @@ class ValveDriverNode(Node):
 
         ``message_info``: the executor that will spin this node passes rmw message info to
         subscription callbacks (:data:`common.PASSES_MESSAGE_INFO`); without it, commands
-        carry no source timestamp and ``reject_stale_commands`` cannot act.
+        carry no source timestamp and ``reject_stale_commands`` cannot act. With
+        ``autostart``, a configuration the node cannot use raises
+        :class:`~agonist_ros.nodes.common.ConfigError` (parameter, value, rule).
         """
         super().__init__('valve_driver', **kwargs)
         common.harden(self)   # invalid lifecycle/parameter requests are refused
         self._message_info = bool(message_info)
-        self._now = common.clock_seconds(self)   # node clock, s
-        self._lock = threading.Lock()
-        self._declare_parameters()
-        self._gate: Optional[SafetyGate] = None
-        self._valves: Optional[ValveBus] = None
-        self._latched: Optional[str] = None   # a ~/stop survives cleanup/configure
-        self._active = False
-        self._sub = None
-        self._pub_states = None
-        self._timer = None
-        self._diag_timer = None
-        self._pub_diag = None
-        self._applied: Optional[Sequence[float]] = None   # MPa per actuator, as sent
-        self._last_state: Optional[GateState] = None
-        self._period = 0.01              # s, 1 / rate_hz (set at activation)
-        self._slack = False              # the timer runs with 1.5 periods (commands feed)
-        self._last_sent = -math.inf      # node time of the last frame set _send put out
-        self._next_periodic = -math.inf  # node time the next periodic work is due
-        self._last_health: Optional[BusHealth] = None
-        self._last_bus_error = ''
-        self._counts: Dict[str, int] = dict.fromkeys(
-            ('commands', 'stale_commands', 'cycles_sent', 'cycles_not_sent', 'vents'), 0)
-        self._check_age = True           # reject_stale_commands (read at configure)
-        self._max_age_seen = 0.0         # s, oldest command seen (diagnostics)
+        self._clock = self.get_clock()
+        self._now = common.clock_seconds(self)   # node clock, s: the core's one clock
+        self._params = self._declare_parameters()
+        self._latch = LatchFile(self._params['stop_latch_file']
+                                or default_latch_path(self.get_fully_qualified_name()))
+        self._core: Optional[ValveDriverCore] = None
+        self._output: Optional[ValveOutput] = None
+        self._check_age = False
+        self._sub = self._timer = self._diag_timer = None
+        self._pub_states = self._pub_applied = self._pub_diag = None
+        self._timer_period = 0.0
+        self._last_ok: Optional[bool] = None
+        self._config_error: Optional[str] = None
+        self._autostarting = False
         self.create_service(Trigger, '~/stop', self._on_stop)
         self.create_service(Trigger, '~/reset', self._on_reset)
-        if self.get_parameter('autostart').value:
-            if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+        if self._params['autostart']:
+            self._autostarting = True
+            result = self.trigger_configure()
+            self._autostarting = False
+            if self._config_error is not None:
+                error = self._config_error
+                self.destroy_node()
+                raise common.ConfigError(error)
+            if result == TransitionCallbackReturn.SUCCESS:
                 self.trigger_activate()
 
     # -- parameters --------------------------------------------------------------------------
-    def _declare_parameters(self) -> None:
+    def _declare_parameters(self) -> dict:
         d = common.declare
-        d(self, 'autostart', True, 'Configure and activate at start (so `ros2 run` just works)',
-          read_only=True)
-        d(self, 'can.interface', 'virtual', 'python-can interface: socketcan (lab PC), virtual '
-          '(one process), udp_multicast (across processes, never leaves this host)',
-          read_only=True)
-        d(self, 'can.channel', '', 'python-can channel (can0, a virtual bus name, a multicast '
-          'group); empty = the interface default ' + str(DEFAULT_CHANNELS), read_only=True)
-        d(self, 'can.bitrate', 1000000, 'CAN bit rate, bit/s (0 = leave the interface as '
-          'configured)', 0, 8000000, read_only=True)
-        d(self, 'can.port', 43113, 'UDP port of the udp_multicast interface', 1, 65535,
-          read_only=True)
-        for key, default in LAYOUT_DEFAULTS.items():
-            lo, hi = {'command_base_id': (0, 0x1FFFFFFF), 'feedback_base_id': (-1, 0x1FFFFFFF),
-                      'channels_per_frame': (1, 4), 'full_scale_mpa': (1e-6, 10.0)}.get(
-                          key, (None, None))
-            d(self, f'layout.{key}', default, f'Raw CAN layout: {key} (docs/can_protocol.md'
-              + ('; -1 = regulators send no feedback' if key == 'feedback_base_id' else '')
-              + ')', lo, hi, read_only=True)
-        self.declare_parameter('layout.channel_map', Parameter.Type.INTEGER_ARRAY,
-                               common.describe('Raw CAN layout: wire slot of every actuator '
-                                               '(unset = identity)', read_only=True))
-        self.declare_parameter('actuators', Parameter.Type.STRING_ARRAY, common.describe(
-            'Actuator names, the order of /pressure_commands (sets the channel count)',
-            read_only=True))
-        p_max = d(self, 'p_max', DEFAULT_FULL_SCALE_MPA, 'Largest pressure ever sent, MPa '
-                  '(muscles rated 0.2 MPa); commands are clamped to [0, p_max]', 0.0,
-                  DEFAULT_FULL_SCALE_MPA, read_only=True)
-        d(self, 'safe_pressure', 0.0, 'Pressure of the safe state (watchdog, stop, deactivate, '
-          'exit), MPa; 0 = vent', 0.0, p_max, read_only=True)
-        d(self, 'command_timeout', 0.1, 'No valid command for this long -> safe pressure, s',
-          0.001, 10.0, read_only=True)
-        d(self, 'rate_hz', 100.0, 'Resend / watchdog / /pressure_states rate, Hz', 1.0,
-          1000.0, read_only=True)
-        d(self, 'reject_stale_commands', True, 'Refuse a command published command_timeout or '
-          'more before it reaches this node (its DDS source timestamp against the clock of '
-          'this host), so a late-delivered command cannot end a watchdog vent; a publisher on '
-          'another host needs its clock in sync with this one (chrony)', read_only=True)
+        p = {'autostart': d(self, 'autostart', True, 'Configure and activate at start (so '
+                            '`ros2 run` just works); a configuration error then ends the '
+                            'process', read_only=True)}
+        p.update(common.declare_table(self, (
+            ParamSpec('actuators', None, 'Actuator names, the order of /pressure_commands '
+                      '(sets the channel count)', array='string_array'),)
+            + can_params.CAN_PARAMETERS
+            + can_params.LAYOUT_PARAMETERS))
+        p['p_max'] = d(self, 'p_max', DEFAULT_FULL_SCALE_MPA, 'Largest pressure ever sent, '
+                       'MPa (muscles rated 0.2 MPa); commands are clamped to [0, p_max]', 0.0,
+                       DEFAULT_FULL_SCALE_MPA, read_only=True)
+        p['safe_pressure'] = d(self, 'safe_pressure', 0.0, 'Pressure of the safe state '
+                               '(watchdog, stop, deactivate, exit, a lost bus), MPa; 0 = vent',
+                               0.0, p['p_max'], read_only=True)
+        p['command_timeout'] = d(self, 'command_timeout', 0.1, 'No valid command for this '
+                                 'long -> safe pressure, s', 0.001, 10.0, read_only=True)
+        p['rate_hz'] = d(self, 'rate_hz', 100.0, 'Resend / watchdog / /pressure_states '
+                         'rate, Hz', 1.0, 1000.0, read_only=True)
+        p['reject_stale_commands'] = d(
+            self, 'reject_stale_commands', True, 'Refuse a command published command_timeout '
+            'or more before it reaches this node (its DDS source timestamp against the clock '
+            'of this host), so a late-delivered command cannot end a watchdog vent; a '
+            'publisher on another host needs its clock in sync with this one (chrony)',
+            read_only=True)
+        p['feedback_timeout'] = d(
+            self, 'feedback_timeout', 0.2, 'Regulator feedback older than this is not a '
+            'measurement: NaN on /pressure_states; while commanding WARN, and ERROR after 5 '
+            'times this, s', 0.001, 10.0, read_only=True)
+        p['feedback_tolerance'] = d(
+            self, 'feedback_tolerance', 0.01, 'Feedback above p_max + this is counted and '
+            'reported (WARN), MPa', 0.0, DEFAULT_FULL_SCALE_MPA, read_only=True)
+        p['stop_latch_file'] = d(
+            self, 'stop_latch_file', '', 'File that keeps a ~/stop latch across a crash or a '
+            'restart (exists while latched); empty = $ROS_HOME/agonist_ros/<node>.stop_latch '
+            '(ROS_HOME defaults to ~/.ros)', read_only=True)
+        return p
 
-    def _bus_from_parameters(self, n: int) -> ValveBus:
-        p = {name: self.get_parameter(name).value for name in (
-            'can.interface', 'can.channel', 'can.bitrate', 'can.port')}
-        interface = p['can.interface']
-        channel = p['can.channel'] or DEFAULT_CHANNELS.get(interface, '')
-        kwargs = {}
-        if interface == 'udp_multicast':
-            # hop_limit 0 (IPv4 TTL 0): frames are looped back to this host, never routed.
-            kwargs = {'port': p['can.port'], 'hop_limit': 0}
-        layout = {key: self.get_parameter(f'layout.{key}').value for key in LAYOUT_DEFAULTS}
-        try:
-            layout['channel_map'] = list(self.get_parameter('layout.channel_map').value)
-        except ParameterUninitializedException:
-            layout['channel_map'] = []   # identity
-        return ValveBus(RawLayout.from_dict(layout), n, interface, channel,
-                        bitrate=p['can.bitrate'] or None, bus_kwargs=kwargs,
-                        clock=self._now)
+    def _configuration(self) -> Tuple[DriverConfig, dict]:
+        """Return the core's settings and the bus's arguments; ValueError names the problem."""
+        p = self._params
+        actuators = p['actuators']
+        n = len(actuators) if actuators else None
+        layout = can_params.layout_from_parameters(p, n)
+        bus = can_params.bus_arguments(p)
+        config = DriverConfig(
+            actuators=actuators, p_max=p['p_max'], safe_pressure=p['safe_pressure'],
+            command_timeout=p['command_timeout'], rate_hz=p['rate_hz'],
+            reject_stale_commands=p['reject_stale_commands'] and self._message_info,
+            feedback=layout.feedback_base_id is not None,
+            feedback_timeout=p['feedback_timeout'],
+            feedback_tolerance=p['feedback_tolerance'], full_scale_mpa=layout.full_scale_mpa)
+        return config, {'layout': layout, **bus}
 
     # -- lifecycle ---------------------------------------------------------------------------
     def on_configure(self, state: State) -> TransitionCallbackReturn:
-        """Build the gate, open the bus; FAILURE (with the reason logged) on any error."""
-        actuators = list(self.get_parameter('actuators').value or [])
+        """Build the core and the bus; FAILURE for a configuration it cannot use."""
+        self._config_error = None
         try:
-            if not actuators:
-                raise ValueError('parameter "actuators" is not set: start with --ros-args '
-                                 '--params-file <share>/agonist_ros/config/<config>.yaml')
-            valves = self._bus_from_parameters(len(actuators))
-            gate = SafetyGate(len(actuators), self.get_parameter('p_max').value,
-                              self.get_parameter('safe_pressure').value,
-                              self.get_parameter('command_timeout').value,
-                              full_scale=valves.layout.full_scale_mpa)
-            valves.open()
-        except (ValueError, ValveBusError) as exc:
-            self.get_logger().error(f'configure failed: {exc}')
+            config, bus = self._configuration()
+        except ValueError as exc:
+            self._config_error = str(exc)
+            if not self._autostarting:   # with autostart the constructor says it, once
+                self.get_logger().error(f'configure failed: {exc}')
             return TransitionCallbackReturn.FAILURE
-        if self._latched is not None:
-            gate.stop(self._latched)
-        with self._lock:
-            self._gate, self._valves = gate, valves
-            self._applied = None
-        self._actuators = actuators
-        self._check_age = bool(self.get_parameter('reject_stale_commands').value)
-        if self._check_age and not self._message_info:
-            self._check_age = False
+        output = ValveBus(bus['layout'], len(config.actuators), bus['interface'],
+                          bus['channel'], bitrate=bus['bitrate'], bus_kwargs=bus['bus_kwargs'],
+                          clock=self._now, feedback_limit=config.feedback_limit)
+        core = ValveDriverCore(config, self._latch)
+        try:
+            output.open()
+        except ValveBusError as exc:
+            core.output_down(str(exc))   # reported, and reopened with backoff
+        self._core, self._output = core, output
+        self._check_age = config.reject_stale_commands
+        if self._params['reject_stale_commands'] and not self._message_info:
             self.get_logger().info(
                 'reject_stale_commands cannot act: this executor passes no message info '
                 '(source timestamps) to callbacks; use the single or multi executor for a '
                 'valve_driver whose commands come from another process')
-        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
-                                               event_callbacks=common.publisher_events())
-        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
-        self.get_logger().info(
-            f'{len(actuators)} actuators on {valves.interface} {valves.channel!r} '
-            f'({valves.codec.n_frames} frames from 0x{valves.layout.command_base_id:X}), '
-            f'p_max {gate.p_max} MPa, watchdog {gate.command_timeout} s'
-            + ('' if self._check_age else ', stale commands NOT refused'))
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_activate(self, state: State) -> TransitionCallbackReturn:
-        """Subscribe to commands and start the resend/watchdog timer."""
         self._pub_states = self.create_publisher(Float64MultiArray, '/pressure_states',
                                                  common.SENSOR_QOS,
                                                  event_callbacks=common.publisher_events())
-        self._active = True
+        self._pub_applied = self.create_publisher(Float64MultiArray, '~/applied_pressures',
+                                                  common.SENSOR_QOS,
+                                                  event_callbacks=common.publisher_events())
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
+                                               event_callbacks=common.publisher_events())
+        self._timer_period = core.period
+        self._timer = self.create_timer(core.period, self._on_timer)
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(
+            f'{len(config.actuators)} actuators on {output.describe()}, p_max {config.p_max} '
+            f'MPa, watchdog {config.command_timeout} s, stop latch file {self._latch.path}'
+            + ('' if self._check_age else ', stale commands NOT refused'))
+        self._log_events()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        """Subscribe to commands; send the gate's output (safe, or the latch) at once."""
         callback = self._on_command if self._message_info else self._on_command_only
         self._sub = self.create_subscription(Float64MultiArray, '/pressure_commands',
                                              callback, common.COMMAND_QOS,
                                              event_callbacks=common.subscription_events())
-        self._period = 1.0 / self.get_parameter('rate_hz').value
-        self._timer = self.create_timer(self._period, self._on_tick)
-        self._slack = False
-        self._send()   # the safe output (or the latch) at once
+        now = self._now()
+        self._send(now, self._core.activate(now))
+        self._arm(reset=True)
         return super().on_activate(state)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
-        """Stop taking commands and vent."""
-        self._stop_io()
+        """Stop taking commands and vent (the reports keep coming)."""
+        self._drop_subscription()
         self.vent('deactivated')
-        gate = self._gate
-        if gate is not None and gate.state is not GateState.STOPPED:
-            gate.reset()   # a reactivation starts from the safe state, not the old command
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
-        """Close the bus."""
-        self._close()
+        """Stop the reports and close the bus."""
+        self._stop_reports()
+        self.release_bus('cleanup')
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
@@ -249,243 +229,203 @@ class ValveDriverNode(Node):
         self.vent_and_close()
         return TransitionCallbackReturn.SUCCESS
 
-    def _stop_io(self) -> None:
-        self._active = False
-        for entity, destroy in ((self._timer, self.destroy_timer),
-                                (self._sub, self.destroy_subscription),
-                                (self._pub_states, self.destroy_publisher)):
-            if entity is not None:
-                destroy(entity)
-        self._timer = self._sub = self._pub_states = None
-
-    def _close(self, reason: str = 'cleanup') -> None:
-        if self._diag_timer is not None:
-            self.destroy_timer(self._diag_timer)
-            self._diag_timer = None
-        self._pub_diag = None
-        self.release_bus(reason)
-
-    @property
-    def valve_bus(self) -> Optional[ValveBus]:
-        """Return the ValveBus while configured (None otherwise); for tests and tools."""
-        return self._valves
+    def _drop_subscription(self) -> None:
+        if self._sub is not None:
+            self.destroy_subscription(self._sub)
+            self._sub = None
 
     def vent(self, reason: str) -> bool:
         """Send the safe pressure on every channel now (best effort); True if it went out."""
-        with self._lock:
-            valves, gate = self._valves, self._gate
-        if valves is None or gate is None:
+        core, output = self._core, self._output
+        if core is None or output is None:
             return False
-        safe = np.full(gate.n_channels, gate.safe_pressure)
-        ok = valves.send(safe)
-        with self._lock:
-            self._counts['vents'] += 1
-            self._applied = safe
+        values = core.deactivate(self._now()) if core.active else core.vent()
+        ok = self._send(self._now(), values)
         self.get_logger().info(f'{reason}: {"sent" if ok else "could NOT send"} '
-                               f'{gate.safe_pressure} MPa to all {gate.n_channels} valves')
+                               f'{core.config.safe_pressure} MPa to all {len(values)} valves')
         return ok
 
     def release_bus(self, reason: str) -> None:
         """Vent and close the bus; needs no ROS context (process exit; idempotent)."""
         self.vent(reason)
-        with self._lock:
-            valves, self._valves, self._gate = self._valves, None, None
-        if valves is not None:
-            valves.close()
+        output, self._output, self._core = self._output, None, None
+        if output is not None:
+            output.close()
+
+    def _stop_reports(self) -> None:
+        for timer in (self._timer, self._diag_timer):
+            if timer is not None:
+                self.destroy_timer(timer)
+        for pub in (self._pub_states, self._pub_applied, self._pub_diag):
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self._timer = self._diag_timer = None
+        self._pub_states = self._pub_applied = self._pub_diag = None
 
     def vent_and_close(self) -> None:
-        """Stop the timers and subscription, vent and close the bus (shutdown; idempotent)."""
-        self._stop_io()
-        self._close('shutdown')
+        """Stop taking commands and the reports, vent and close the bus (shutdown; idempotent)."""
+        self._drop_subscription()
+        self._stop_reports()
+        self.release_bus('shutdown')
 
     # -- commands, timer ---------------------------------------------------------------------
     def _on_command_only(self, msg: Float64MultiArray) -> None:
         self._on_command(msg, _NO_INFO)
 
     def _on_command(self, msg: Float64MultiArray, info: dict) -> None:
-        gate = self._gate
-        if gate is None or not self._active:
+        core = self._core
+        if core is None:
             return
-        self._counts['commands'] += 1
-        now = self._now()
         age = None
-        stamp = info['source_timestamp']   # ns, the publisher's system clock; 0 = unknown
-        if self._check_age and stamp > 0:
-            age = (time.time_ns() - stamp) * 1e-9
-            if age > self._max_age_seen:
-                self._max_age_seen = age
-        before = gate.state
-        verdict = gate.submit(now, msg.data, age)
-        if not verdict.accepted:
-            if verdict.stale:
-                self._counts['stale_commands'] += 1
-            self.get_logger().warning(
-                f'refused /pressure_commands: {verdict.reason} (previous output kept; '
-                f'{gate.counters.refused} refused so far)', throttle_duration_sec=WARN_PERIOD)
-            return
-        if before is GateState.WATCHDOG:
-            published = 'at an unknown time' if age is None else f'{age * 1e3:.1f} ms ago'
-            self.get_logger().info(f'commands resumed after the watchdog (published '
-                                   f'{published}, publication '
-                                   f'#{info["publication_sequence_number"]})')
-        if verdict.clamped:
-            self.get_logger().warning(f'/pressure_commands {verdict.reason}',
-                                      throttle_duration_sec=WARN_PERIOD)
-        self._send(now)   # at once (same time as the submit)
-        if now >= self._next_periodic - 0.25 * self._period:
-            self._periodic(now)   # after the frames, the furthest from the next command
-        timer = self._timer
-        if timer is not None:
-            if not self._slack:
-                timer.timer_period_ns = int(1.5e9 * self._period)
-                self._slack = True
-            timer.reset()   # fires only if no command comes for 1.5 periods
-
-    def _on_tick(self) -> None:
-        if self._slack:   # the first tick after commands stopped: every period from here
-            self._timer.timer_period_ns = int(1e9 * self._period)
-            self._timer.reset()
-            self._slack = False
-        self._periodic(self._now())
-
-    def _periodic(self, now: float) -> None:
-        """Run the work due once per period: reconnect, resend or watchdog, states."""
-        valves = self._valves
-        if valves is None:
-            return
-        due = self._next_periodic + self._period
-        self._next_periodic = due if due > now else now + self._period
-        if valves.health is BusHealth.ERROR and valves.maybe_reconnect(now):
-            self.get_logger().info(f'CAN bus back after: {self._last_bus_error}')
-        gate = self._gate
-        if gate is not None and now - self._last_sent < 0.5 * self._period:
-            # A command went out just now: only the watchdog's view, sent if it changed.
-            state = gate.output_values(now)[1]
-            if state is not self._last_state:
-                state = self._send(now)
+        if self._clock.ros_time_is_active:
+            now = self._clock.now().nanoseconds * 1e-9
         else:
-            state = self._send(now)
-        if state is not self._last_state:
-            if state is GateState.WATCHDOG:
-                self.get_logger().warning(f'{self._gate.reason}: valves at the safe pressure')
-            self._last_state = state
-        self._publish_states()
+            now = time.time()   # the clock of the DDS source timestamp
+            stamp = info['source_timestamp']   # ns; 0 = unknown
+            if self._check_age and stamp > 0:
+                age = now - stamp * 1e-9
+        dims = msg.layout.dim
+        values = core.on_command(now, msg.data, age, dims[0].label if dims else '')
+        if values:
+            self._send(now, values)   # at once
+        elif core.events:
+            self._log_events()
+        if core.tick_due(now):
+            self._tick(now, from_timer=False)   # after the frames: furthest from the next
+        self._arm(reset=True)   # the timer fires only if no command comes for 1.5 periods
 
-    def _send(self, now: Optional[float] = None) -> Optional[GateState]:
-        with self._lock:
-            gate, valves = self._gate, self._valves
-        if gate is None or valves is None:
-            return None
-        now = self._now() if now is None else now
-        out, state = gate.output_values(now)
-        ok = valves.send(out)
-        if ok:
-            self._last_sent = now
-        with self._lock:
-            self._applied = out
-            self._counts['cycles_sent' if ok else 'cycles_not_sent'] += 1
-        health = valves.health
-        if health is not self._last_health:
-            self._last_health = health
-            if health is BusHealth.ERROR:
-                self._last_bus_error = valves.status().last_error
-                self.get_logger().error(f'CAN bus error: {self._last_bus_error}; retrying '
-                                        'with backoff')
-            self._publish_diagnostics()   # report a change of bus health at once
-        return state
+    def _on_timer(self) -> None:
+        if self._core is not None:
+            self._tick(self._now(), from_timer=True)
+            self._arm(reset=False)
 
-    def _publish_states(self) -> None:
-        pub, valves, applied = self._pub_states, self._valves, self._applied
-        if pub is None or valves is None or applied is None:
+    def _arm(self, reset: bool) -> None:
+        timer, core = self._timer, self._core
+        if timer is None or core is None:
             return
-        values = applied
-        fb = valves.latest_feedback()
-        if fb is not None:
-            # Per channel: the regulator's report while fresh (within command_timeout), else
-            # the applied setpoint.
-            fresh = (self._now() - fb.stamps) <= self._gate.command_timeout
-            values = np.where(fresh, fb.pressures, applied)
-        pub.publish(common.multiarray(values, 'actuators'))
+        period = core.timer_period
+        if period != self._timer_period:
+            timer.timer_period_ns = int(period * 1e9)
+            self._timer_period = period
+            reset = True
+        if reset:
+            timer.reset()
+
+    def _tick(self, now: float, from_timer: bool) -> None:
+        core, output = self._core, self._output
+        if core is None or output is None or self._pub_states is None:
+            return
+        values = core.on_tick(now, from_timer)
+        if output.health is BusHealth.ERROR and output.maybe_reconnect(now):
+            self.get_logger().info(f'CAN bus reopened on {output.describe()}')
+        if values:
+            self._send(now, values)
+        states = core.report(now, output.status(), output.latest_feedback())
+        self._pub_states.publish(common.multiarray(states, 'actuators'))
+        applied = core.applied
+        self._pub_applied.publish(common.multiarray(
+            applied if applied is not None else [math.nan] * len(states), 'actuators'))
+        if core.events:
+            self._log_events()
+        if core.urgent:
+            core.urgent = False
+            self._publish_diagnostics()   # a new feedback level or foreign sender: at once
+
+    def _send(self, now: float, values) -> bool:
+        core, output = self._core, self._output
+        if core is None or output is None:
+            return False
+        ok = output.send(values)
+        core.sent(now, values, ok, '' if ok else output.status().last_error)
+        if core.events:
+            self._log_events()
+        if ok is not self._last_ok:
+            self._last_ok = ok
+            self._publish_diagnostics()   # a change of the bus's state is reported at once
+        return ok
+
+    def _log_events(self) -> None:
+        core = self._core
+        if core is None:
+            return
+        logger = self.get_logger()
+        for level, text in core.events:   # one call site per level (rclpy requires it)
+            if level == ERROR:
+                logger.error(text)
+            elif level == WARN:
+                logger.warning(text)
+            else:
+                logger.info(text)
+        core.events.clear()
 
     # -- services ----------------------------------------------------------------------------
     def _on_stop(self, request: Trigger.Request, response: Trigger.Response):
         reason = 'stop requested on ~/stop'
-        self._latched = reason
-        gate = self._gate
-        if gate is None:
-            response.success = True
-            response.message = ('latched (not configured: the valves are not driven; they '
-                                'stay at the safe pressure when configured)')
-            return response
-        gate.stop(reason)
-        self._send()
-        ok = self._valves is not None and self._valves.health is BusHealth.OK
-        response.success = ok
-        response.message = (f'stopped: all {gate.n_channels} valves at {gate.safe_pressure} '
-                            'MPa, latched until ~/reset' if ok else
-                            'latched, but the CAN bus is in ERROR: the vent frames did not go '
-                            f'out ({self._last_bus_error})')
+        core, output = self._core, self._output
+        if core is None:
+            problem = self._latch.save(reason)
+            response.success = problem is None
+            response.message = (
+                f'NOT latched: {problem}' if problem else
+                f'latched in {self._latch.path} (not configured: the valves are not driven; '
+                'they stay at the safe pressure when configured, until ~/reset)')
+        else:
+            now = self._now()
+            values, problem = core.stop(now, reason)
+            ok = self._send(now, values)
+            safe = core.config.safe_pressure
+            response.success = ok
+            response.message = (
+                f'stopped: all {len(values)} valves at {safe} MPa, latched until ~/reset'
+                if ok else 'latched, but the CAN bus is down: the vent frames did not go out '
+                f'({output.status().last_error})')
+            if problem:
+                response.message += f'; the latch is NOT kept across a restart: {problem}'
+            else:
+                response.message += f' (kept in {self._latch.path})'
         self.get_logger().warning(response.message)
         return response
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
-        self._latched = None
-        gate = self._gate
-        previous = gate.state.value if gate is not None else 'unconfigured'
-        if gate is not None:
-            gate.reset()
-            self._send()
-        response.success = True
+        core = self._core
+        if core is None:
+            previous, problem = 'unconfigured', self._latch.clear() or ''
+        else:
+            now = self._now()
+            previous, problem = core.reset(now)
+            if core.active:
+                self._send(now, core.output(now))
+        response.success = not problem
         response.message = (f'released (was {previous}); valves stay at the safe pressure '
                             'until the next valid command')
+        if problem:
+            response.message += f'; but the latch file stays, so it latches again at the next ' \
+                f'start: {problem}'
         self.get_logger().info(response.message)
         return response
 
     # -- diagnostics -------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        pub, gate, valves = self._pub_diag, self._gate, self._valves
-        if pub is None or gate is None or valves is None:
+        pub, core, output = self._pub_diag, self._core, self._output
+        if pub is None or core is None or output is None:
             return
-        bus = valves.status()
-        c = gate.counters
-        level, message = common.OK, f'{gate.state.value}: {gate.reason}'
-        if bus.health is not BusHealth.OK:
-            level = common.ERROR
-            message = f'CAN bus {bus.health.value}: {bus.last_error or self._last_bus_error}'
-        elif gate.state in (GateState.WATCHDOG, GateState.STOPPED):
-            level = common.WARN
-        elif not self._active:
-            message = 'inactive: valves at the safe pressure'
-        fb = valves.latest_feedback()
-        pairs = [('gate_state', gate.state.value), ('active', self._active),
-                 ('bus_health', bus.health.value), ('bus_last_error', self._last_bus_error),
-                 ('interface', valves.interface), ('channel', valves.channel),
-                 ('watchdog_trips', c.watchdog_trips), ('stops', c.stops),
-                 ('commands_accepted', c.accepted), ('commands_refused', c.refused),
-                 ('commands_clamped', c.clamped_commands), ('channels_clamped',
-                                                            c.clamped_channels),
-                 ('frames_sent', bus.frames_sent), ('send_failures', bus.send_failures),
-                 ('reconnects', bus.reconnects), ('reconnect_attempts', bus.reconnect_attempts),
-                 ('feedback_frames', bus.feedback_frames),
-                 ('malformed_frames', bus.malformed_frames),
-                 ('foreign_frames', bus.foreign_frames),
-                 ('receive_filter', bus.receive_filter),
-                 ('feedback_age_s', self._now() - fb.latest_stamp if fb else math.nan),
-                 ('stale_check', self._check_age),
-                 ('oldest_command_age_s', self._max_age_seen)]
-        pairs += list(self._counts.items())
+        now = self._now()
+        level, message, pairs = core.diagnostics(now, output.status(), output.latest_feedback())
+        pairs += [('interface', output.interface), ('channel', output.channel)]
         pub.publish(common.diagnostic_array(self, [common.status(
-            self, level, message, pairs, hardware_id=f'{valves.interface}:{valves.channel}')]))
+            self, _LEVEL[level], message, pairs, hardware_id=output.hardware_id)]))
 
 
 def main(args=None) -> int:
     """Run the node (``ros2 run agonist_ros valve_driver``)."""
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
-        'Parameters: can.interface, can.channel, can.bitrate, can.port, layout.*, actuators, '
-        'p_max, safe_pressure, command_timeout, reject_stale_commands, rate_hz, autostart. '
-        'Topics: '
-        '/pressure_commands -> CAN; /pressure_states, /diagnostics. Services: ~/stop, '
-        '~/reset (std_srvs/Trigger).'), epilog=common.PARAMS_EPILOG)
+        'Parameters: ' + ', '.join(PARAMETERS) + '. Topics: /pressure_commands -> CAN; '
+        '/pressure_states (measured, NaN without fresh feedback), '
+        '~/applied_pressures (the setpoints sent), /diagnostics. Services: ~/stop, ~/reset '
+        '(std_srvs/Trigger). A ~/stop latch is kept in stop_latch_file across a crash or a '
+        'restart until ~/reset. A configuration error ends the node with one line (exit '
+        'status 2); a CAN interface that cannot be opened does not: the driver reports ERROR '
+        'and reopens it with backoff.'), epilog=common.PARAMS_EPILOG)
     common.init_or_exit('valve_driver', args)
     node = common.build_or_exit('valve_driver', lambda: ValveDriverNode(
         message_info=common.PASSES_MESSAGE_INFO[common.executor_name_from_env()]))

@@ -8,10 +8,12 @@ package_name = 'agonist_ros'
 
 # One console script per executable (docs/architecture.md, section 2).
 EXECUTABLES = {
-    'valve_driver': 'agonist_ros.nodes.valve_driver:main',
-    'sensor_bridge': 'agonist_ros.nodes.sensor_bridge:main',
-    'ar_ac_controller': 'agonist_ros.nodes.ar_ac_controller:main',
-    'plant_sim': 'agonist_ros.nodes.plant_sim:main',
+    # the node executables start through agonist_ros.nodes.entry (a signal during start-up
+    # ends them cleanly); each runs the main() of agonist_ros.nodes.<name>
+    'valve_driver': 'agonist_ros.nodes.entry:valve_driver',
+    'sensor_bridge': 'agonist_ros.nodes.entry:sensor_bridge',
+    'ar_ac_controller': 'agonist_ros.nodes.entry:ar_ac_controller',
+    'plant_sim': 'agonist_ros.nodes.entry:plant_sim',
     'bringup': 'agonist_ros.nodes.bringup:main',
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',

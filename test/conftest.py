@@ -6,6 +6,7 @@ import pathlib
 import shutil
 import subprocess
 import sys
+import tempfile
 
 import pytest
 
@@ -13,6 +14,9 @@ import pytest
 os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('MPLBACKEND', 'Agg')
+# valve_driver keeps a ~/stop latch under $ROS_HOME (honoured at the next start): a test run
+# has its own, so no test leaves a latch for the lab's driver or for another run.
+os.environ['ROS_HOME'] = tempfile.mkdtemp(prefix='agonist_test_ros_home_')
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -55,3 +59,8 @@ def installed_env(colcon_install):
     env['PATH'] = os.pathsep.join([str(pathlib.Path(sys.executable).parent), env['PATH']])
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Remove this run's ROS_HOME (logs, stop latches)."""
+    shutil.rmtree(os.environ['ROS_HOME'], ignore_errors=True)

@@ -227,3 +227,20 @@ class StallProbe(threading.Thread):
     def __exit__(self, *exc):
         self.halt.set()
         self.join(timeout=2.0)
+
+
+def undecodable_datagram(arbitration_id):
+    """
+    Return the first 38 bytes of python-can's udp_multicast encoding of a frame on an ID.
+
+    python-can's receiver raises ``CanOperationError: could not unpack received message`` for
+    it; the arbitration ID sits where a filter on python-can's encoding reads it (the stray
+    datagram of issue 12, defect 1).
+    """
+    import msgpack
+    data = msgpack.packb({'timestamp': 1.0, 'arbitration_id': arbitration_id,
+                          'is_extended_id': False, 'is_remote_frame': False,
+                          'is_error_frame': False, 'channel': None, 'dlc': 8,
+                          'data': bytes(8), 'is_fd': False, 'bitrate_switch': False,
+                          'error_state_indicator': False}, use_bin_type=True)
+    return data[:38]

@@ -14,6 +14,7 @@ from agonist_ros.nodes.bringup import free_udp_port
 from agonist_ros.sim.emulators import RegulatorEmulator
 import can
 from can.interfaces.virtual import VirtualBus
+from node_harness import undecodable_datagram
 import numpy as np
 import pytest
 from waiting import wait_until
@@ -310,22 +311,6 @@ def udp():
             'channel': f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'}
 
 
-def _undecodable(arbitration_id):
-    """
-    Return the first 38 bytes of python-can's encoding of a frame on ``arbitration_id``.
-
-    python-can's receiver raises ``CanOperationError: could not unpack received message``
-    for it; it carries the ID where a filter on python-can's encoding reads it.
-    """
-    import msgpack
-    data = msgpack.packb({'timestamp': 1.0, 'arbitration_id': arbitration_id,
-                          'is_extended_id': False, 'is_remote_frame': False,
-                          'is_error_frame': False, 'channel': None, 'dlc': 8,
-                          'data': bytes(8), 'is_fd': False, 'bitrate_switch': False,
-                          'error_state_indicator': False}, use_bin_type=True)
-    return data[:38]
-
-
 def test_undecodable_datagrams_are_counted_and_never_stop_a_send(udp):
     """Defect 1: on main one such datagram put the bus in ERROR and stopped every send."""
     n = 6
@@ -334,7 +319,7 @@ def test_undecodable_datagrams_are_counted_and_never_stop_a_send(udp):
             RegulatorEmulator(udp, RawLayout(), n) as regulators, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
         raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-        junk = [_undecodable(0x280), _undecodable(0x200), b'not a CAN frame']
+        junk = [undecodable_datagram(0x280), undecodable_datagram(0x200), b'not a CAN frame']
         sent = 0
         for i in range(60):   # junk at about 300/s between sends at 100/s
             for datagram in junk:

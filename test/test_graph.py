@@ -10,7 +10,9 @@ decodes the raw protocol. Deadlines everywhere; no bare sleeps decide an outcome
 import bisect
 import math
 import os
+import pathlib
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -18,10 +20,10 @@ import threading
 import time
 
 from agonist_ros.core.params import config_path
-from agonist_ros.devices.can_valves import RawCodec, RawLayout
+from agonist_ros.devices.can_codec import RawCodec, RawLayout
 import can
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from node_harness import Graph, wait_until
+from node_harness import Graph, undecodable_datagram, wait_until
 import pytest
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -62,7 +64,12 @@ def _clock_offset(reads: int = 20) -> float:
 
 
 class BusListener:
-    """An independent observer of the CAN bus: every command frame, decoded, with its time."""
+    """
+    An independent observer of the CAN bus: every command and feedback frame, with its time.
+
+    Datagrams python-can cannot decode (another sender's junk on the group) are counted in
+    ``undecodable`` and skipped.
+    """
 
     def __init__(self, group: str, port: int, n_actuators: int):
         self.codec = RawCodec(RawLayout(), n_actuators)
@@ -70,29 +77,44 @@ class BusListener:
                            receive_own_messages=False)
         # (monotonic time the frame reached this socket, pressures of the actuators in it)
         self.frames = []
-        self._wall_minus_monotonic = _clock_offset()
+        self.feedback = []
+        self.undecodable = 0
+        self.wall_minus_monotonic = _clock_offset()
         self._lock = threading.Lock()
         self._run = True
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
 
     def _loop(self):
+        command, feedback = self.codec.command_id(0), self.codec.feedback_id(0)
         while self._run:
-            msg = self.bus.recv(timeout=0.05)
-            if msg is None or msg.arbitration_id != self.codec.command_id(0):
+            try:
+                msg = self.bus.recv(timeout=0.05)
+            except can.CanOperationError:
+                self.undecodable += 1
                 continue
-            values = [v for _, v in self.codec.decode_command(msg).channels]
+            if msg is None or msg.arbitration_id not in (command, feedback):
+                continue
+            if msg.arbitration_id == command:
+                values = [v for _, v in self.codec.decode_command(msg).channels]
+            else:
+                values = [v for _, v in self.codec.decode_feedback(msg).channels]
             # The kernel's receive stamp (wall clock) on the monotonic clock: a frame's time
             # does not depend on when this thread got to read it (the test process's other
             # threads and garbage collections hold the GIL at times). One socket's stamps
             # come in order, so the list stays sorted for since().
-            t = msg.timestamp - self._wall_minus_monotonic
+            t = msg.timestamp - self.wall_minus_monotonic
             with self._lock:
-                self.frames.append((t, values))
+                (self.frames if msg.arbitration_id == command else self.feedback).append(
+                    (t, values))
 
     def since(self, t0: float):
         with self._lock:
             return since(self.frames, t0)
+
+    def feedback_since(self, t0: float):
+        with self._lock:
+            return since(self.feedback, t0)
 
     def close(self):
         self._run = False
@@ -110,6 +132,7 @@ class Processes:
         self.port = random.randint(40000, 60000)
         self.glove_port = _free_udp_port()
         self.procs = {}
+        self.ended = []   # (process, log) of the runs a restart replaced
 
     def overrides(self, name):
         can_bus = {'can.interface': 'udp_multicast', 'can.channel': self.group,
@@ -127,9 +150,22 @@ class Processes:
                     '--params-file', self.config]
             for k, v in {**self.overrides(name), **(extra or {}).get(name, {})}.items():
                 args += ['-p', f'{name}:{k}:={v}']   # node-specific: beats the YAML block
-            log = open(self.tmp / f'{name}.log', 'w')
+            if name in self.procs:   # a restart: the earlier run's log is kept
+                self.ended.append(self.procs.pop(name))
+            log = open(self.tmp / f'{name}.{len(self.ended)}.log', 'w+')
             self.procs[name] = (subprocess.Popen(args, env=self.env, stdout=log,
                                                  stderr=subprocess.STDOUT), log)
+
+    def wait_up(self, obs, names, timeout=30.0):
+        """Wait until every node of ``names`` published /diagnostics (its process is up)."""
+        wanted = {f'/{n}' for n in names}
+        return wait_for(lambda: wanted <= {s.name for _, s in obs.diags}, timeout)
+
+    def log(self, name):
+        """Return everything the running ``name`` logged so far."""
+        log = self.procs[name][1]
+        log.flush()
+        return pathlib.Path(log.name).read_text()
 
     def signal(self, name, sig):
         self.procs[name][0].send_signal(sig)
@@ -139,16 +175,17 @@ class Processes:
 
     def logs(self):
         out = []
-        for name, (_, log) in self.procs.items():
+        for name, (_, log) in list(self.procs.items()):
             log.flush()
-            out.append(f'--- {name}\n' + (self.tmp / f'{name}.log').read_text()[-3000:])
+            out.append(f'--- {name}\n' + pathlib.Path(log.name).read_text()[-3000:])
         return '\n'.join(out)
 
     def stop(self):
-        for proc, _ in self.procs.values():
+        every = list(self.procs.values()) + self.ended
+        for proc, _ in every:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
-        for proc, log in self.procs.values():
+        for proc, log in every:
             try:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
@@ -216,7 +253,8 @@ def graph_domain() -> int:
 @pytest.fixture
 def graph(colcon_install, installed_env, tmp_path):
     domain = graph_domain()
-    env = dict(installed_env, ROS_DOMAIN_ID=str(domain))
+    # ROS_HOME of this test alone: a stop latch one test leaves is not the next one's
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp_path / 'ros_home'))
     procs = Processes(colcon_install, env, tmp_path)
     listener = BusListener(procs.group, procs.port, 2)
     obs = Observer(domain)
@@ -369,8 +407,11 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
 
 def test_processes_exit_cleanly_on_sigint(graph):
     procs, listener, obs = graph
-    procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    names = ('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    procs.start(*names)
     assert wait_for(lambda: len(obs.commands) > 20, 25.0), procs.logs()
+    # every process up (its node publishing), not only the controller's commands
+    assert procs.wait_up(obs, names), procs.logs()
     t_int = time.monotonic()
     for name in ('ar_ac_controller', 'valve_driver', 'sensor_bridge', 'plant_sim'):
         procs.signal(name, signal.SIGINT)
@@ -441,6 +482,170 @@ def test_parameters_of_the_running_executable(graph):
                                                                   0.0])
         (desc,) = call(client.describe_parameters(['gains.hinge.p'])).descriptors
         assert desc.floating_point_range[0].from_value == 0.0 and desc.description
+    finally:
+        feeding.clear()
+        feeder.join(timeout=1.0)
+
+
+DEVICE_TIMEOUT = 0.25   # plant_sim's default (docs/can_protocol.md)
+
+
+def _diag_values(obs, node, since_t=0.0):
+    """Return the key/values of ``node``'s newest /diagnostics status after ``since_t``."""
+    mine = [s for t, s in obs.diags if s.name == f'/{node}' and t >= since_t]
+    return ({kv.key: kv.value for kv in mine[-1].values}, mine[-1]) if mine else (None, None)
+
+
+class Junk(threading.Thread):
+    """Send datagrams python-can cannot decode to the CAN group at ``rate`` per second."""
+
+    def __init__(self, group, port, rate=200.0):
+        super().__init__(daemon=True)
+        self.target, self.period = (group, port), 1.0 / rate
+        self.halt = threading.Event()
+        self.sent = 0
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+
+    def run(self):
+        datagrams = [undecodable_datagram(0x280), undecodable_datagram(0x200)]
+        t_next = time.monotonic()
+        while not self.halt.is_set():
+            self.sock.sendto(datagrams[self.sent % 2], self.target)
+            self.sent += 1
+            t_next += self.period
+            self.halt.wait(max(0.0, t_next - time.monotonic()))
+
+    def stop(self):
+        self.halt.set()
+        self.join(timeout=2.0)
+        self.sock.close()
+
+
+def test_undecodable_datagrams_leave_the_command_frames_and_the_vent_alone(graph):
+    """
+    Defect 1: 200 undecodable datagrams a second on the CAN group.
+
+    On main one of them put the driver's bus in ERROR, and in ERROR nothing was sent: the
+    command frames had 0.47 s gaps and the vent after a kill -9 of the controller came 0.5 s
+    late. Here the command frame rate stays as it was and the vent comes within
+    command_timeout + 50 ms.
+    """
+    procs, listener, obs = graph
+    procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    assert wait_for(lambda: any(max(v) > 0.0 for _, v in listener.since(0.0)), 25.0), \
+        procs.logs()
+    assert wait_for(lambda: len(obs.commands) > 50, 10.0)
+    window = 1.0
+    t0 = time.monotonic()
+    time.sleep(window)
+    before = len([t for t, _ in listener.since(t0) if t < t0 + window])
+    junk = Junk(procs.group, procs.port)
+    junk.start()
+    try:
+        time.sleep(0.2)
+        t1 = time.monotonic()
+        time.sleep(window)
+        during = [t for t, _ in listener.since(t1) if t < t1 + window]
+        assert listener.undecodable > 50, 'the junk did not reach the group (test premise)'
+        assert len(during) >= 0.85 * before, \
+            (f'{len(during)} command frames in {window} s with the junk, {before} without; '
+             f'longest gap {max(b - a for a, b in zip(during, during[1:])):.3f} s\n'
+             + procs.logs())
+        t_kill = time.monotonic()
+        procs.signal('ar_ac_controller', signal.SIGKILL)
+        assert wait_for(lambda: any(max(v) == 0.0 for _, v in listener.since(t_kill)), 2.0)
+        t_vent = next(t for t, v in listener.since(t_kill) if max(v) == 0.0)
+        assert t_vent - t_kill <= COMMAND_TIMEOUT + 0.05, \
+            f'vent after {t_vent - t_kill:.3f} s\n' + procs.logs()
+        # the driver counted and reported the receive errors, and its bus never went down
+        t_seen = time.monotonic()
+        assert wait_for(lambda: (_diag_values(obs, 'valve_driver', t_seen)[0] or {}).get(
+            'receive_errors', '0') != '0', 3.0), procs.logs()
+        values, status = _diag_values(obs, 'valve_driver', t_seen)
+        assert values['bus_health'] == 'ok' and values['send_failures'] == '0', values
+        assert 'receive errors' in status.message
+    finally:
+        junk.stop()
+    print(f'command frames per {window} s: {before} without, {len(during)} with '
+          f'{junk.sent} undecodable datagrams; vent {1e3 * (t_vent - t_kill):.1f} ms after '
+          'the kill')
+
+
+def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(graph):
+    """
+    Defect 5: the boards vent on their own when the driver's frames stop.
+
+    The emulated regulators' setpoints go to 0 within device_timeout + 50 ms of the last
+    command frame on the bus (plant_sim's log stamp of the moment, against the frame's kernel
+    stamp); the measured pressure (their feedback frames) then falls with the valve's lag.
+    """
+    procs, listener, obs = graph
+    procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
+    assert wait_for(lambda: _settled_error(obs, -30 * DEG) < 2.0 * DEG, 25.0), procs.logs()
+    assert wait_for(lambda: listener.feedback_since(time.monotonic() - 0.2), 5.0)
+    held = listener.feedback_since(time.monotonic() - 0.2)[-1][1]
+    assert min(held) > 0.02, held   # both muscles of the pair pressurised
+    t_kill = time.monotonic()
+    procs.signal('valve_driver', signal.SIGKILL)
+    procs.procs['valve_driver'][0].wait(timeout=5.0)
+    pattern = re.compile(r'\[WARN\] \[(\d+\.\d+)\] \[plant_sim\]: regulators: no command '
+                         r'frame for device_timeout 0.25 s')
+    assert wait_for(lambda: pattern.search(procs.log('plant_sim')), 3.0), procs.logs()
+    t_vent = float(pattern.search(procs.log('plant_sim'))[1]) - listener.wall_minus_monotonic
+    t_last = listener.since(t_kill - 1.0)[-1][0]   # the last command frame on the bus
+    assert t_last <= t_kill + 0.05
+    assert DEVICE_TIMEOUT <= t_vent - t_last <= DEVICE_TIMEOUT + 0.05, \
+        f'regulators vented {t_vent - t_last:.3f} s after the last frame\n' + procs.logs()
+    # the measured pressure falls with the valve's lag (pressure_tau 0.15 s)
+    assert wait_for(lambda: any(max(v) < 0.1 * max(held)
+                                for _, v in listener.feedback_since(t_vent)), 2.0)
+    t_low = next(t for t, v in listener.feedback_since(t_vent) if max(v) < 0.1 * max(held))
+    assert wait_for(lambda: (_diag_values(obs, 'plant_sim', t_vent)[0] or {}).get(
+        'boards_vented') == '1', 3.0), procs.logs()
+    print(f'regulators vented {1e3 * (t_vent - t_last):.1f} ms after the last command frame; '
+          f'feedback below 10 % of {max(held):.3f} MPa {t_low - t_vent:.3f} s later')
+
+
+def test_a_stop_latch_survives_kill_9_and_a_restart_of_the_driver(graph):
+    """The latch is kept under ROS_HOME: a restarted driver stays vented until ~/reset."""
+    procs, listener, obs = graph
+    procs.start('valve_driver')
+    assert wait_for(lambda: obs.cmd_pub.get_subscription_count() > 0, 15.0), procs.logs()
+    feeding = threading.Event()
+    feeding.set()
+
+    def feed():
+        while feeding.is_set():
+            obs.publish([0.1, 0.1])
+            time.sleep(0.01)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(0.0)), 5.0)
+        _, res = obs.trigger(obs.stop_cli)
+        assert res.success, res.message
+        procs.signal('valve_driver', signal.SIGKILL)
+        procs.procs['valve_driver'][0].wait(timeout=5.0)
+        t_restart = time.monotonic()
+        procs.start('valve_driver')   # commands keep coming all the while
+
+        def taking_commands():
+            values = _diag_values(obs, 'valve_driver', t_restart)[0] or {}
+            return int(values.get('commands', '0')) > 10
+        assert wait_for(taking_commands, 20.0), procs.logs()
+        time.sleep(0.3)
+        after = listener.since(t_restart)
+        assert after and all(max(v) == 0.0 for _, v in after), \
+            'pressure after the restart without a reset'
+        assert 'kept in' in res.message, res.message
+        assert 'stop latch found at start' in procs.log('valve_driver')
+        assert wait_for(lambda: (_diag_values(obs, 'valve_driver', t_restart)[0] or {}).get(
+            'gate_state') == 'stopped', 5.0)
+        t_reset, res = obs.trigger(obs.reset_cli)
+        assert res.success, res.message
+        assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(t_reset)), 2.0)
     finally:
         feeding.clear()
         feeder.join(timeout=1.0)

@@ -277,3 +277,65 @@ def test_a_node_whose_parent_dies_shuts_down_with_its_safe_output(colcon_install
     assert float(m[1]) - t_kill <= 1.0, f'{float(m[1]) - t_kill:.3f} s after the kill\n{out}'
     assert 'shutdown: published 0.0 MPa on every actuator' in out, out
     assert 'Traceback' not in out, out
+
+
+@pytest.mark.parametrize('node, edit, expected', [
+    ('valve_driver', ('    actuators: [flexor, extensor]   # order of /pressure_commands\n', ''),
+     "parameter 'actuators' is not set"),
+    ('valve_driver', ('    actuators: [flexor, extensor]', '    actuators: [flexor, flexor]'),
+     "parameter 'actuators' = ['flexor', 'flexor'] names ['flexor'] more than once"),
+    ('valve_driver', ('    layout.full_scale_mpa: 0.2', '    layout.full_scale_mpa: 0.1'),
+     "parameter 'p_max' = 0.2 exceeds 'layout.full_scale_mpa' = 0.1"),
+    ('valve_driver', ('    layout.byte_order: little', '    layout.byte_order: middle'),
+     "parameter 'layout.byte_order' = 'middle': byte_order must be one of"),
+    ('valve_driver', ('    layout.channels_per_frame: 4', '    layout.channels_per_frame: 9'),
+     "parameter 'layout.channels_per_frame' = 9 is outside its range [1, 4]"),
+    ('plant_sim', ('    feedback_rate_hz: 100.0', '    feedback_rate_hz: 100.0\n'
+                                                  '    layout.byte_order: middle'),
+     "parameter 'layout.byte_order' = 'middle': byte_order must be one of"),
+])
+def test_a_configuration_the_node_cannot_use_ends_it_with_one_line(
+        colcon_install, env, tmp_path, node, edit, expected):
+    """With autostart the lifecycle layer no longer swallows a configure failure."""
+    text = open(config_path('one_dof')).read()
+    assert edit[0] in text, f'{edit[0]!r} is not in one_dof.yaml'
+    path = tmp_path / 'edited.yaml'
+    path.write_text(text.replace(edit[0], edit[1], 1))
+    proc = _start(colcon_install, env, node, path)
+    out, took = _one_line_exit(proc)
+    assert proc.returncode == 2, out
+    assert 'Traceback' not in out, out
+    lines = [line for line in out.splitlines() if line.strip()]
+    assert len(lines) == 1 and 'configuration error' in lines[0] and expected in lines[0], out
+
+
+def _loaded(pid, library):
+    """Return whether process ``pid`` has mapped a shared object whose path has ``library``."""
+    try:
+        with open(f'/proc/{pid}/maps') as maps:
+            return any(library in line for line in maps)
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize('phase', ['numpy', '_rclpy_pybind11', 'rcl_lifecycle'])
+def test_a_sigint_during_start_up_ends_the_process_cleanly(colcon_install, env, phase):
+    """
+    A SIGINT while the modules import (or the node is built): exit 0, no traceback.
+
+    The signal goes out once the process has loaded ``phase`` (numpy: early in the imports;
+    rclpy's extension: later; rcl_lifecycle: the node is being built), read from its memory
+    map, so the phase does not depend on how fast this machine is.
+    """
+    proc = _start(colcon_install, env, 'valve_driver', config_path('one_dof'))
+    assert wait_until(lambda: _loaded(proc.pid, phase) or proc.poll() is not None, 30.0,
+                      period=0.001)
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=20.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        raise AssertionError(f'still running 20 s after SIGINT:\n{out}')
+    assert proc.returncode == 0, out
+    assert 'Traceback' not in out and 'KeyboardInterrupt' not in out, out

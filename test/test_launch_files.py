@@ -70,6 +70,9 @@ def _override_keys(dict_node, assignments):
 def declared_parameters(executable):
     """Parameter names a node's module declares: literal names and the shared tables it uses."""
     module = executables()[executable].split(':')[0]
+    if module == 'agonist_ros.nodes.entry':
+        from agonist_ros.nodes.entry import NODE_MODULES
+        module = NODE_MODULES[executable]
     source = (REPO / pathlib.Path(*module.split('.'))).with_suffix('.py').read_text()
     names = set()
     for call in ast.walk(ast.parse(source)):

@@ -77,6 +77,11 @@ valve_driver:
     command_timeout: 0.1            # s without a valid /pressure_commands -> safe pressure
     reject_stale_commands: true     # refuse a command published >= command_timeout ago
     rate_hz: 100.0                  # setpoints resent at this rate (a command goes out at once)
+    feedback_timeout: 0.2           # s: older regulator feedback is NaN on /pressure_states;
+                                    #   while commanding WARN, after 5x ERROR
+    feedback_tolerance: 0.01        # MPa: feedback above p_max + this is counted and WARNed
+    stop_latch_file: ''             # '' = $ROS_HOME/agonist_ros/valve_driver.stop_latch: a
+                                    #   ~/stop survives a crash and a restart until ~/reset
 
 sensor_bridge:
   ros__parameters:
@@ -281,3 +286,4 @@ plant_sim:
     real_time_factor: 1.0           # simulated s per wall s
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
+    device_timeout: 0.25            # s without a command frame -> the boards vent (0 = hold)

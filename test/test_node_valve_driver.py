@@ -387,17 +387,34 @@ def test_a_command_delivered_late_cannot_end_a_watchdog_vent(rig, reject):
 
 
 def test_stop_vents_within_one_cycle_and_holds_until_reset(rig, capfd):
+    """
+    ~/stop: the vent frames go out before the answer, within a cycle (+ 50 ms) of the request.
+
+    A round whose vent is late while this process stalled (the driver runs in it) is void and
+    repeated: the bound is the driver's, not the machine's.
+    """
     r = rig()
     values = [0.12] * N
-    with Commander(r.send, values):
-        assert r.wait_for(values)
-        t_req = time.monotonic()
-        response = r.graph.call(r.stop, Trigger.Request())
-        t_resp = time.monotonic()
-        assert response.success and 'latched until ~/reset' in response.message
-        t_vent = wait_until(lambda: r.recorder.first_vent_after(t_req), 1.0)
-        assert t_vent is not None and t_vent <= t_resp, 'not vented before the answer'
-        assert t_vent - t_req <= 0.01 + 0.05, f'vent {t_vent - t_req:.3f} s after the request'
+    notes = []
+    with Commander(r.send, values), StallProbe() as probe:
+        for _ in range(5):
+            assert r.wait_for(values)
+            t_req = time.monotonic()
+            response = r.graph.call(r.stop, Trigger.Request())
+            t_resp = time.monotonic()
+            assert response.success and 'latched until ~/reset' in response.message
+            t_vent = wait_until(lambda: r.recorder.first_vent_after(t_req), 1.0)
+            assert t_vent is not None and t_vent <= t_resp, 'not vented before the answer'
+            stall = probe.max_stall(t_req, t_vent)
+            if t_vent - t_req > 0.01 + 0.05 and stall >= 0.02:
+                notes.append(f'vent {t_vent - t_req:.3f} s after, stall {stall:.3f} s')
+                assert r.graph.call(r.reset, Trigger.Request()).success
+                continue
+            assert t_vent - t_req <= 0.01 + 0.05, \
+                f'vent {t_vent - t_req:.3f} s after the request (longest stall {stall:.3f} s)'
+            break
+        else:
+            raise AssertionError(f'every round void: {notes}')
         time.sleep(0.3)   # commands keep coming: the latch must hold
         held = r.recorder.snapshot(t_vent)
         assert len(held) >= 10, f'only {len(held)} frames in 0.3 s'
@@ -409,7 +426,7 @@ def test_stop_vents_within_one_cycle_and_holds_until_reset(rig, capfd):
         response = r.graph.call(r.reset, Trigger.Request())
         assert response.success and 'released' in response.message
         assert r.wait_for(values)   # commands take effect again after ~/reset
-    assert r.diag_where(lambda s: values_of(s)['stops'] == '1')
+    assert r.diag_where(lambda s: values_of(s)['stops'] == str(len(notes) + 1))
 
 
 def test_the_stop_latch_is_kept_in_its_file_and_honoured_by_a_new_driver(rig, context):

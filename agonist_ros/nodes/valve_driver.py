@@ -89,6 +89,8 @@ class ValveDriverNode(Node):
             self._autostarting = True
             result = self.trigger_configure()
             self._autostarting = False
+            if self._config_error is None and result != TransitionCallbackReturn.SUCCESS:
+                self._config_error = f'configure returned {result.name}'
             if self._config_error is not None:
                 error = self._config_error
                 self.destroy_node()
@@ -163,10 +165,17 @@ class ValveDriverNode(Node):
             if not self._autostarting:   # with autostart the constructor says it, once
                 self.get_logger().error(f'configure failed: {exc}')
             return TransitionCallbackReturn.FAILURE
-        output = ValveBus(bus['layout'], len(config.actuators), bus['interface'],
-                          bus['channel'], bitrate=bus['bitrate'], bus_kwargs=bus['bus_kwargs'],
-                          clock=self._now, feedback_limit=config.feedback_limit)
-        core = ValveDriverCore(config, self._latch)
+        try:
+            output = ValveBus(bus['layout'], len(config.actuators), bus['interface'],
+                              bus['channel'], bitrate=bus['bitrate'],
+                              bus_kwargs=bus['bus_kwargs'], clock=self._now,
+                              feedback_limit=config.feedback_limit)
+            core = ValveDriverCore(config, self._latch)
+        except ValueError as exc:   # a combination the checks above did not catch
+            self._config_error = f'{type(exc).__name__}: {exc}'
+            if not self._autostarting:
+                self.get_logger().error(f'configure failed: {self._config_error}')
+            return TransitionCallbackReturn.FAILURE
         try:
             output.open()
         except ValveBusError as exc:

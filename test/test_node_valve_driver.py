@@ -177,32 +177,47 @@ def test_resends_only_when_commands_do_not_feed_the_regulators(rig):
     Commands faster than rate_hz: one frame set per command; then resends at rate_hz.
 
     /pressure_states keeps coming at rate_hz either way (while commands arrive, from the
-    command callback once per period; after them, from the timer).
+    command callback once per period; after them, from the timer). A round in which this
+    process (the driver's) stalled for 30 ms or more is void: the timer cannot be on time
+    then.
     """
     period = 0.05
     r = rig(**{'rate_hz': 1.0 / period, 'command_timeout': 5.0})
     values = [0.1] * N
-    t0 = time.monotonic()
-    states_before = len(r.states)
-    for _ in range(200):                       # 200 Hz for about 1 s
-        r.send(values)
-        time.sleep(0.005)
-    t1 = time.monotonic()
-    states_during = len(r.states) - states_before
-    assert r.wait_for(values)
-    time.sleep(0.6)                            # no commands: the timer alone
-    t2 = time.monotonic()
-    frames = [t for t, k, v in r.recorder.snapshot(t0) if k == 0]
-    during = [t for t in frames if t < t1 + 0.01]
-    # 200 commands, plus a resend wherever this thread paused for 1.5 periods (a few at most
-    # on a loaded machine); an unconditional resend would add one per period (20 here).
-    assert len(during) <= 205, len(during)
-    after = [t for t in frames if t1 + 0.1 <= t < t2]
-    gaps = [b - a for a, b in zip(after, after[1:])]
-    assert 8 <= len(after) <= 12, after        # 0.5 s at 20 Hz
-    assert max(gaps) < period + 0.03, gaps     # then a frame set every period
-    rate = states_during / (t1 - t0)
-    assert 0.7 / period <= rate <= 1.3 / period, (states_during, t1 - t0)
+    notes = []
+    with StallProbe() as probe:
+        for _ in range(4):
+            t0 = time.monotonic()
+            states_before = len(r.states)
+            for _ in range(200):                       # 200 Hz for about 1 s
+                r.send(values)
+                time.sleep(0.005)
+            t1 = time.monotonic()
+            states_during = len(r.states) - states_before
+            assert r.wait_for(values)
+            time.sleep(0.6)                            # no commands: the timer alone
+            t2 = time.monotonic()
+            stall = probe.max_stall(t0, t2)
+            frames = [t for t, k, v in r.recorder.snapshot(t0) if k == 0 and t < t2]
+            during = [t for t in frames if t < t1 + 0.01]
+            after = [t for t in frames if t1 + 0.1 <= t < t2]
+            gaps = [b - a for a, b in zip(after, after[1:])]
+            rate = states_during / (t1 - t0)
+            on_time = (8 <= len(after) <= 12 and max(gaps) < period + 0.03
+                       and 0.7 / period <= rate <= 1.3 / period)
+            if not on_time and stall >= 0.03:
+                notes.append(f'{len(after)} resends, gaps up to {max(gaps, default=0):.3f} s, '
+                             f'states {rate:.1f}/s during a {stall:.3f} s stall: void')
+                continue
+            # 200 commands, plus a resend wherever this thread paused for 1.5 periods (a few
+            # at most on a loaded machine); an unconditional resend would add 20 here.
+            assert len(during) <= 205, len(during)
+            assert 8 <= len(after) <= 12, (after, stall)   # 0.5 s at 20 Hz
+            assert max(gaps) < period + 0.03, (gaps, stall)   # a frame set every period
+            assert 0.7 / period <= rate <= 1.3 / period, (states_during, t1 - t0, stall)
+            break
+        else:
+            raise AssertionError(f'every round void: {notes}')
 
 
 def test_commands_at_rate_hz_are_not_doubled_by_resends(rig):

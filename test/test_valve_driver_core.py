@@ -215,8 +215,8 @@ def test_the_stop_latch_survives_a_restart_until_reset(tmp_path):
     first = Driver(latch)
     first.activate()
     first.command(1.0, [0.1] * 3)
-    values, problem = first.core.stop(1.0, 'stop requested on ~/stop')
-    assert values == (0.0,) * 3 and problem == ''
+    assert first.core.stop(1.0, 'stop requested on ~/stop') == (0.0,) * 3
+    assert first.core.keep_latch() == ''
     # kill -9: nothing more of `first` runs; a new process builds a new core
     second = Driver(LatchFile(latch.path))
     assert second.core.gate.state is GateState.STOPPED
@@ -241,8 +241,8 @@ def test_a_latch_file_that_cannot_be_read_still_latches(tmp_path):
 def test_a_latch_that_cannot_be_written_is_reported(tmp_path):
     (tmp_path / 'file').write_text('')
     d = Driver(LatchFile(str(tmp_path / 'file' / 'latch')))   # a directory that is a file
-    _, problem = d.core.stop(0.0, 'stop')
-    assert 'cannot write' in problem
+    d.core.stop(0.0, 'stop')
+    assert 'cannot write' in d.core.keep_latch()
     assert d.core.gate.state is GateState.STOPPED   # latched in this process all the same
 
 

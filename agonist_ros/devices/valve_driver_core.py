@@ -241,6 +241,7 @@ class ValveDriverCore:
         self._seen = {'over': 0, 'foreign': 0, 'receive': 0}
         self._since = {'over': -math.inf, 'foreign': -math.inf, 'receive': -math.inf}
         self._latch_note = ''
+        self._stop_reason = ''
         reason = latch.load() if latch is not None else None
         if reason is not None:
             self.gate.stop(reason)
@@ -426,16 +427,23 @@ class ValveDriverCore:
                       'period, the bus reopened with backoff')
 
     # -- stop latch --------------------------------------------------------------------------
-    def stop(self, now: float, reason: str) -> Tuple[Tuple[float, ...], str]:
+    def stop(self, now: float, reason: str) -> Tuple[float, ...]:
         """
-        Latch the safe output until :meth:`reset` (and across a restart, in the latch file).
+        Latch the safe output until :meth:`reset`; return it, to be sent at once.
 
-        Returns the safe output to send at once and '' or why the latch could not be saved.
+        Then :meth:`keep_latch` writes the latch file (after the vent: a file system may take
+        milliseconds to sync).
         """
         self.gate.stop(reason)
-        problem = self._latch.save(reason) if self._latch is not None else ''
-        self._latch_note = problem or ''
-        return self._safe, problem or ''
+        self._stop_reason = reason
+        return self._safe
+
+    def keep_latch(self) -> str:
+        """Write the stop latch to the latch file; return '' or why it could not be written."""
+        if self._latch is None or self.gate.state is not GateState.STOPPED:
+            return ''
+        self._latch_note = self._latch.save(self._stop_reason) or ''
+        return self._latch_note
 
     def reset(self, now: float) -> Tuple[str, str]:
         """Release the latch; return the state before and '' or why the file stays."""

@@ -380,8 +380,8 @@ class ValveDriverNode(Node):
                 'they stay at the safe pressure when configured, until ~/reset)')
         else:
             now = self._now()
-            values, problem = core.stop(now, reason)
-            ok = self._send(now, values)
+            ok = self._send(now, core.stop(now, reason))   # the vent first, then the file
+            values, problem = core.safe_values, core.keep_latch()
             safe = core.config.safe_pressure
             response.success = ok
             response.message = (

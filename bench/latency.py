@@ -165,7 +165,7 @@ def _record(group: str, port: int, poll: float, conn) -> None:
     """
     Read the bench bus in a process of its own: keep every 0x200 frame (stamp, payload).
 
-    python-can's receive filter passes frame 0x200 only (in this process's reading thread).
+    Every frame on the bench's group is read (in this process); only 0x200 is kept.
 
     Answers ``'get'`` on ``conn`` with every frame so far and stops on anything else. With
     ``poll`` > 0 it reads whatever arrived every ``poll`` seconds (a frame's time is the
@@ -173,10 +173,10 @@ def _record(group: str, port: int, poll: float, conn) -> None:
     """
     bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
                   receive_own_messages=False)
-    # Only frame 0x200 is timed; python-can drops the others as it reads them (the hand's
-    # nodes send 7 frames per packet, the floor 1). Every frame's time is the kernel's stamp,
-    # so when this process reads them does not enter the latency.
-    bus.set_filters([{'can_id': COMMAND_ID, 'can_mask': 0x1FFFFFFF}])
+    # Only frame 0x200 is timed; keep() drops the others (the hand's nodes send 7 frames per
+    # packet, the floor 1). Every frame's time is the kernel's stamp, so when this process
+    # reads them does not enter the latency. No python-can filter: with one, recv(0.0)
+    # returns None at the first frame it drops, and drain() would fall behind the queue.
     frames: List[Tuple[float, bytes]] = []
     lock = threading.Lock()
     running = threading.Event()

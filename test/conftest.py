@@ -61,6 +61,20 @@ def installed_env(colcon_install):
     return env
 
 
+@pytest.fixture(scope='session')
+def atc3dg_standin(tmp_path_factory):
+    """
+    Path of the ATC3DG stand-in, compiled once per run with the system C compiler.
+
+    Skips (with the reason) the tests that need it when this machine has no C compiler.
+    """
+    from agonist_ros.sim.tracker_standin import build_standin, CompilerMissing
+    try:
+        return build_standin(tmp_path_factory.mktemp('atc3dg'))
+    except CompilerMissing as exc:
+        pytest.skip(f'the ATC3DG stand-in cannot be built: {exc}')
+
+
 def pytest_sessionfinish(session, exitstatus):
     """Remove this run's ROS_HOME (logs, stop latches)."""
     shutil.rmtree(os.environ['ROS_HOME'], ignore_errors=True)

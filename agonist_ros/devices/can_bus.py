@@ -50,8 +50,31 @@ SENT_RECORD = 4096
 LOOPBACK_INTERFACES = frozenset({'udp_multicast'})
 
 
+def set_receive_filter(bus: can.BusABC, ids) -> str:
+    """
+    Let ``bus`` deliver only the arbitration IDs ``ids`` (either ID type); return where.
+
+    python-can's ``set_filters`` with exact IDs: on ``socketcan`` python-can puts them into
+    the kernel (``CAN_RAW_FILTER``), elsewhere the receiving thread drops the other frames.
+    The result goes into diagnostics (``receive_filter``).
+    """
+    ids = sorted(set(ids))
+    bus.set_filters([{'can_id': i, 'can_mask': 0x1FFFFFFF} for i in ids] or None)
+    kernel = type(bus).__name__ == 'SocketcanBus'
+    return f'{"kernel (CAN_RAW_FILTER)" if kernel else "receive thread"}: {len(ids)} IDs'
+
+
 class ValveBusError(RuntimeError):
     """The CAN bus could not be opened (the message names interface, channel and cause)."""
+
+
+class DeviceConfigError(ValveBusError):
+    """
+    The devices answered but refused their configuration (e.g. a CANopen SDO abort).
+
+    Unlike a bus that cannot be opened (retried until it appears), this is a configuration
+    error: the valve driver ends with it at start.
+    """
 
 
 class BusHealth(enum.Enum):
@@ -128,7 +151,11 @@ class ValveOutput(abc.ABC):
 
     @abc.abstractmethod
     def open(self) -> None:  # noqa: A003
-        """Open the output; raise :class:`ValveBusError` (health ERROR) if it cannot."""
+        """
+        Open the output; raise :class:`ValveBusError` (health ERROR) if it cannot.
+
+        :class:`DeviceConfigError` when the devices refuse their configuration.
+        """
 
     @abc.abstractmethod
     def close(self) -> None:
@@ -141,7 +168,10 @@ class ValveOutput(abc.ABC):
 
         Raises ``ValueError`` for values the output cannot encode (the safety gate clamps
         first). A failed send marks the output down (health ERROR, reason in
-        :meth:`status`); a send that goes out while down brings it back up.
+        :meth:`status`); a receive error never does. While down, a send either tries and,
+        when it goes out, brings the output back up (the raw bus), or is refused until
+        :meth:`maybe_reconnect` has restored the devices (canopen: modules that lost the
+        driver must be configured again).
         """
 
     @property
@@ -295,8 +325,7 @@ class ValveBus(ValveOutput):
         self._interval = self.backoff_initial
         self._fb_pressures = np.full(self.n_channels, np.nan)
         self._fb_stamps = np.full(self.n_channels, np.nan)
-        where = 'kernel (CAN_RAW_FILTER)' if interface == 'socketcan' else 'receive thread'
-        self._receive_filter = f'{where}: feedback + command IDs'
+        self._receive_filter = ''
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> None:  # noqa: A003
@@ -352,11 +381,10 @@ class ValveBus(ValveOutput):
             why = f' ({type(cause).__name__}: {cause})' if cause is not None else ''
             raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
                                 f'{self.channel!r}: {type(exc).__name__}: {exc}{why}') from exc
-        ids = sorted(self._feedback_ids | self._command_ids)
         try:
             # Exact IDs, standard and extended alike: a wrong ID type still reaches the
-            # decoder and is counted. On socketcan python-can puts them into the kernel.
-            bus.set_filters([{'can_id': i, 'can_mask': 0x1FFFFFFF} for i in ids])
+            # decoder and is counted.
+            receive_filter = set_receive_filter(bus, self._feedback_ids | self._command_ids)
         except (can.CanError, OSError, ValueError) as exc:
             bus.shutdown()
             raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
@@ -365,6 +393,7 @@ class ValveBus(ValveOutput):
             self._generation += 1
             generation = self._generation
             self._sent.clear()
+            self._receive_filter = receive_filter
         wake = threading.Event()
         try:
             notifier = can.Notifier(bus, [_Listener(self, generation, wake)],

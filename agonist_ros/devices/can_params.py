@@ -77,7 +77,7 @@ def layout_from_parameters(values: Mapping[str, Any],
     An error names the parameter and its value, then RawLayout's rule.
     """
     given = {key[len('layout.'):]: value for key, value in values.items()
-             if key.startswith('layout.')}
+             if key.startswith('layout.') and key[len('layout.'):] in _LAYOUT}
     given['channel_map'] = given.get('channel_map') or []
     try:
         layout = RawLayout.from_dict(given)

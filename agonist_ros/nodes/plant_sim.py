@@ -6,15 +6,24 @@ It speaks the real wire protocols, so the real valve_driver and sensor_bridge ru
 * the pressure regulators: a :class:`~agonist_ros.sim.emulators.RegulatorEmulator` on the
   CAN bus (``can.interface`` / ``can.channel`` / ``can.port``, raw layout ``layout.*``)
   decodes the setpoint frames; the setpoints drive the plant; feedback frames with the
-  actual muscle pressures go back at ``feedback_rate_hz``; a board that hears no command
-  frame for ``device_timeout`` vents its channels (docs/can_protocol.md), logged as a
-  warning and counted in diagnostics;
+  actual muscle pressures go back at ``feedback_rate_hz``, and a board that hears no
+  command frame for ``device_timeout`` vents its channels (docs/can_protocol.md), logged as
+  a warning and counted in diagnostics. With ``layout.protocol: canopen``
+  the regulators sit behind emulated CiA 401 modules instead
+  (:class:`~agonist_ros.sim.canopen_device.CanopenRegulatorEmulator`, the ``canopen.*``
+  block): RPDO setpoints, TPDO feedback every ``canopen.feedback_period``, and the modules
+  vent by themselves when the valve driver's heartbeat stops;
 * the musculoskeletal plant (:class:`~agonist_ros.sim.plant.Plant`) integrated in a
   dedicated thread, locked to the wall clock times ``real_time_factor`` in chunks of
   ``step`` seconds;
-* the joint sensor: the :class:`~agonist_ros.sim.sensor.SensorModel` (rate ``glove.rate_hz``,
-  noise, latency, quantisation) read out and sent as the UDP glove stream
-  (docs/sensor_stream.md) to ``glove.host:glove.port``, channel k = joint k, in rad.
+* the joint sensor: the :class:`~agonist_ros.sim.sensor.SensorModel` (rate, noise, latency,
+  quantisation) read out and sent as ``sensor.output`` says (:data:`SENSOR_OUTPUTS`):
+  ``glove_stream``, the UDP glove stream (docs/sensor_stream.md) to ``glove.host:glove.port``
+  at ``glove.rate_hz``, channel k = joint k, in rad; or ``atc3dg``, the two sensors' poses of
+  every joint (mounting rotations ``tracker.<joint>.*_mounting``, orientation noise of
+  ``sensor.noise_std`` on the angle) at ``tracker.rate_hz`` to the ATC3DG stand-in at
+  ``tracker.host:tracker.port`` (:mod:`agonist_ros.sim.tracker_standin`), which
+  sensor_bridge's ``atc3dg`` backend loads.
 
 The ``can.*`` and ``layout.*`` parameters are declared from the same tables as valve_driver's
 (:mod:`agonist_ros.devices.can_params`).
@@ -40,6 +49,8 @@ from typing import Dict, List
 from agonist_ros.core.params import ParamSpec
 from agonist_ros.devices import can_params
 from agonist_ros.nodes import common
+from agonist_ros.nodes.canopen_params import canopen_layout, declare_protocol
+from agonist_ros.sim import tracker_standin
 from agonist_ros.sim.emulators import GloveEmulator, RegulatorEmulator
 from agonist_ros.sim.parameters import GLOVE, SimParameters, TRACKER
 from agonist_ros.sim.plant import Plant
@@ -86,12 +97,48 @@ TOPOLOGY = (
 DEVICES = (
     ParamSpec('feedback_rate_hz', 100.0, 'Rate of the pressure feedback frames, Hz (0: none)',
               0.0, 2000.0),
-    ParamSpec('device_timeout', 0.25, 'Each regulator board (one command frame ID) vents its '
-              'channels when no command frame came on its ID for this long, s '
+    ParamSpec('device_timeout', 0.25, 'raw layout: each regulator board (one command frame '
+              'ID) vents its channels when no command frame came on its ID for this long, s '
               '(docs/can_protocol.md; 0 = hold the last setpoint)', 0.0, 10.0),
-    ParamSpec('glove.host', '127.0.0.1', 'Where sensor_bridge listens for the glove stream'),
-    ParamSpec('glove.port', 50000, 'UDP port of the sensor_bridge glove stream', 1, 65535),
 )
+
+
+def _glove_output(node: Node, data, noise: float, seed: int):
+    """Declare the glove stream to ``glove.host:glove.port`` (docs/sensor_stream.md)."""
+    d = common.declare
+    target = (d(node, 'glove.host', '127.0.0.1', 'Where sensor_bridge listens for the glove '
+                'stream', read_only=True),
+              d(node, 'glove.port', 50000, 'UDP port of the sensor_bridge glove stream', 1,
+                65535, read_only=True))
+    rate = d(node, 'glove.rate_hz', data.rate_hz, 'Sample rate of the simulated glove, Hz', 1.0,
+             5000.0, read_only=True)
+    n = len(node.plant.joints)
+    return rate, lambda: GloveEmulator(*target, n), f'glove stream to {target[0]}:{target[1]}'
+
+
+def _tracker_output(node: Node, data, noise: float, seed: int):
+    """Declare the sensor poses of every joint to the ATC3DG stand-in (``tracker.*``)."""
+    d = common.declare
+    values = {}
+    for name, default, description, lo, hi in tracker_standin.SIM_PARAMETERS:
+        values[f'tracker.{name}'] = d(node, f'tracker.{name}', default, description, lo, hi,
+                                      read_only=True)
+    joints = node.plant.joints
+    for k, joint in enumerate(joints):
+        for name, default, description in tracker_standin.SIM_JOINT_PARAMETERS:
+            key = f'tracker.{joint}.{name}'
+            values[key] = d(node, key, default(k), description.format(joint=joint),
+                            0 if name in ('proximal', 'distal') else None,
+                            tracker_standin.MAX_SENSORS - 1
+                            if name in ('proximal', 'distal') else None, read_only=True)
+    where = f'tracker poses to the ATC3DG stand-in at {values["tracker.host"]}:' \
+        f'{values["tracker.port"]}'
+    return values['tracker.rate_hz'], lambda: tracker_standin.emulator_from_parameters(
+        values, joints, noise, seed + 2), where
+
+
+#: ``sensor.output`` -> declare(node, sensor data, noise, seed) -> (rate, open(), where)
+SENSOR_OUTPUTS = {'glove_stream': _glove_output, 'atc3dg': _tracker_output}
 
 
 class PlantSimNode(Node):
@@ -126,7 +173,7 @@ class PlantSimNode(Node):
         self.get_logger().info(
             f'{self._config}: {len(self.plant.joints)} joints, {len(self.plant.actuators)} '
             f'actuators; regulators on {self._bus_args["interface"]}:'
-            f'{self._bus_args["channel"]}; glove stream to {self._glove_target} at '
+            f'{self._bus_args["channel"]}; {self._sensor_target} at '
             f'{self.sensor.rate_hz:g} Hz; x{self._rtf:g} real time, step {self._step * 1e3:g} ms')
 
     # -- parameters ------------------------------------------------------------------------
@@ -166,18 +213,29 @@ class PlantSimNode(Node):
                           **bus['bus_kwargs']}
         self._layout = can_params.layout_from_parameters(p, len(self.plant.actuators))
         n = len(self.plant.joints)
+        self._protocol = declare_protocol(self)
+        self._canopen = canopen_layout(self) if self._protocol == 'canopen' else None
         data = TRACKER if n == 1 else GLOVE
-        self._glove_target = (p['glove.host'], p['glove.port'])
-        self.sensor = SensorModel(
-            n, d(self, 'glove.rate_hz', data.rate_hz, 'Sample rate of the simulated sensor, '
-                 'Hz', 1.0, 5000.0, read_only=True),
-            d(self, 'sensor.noise_std', data.noise_std, 'Sensor noise, rad RMS', 0.0, 0.5,
-              read_only=True),
-            d(self, 'sensor.latency', data.latency, 'Sensor latency, s', 0.0, 1.0,
-              read_only=True),
-            d(self, 'sensor.quantisation', data.quantisation, 'Sensor resolution, rad',
-              0.0, 0.1, read_only=True),
-            seed=p['seed'] + 1)
+        noise = d(self, 'sensor.noise_std', data.noise_std, 'Sensor noise, rad RMS', 0.0, 0.5,
+                  read_only=True)
+        latency = d(self, 'sensor.latency', data.latency, 'Sensor latency, s', 0.0, 1.0,
+                    read_only=True)
+        quantisation = d(self, 'sensor.quantisation', data.quantisation, 'Sensor resolution, '
+                         'rad (glove_stream)', 0.0, 0.1, read_only=True)
+        output = d(self, 'sensor.output', 'glove_stream', 'Where the simulated sensor reports: '
+                   + ' | '.join(SENSOR_OUTPUTS), read_only=True,
+                   constraints='one of: ' + ', '.join(SENSOR_OUTPUTS))
+        if output not in SENSOR_OUTPUTS:
+            raise common.ConfigError(f"parameter 'sensor.output' = {output!r} is not one of "
+                                     f'{list(SENSOR_OUTPUTS)}')
+        rate, self._open_sensor_output, self._sensor_target = SENSOR_OUTPUTS[output](
+            self, data, noise, p['seed'])
+        on_angles = output == 'glove_stream'   # the tracker adds its noise per sensor
+        self.sensor = SensorModel(n, rate, noise if on_angles else 0.0, latency,
+                                  quantisation if on_angles else 0.0, seed=p['seed'] + 1)
+        if self._canopen is not None:   # the modules' TPDO event timer sets the rate
+            self._feedback_period = (self._canopen.feedback_period if self._canopen.feedback
+                                     else math.inf)
 
     def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
         """Check live sets; answer success for names this node does not own."""
@@ -198,29 +256,34 @@ class PlantSimNode(Node):
     # -- devices ---------------------------------------------------------------------------
     def _open_devices(self) -> None:
         try:
-            self.regulators = RegulatorEmulator(self._bus_args, self._layout,
-                                                len(self.plant.actuators),
-                                                device_timeout=self._device_timeout)
+            if self._canopen is not None:   # (the raw layout does not load canopen)
+                from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator
+                self.regulators = CanopenRegulatorEmulator(self._bus_args, self._canopen,
+                                                           len(self.plant.actuators))
+            else:
+                self.regulators = RegulatorEmulator(self._bus_args, self._layout,
+                                                    len(self.plant.actuators),
+                                                    device_timeout=self._device_timeout)
         except (can.CanError, OSError, ValueError) as exc:
             raise common.ConfigError(
                 f"cannot open the CAN bus of parameters 'can.interface' = "
                 f"{self._bus_args['interface']!r}, 'can.channel' = {self._bus_args['channel']!r}"
                 f': {type(exc).__name__}: {exc}') from exc
         try:
-            self.glove = GloveEmulator(*self._glove_target, len(self.plant.joints))
+            self.sensor_output = self._open_sensor_output()
         except (OSError, ValueError):
             self.regulators.close()
             raise
 
     def close(self) -> None:
-        """Stop the integration thread and close the bus and the glove socket (idempotent)."""
+        """Stop the integration thread and close the bus and the sensor socket (idempotent)."""
         if self._stop.is_set():
             return
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
         self.regulators.close()
-        self.glove.close()
+        self.sensor_output.close()
 
     def destroy_node(self):
         """Close the devices, then destroy the node."""
@@ -253,7 +316,7 @@ class PlantSimNode(Node):
                 target = sim0
             self._max_lag = max(self._max_lag, lag)
             commanded, _ = self.regulators.commanded()
-            if self._device_timeout > 0.0:
+            if self._device_timeout > 0.0 and self._canopen is None:
                 timeouts, vented = self._report_timeouts(timeouts, vented)
             try:
                 plant.set_commands(commanded)
@@ -301,15 +364,19 @@ class PlantSimNode(Node):
 
     def _send_glove(self, angles: np.ndarray, stamp: float) -> None:
         try:
-            self.glove.send_angles(angles, device_time=stamp)
+            self.sensor_output.send_angles(angles, device_time=stamp)
             self._counts['glove_packets'] += 1
         except (OSError, ValueError) as exc:
-            self._error('glove_errors', f'glove send failed: {exc}')
+            self._error('glove_errors', f'sensor send failed: {exc}')
 
     def _send_feedback(self) -> None:
-        if self._layout.feedback_base_id is None:
-            return
         try:
+            if self._canopen is not None:
+                self._counts['feedback_frames'] += self.regulators.send_feedback(
+                    self.plant.pressures)
+                return
+            if self._layout.feedback_base_id is None:
+                return
             self.regulators.send_feedback(self.plant.pressures)
             self._counts['feedback_frames'] += self.regulators.codec.n_frames
         except (can.CanError, OSError, ValueError) as exc:
@@ -345,7 +412,7 @@ class PlantSimNode(Node):
         if c['glove_errors'] or c['feedback_errors'] or c['command_errors']:
             warnings.append(last_error)
         reg = self.regulators.stats()
-        if reg['boards_vented']:
+        if reg.get('boards_vented'):
             warnings.append(f"{reg['boards_vented']} regulator board(s) vented: no command "
                             f'frame for device_timeout {self._device_timeout} s')
         if new_overruns:
@@ -360,10 +427,15 @@ class PlantSimNode(Node):
                  ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
                  ('foreign_frames', reg['foreign']),
                  ('receive_filter', reg['receive_filter']),
-                 ('receive_errors', reg['receive_errors']),
-                 ('device_timeout', self._device_timeout),
-                 ('device_timeouts', reg['device_timeouts']),
-                 ('boards_vented', reg['boards_vented'])] + list(c.items())
+                 ('protocol', self._protocol)] + list(c.items())
+        if 'nmt' in reg:   # canopen: the emulated modules' side
+            pairs += [(f'module.{n}.nmt', state) for n, state in reg['nmt'].items()]
+            pairs += [('vent_events', reg['vent_events']), ('emcy_sent', reg['emcy_sent'])]
+        else:   # raw: the boards' device timeout
+            pairs += [('receive_errors', reg['receive_errors']),
+                      ('device_timeout', self._device_timeout),
+                      ('device_timeouts', reg['device_timeouts']),
+                      ('boards_vented', reg['boards_vented'])]
         self._pub_diag.publish(common.diagnostic_array(
             self, [common.status(self, level, message, pairs)]))
 
@@ -373,10 +445,13 @@ def main(args=None) -> int:
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
         'Parameters: config (one_dof | index_finger | squse_hand | YAML path; set by the '
         'shipped configs), seed, real_time_factor, step, max_lag, ground_truth_rate_hz, '
-        'initial_angles, can.{interface, channel, bitrate, port}, layout.*, '
-        'feedback_rate_hz, device_timeout (the boards vent after this long without a command '
-        'frame; default 0.25 s, 0 = hold), glove.{host, port, rate_hz}, '
-        'sensor.{noise_std, latency, quantisation}, sim.<field>.'),
+        'initial_angles, can.{interface, channel, bitrate, port}, layout.protocol (raw | '
+        'canopen), layout.*, canopen.*, feedback_rate_hz, device_timeout (raw: the boards '
+        'vent after this long without a command frame; default 0.25 s, 0 = hold), '
+        'sensor.{output, noise_std, latency, quantisation}, glove.{host, port, rate_hz} '
+        '(glove_stream), tracker.{' + ', '.join(p[0] for p in tracker_standin.SIM_PARAMETERS)
+        + '}, tracker.<joint>.{' + ', '.join(p[0] for p in tracker_standin.SIM_JOINT_PARAMETERS)
+        + '} (atc3dg), sim.<field>.'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('plant_sim', args)
     node = common.build_or_exit('plant_sim', PlantSimNode)

@@ -3,15 +3,20 @@ valve_driver: pressure commands -> CAN frames to the regulators (lifecycle node)
 
 A thin shell: :class:`~agonist_ros.devices.valve_driver_core.ValveDriverCore` decides what
 goes to the valves when (safety gate, watchdog, one stop latch kept in a file, resend
-schedule, what ``/pressure_states`` carries, diagnostics) and
-:class:`~agonist_ros.devices.can_bus.ValveBus` carries it (the ``raw`` layout of
-``docs/can_protocol.md``, feedback decoded in python-can's Notifier thread). This node
+schedule, what ``/pressure_states`` carries, diagnostics) and a
+:class:`~agonist_ros.devices.can_bus.ValveOutput` carries it:
+:class:`~agonist_ros.devices.can_bus.ValveBus` (the ``raw`` layout of ``docs/can_protocol.md``,
+feedback decoded in python-can's Notifier thread) or, with ``layout.protocol: canopen``,
+:class:`~agonist_ros.devices.canopen_valves.CanopenValveBus` (CiA 401 analogue-output modules
+configured by SDO at configure, NMT started and fed by RPDO at activate, their heartbeats and
+EMCY watched; the modules vent by themselves when this node's heartbeat stops). This node
 declares the parameters, wires the subscription, timers and services to core calls, sends
 what the core returns and publishes.
 
 Lifecycle: ``on_configure`` builds the core and opens the bus (a configuration it cannot use
 fails the transition, and with ``autostart`` ends the process with one line; a bus that
-cannot be opened does not: the driver reports ERROR and reopens it with backoff);
+cannot be opened does not: the driver reports ERROR and reopens it with backoff; canopen
+modules that refuse their configuration are a configuration error);
 ``/pressure_states``, ``~/applied_pressures`` and ``/diagnostics`` run from then on, also
 while inactive. ``on_activate`` subscribes ``/pressure_commands``; ``on_deactivate``,
 ``on_shutdown`` and process exit send the safe pressure (vent). With ``autostart`` (default)
@@ -33,11 +38,13 @@ from typing import Optional, Tuple
 
 from agonist_ros.core.params import ParamSpec
 from agonist_ros.devices import can_params
-from agonist_ros.devices.can_bus import BusHealth, ValveBus, ValveBusError, ValveOutput
+from agonist_ros.devices.can_bus import (
+    BusHealth, DeviceConfigError, ValveBus, ValveBusError, ValveOutput)
 from agonist_ros.devices.can_codec import DEFAULT_FULL_SCALE_MPA
 from agonist_ros.devices.valve_driver_core import (
     default_latch_path, DriverConfig, ERROR, LatchFile, ValveDriverCore, WARN)
 from agonist_ros.nodes import common
+from agonist_ros.nodes.canopen_params import canopen_layout, declare_protocol
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
@@ -49,8 +56,8 @@ _LEVEL = {'ok': common.OK, WARN: common.WARN, ERROR: common.ERROR}
 #: Every parameter of the node (``--help``, README), in declaration order.
 PARAMETERS = ('autostart', 'actuators', 'p_max', 'safe_pressure', 'command_timeout',
               'rate_hz', 'reject_stale_commands', 'feedback_timeout', 'feedback_tolerance',
-              'stop_latch_file') + tuple(
-    s.name for s in can_params.CAN_PARAMETERS + can_params.LAYOUT_PARAMETERS)
+              'stop_latch_file') + tuple(s.name for s in can_params.CAN_PARAMETERS) + (
+    'layout.protocol (raw | canopen)', 'layout.* (raw)', 'canopen.* (canopen)')
 
 
 class ValveDriverNode(Node):
@@ -119,6 +126,7 @@ class ValveDriverNode(Node):
                                  'long -> safe pressure, s', 0.001, 10.0, read_only=True)
         p['rate_hz'] = d(self, 'rate_hz', 100.0, 'Resend / watchdog / /pressure_states '
                          'rate, Hz', 1.0, 1000.0, read_only=True)
+        self._protocol = declare_protocol(self)
         p['reject_stale_commands'] = d(
             self, 'reject_stale_commands', True, 'Refuse a command published command_timeout '
             'or more before it reaches this node (its DDS source timestamp against the clock '
@@ -143,14 +151,25 @@ class ValveDriverNode(Node):
         p = self._params
         actuators = p['actuators']
         n = len(actuators) if actuators else None
-        layout = can_params.layout_from_parameters(p, n)
+        if self._protocol == 'canopen':
+            layout = canopen_layout(self)
+            gap = 1.5 / p['rate_hz']   # the longest gap between two sends while active
+            if layout.consumer_timeout <= gap + layout.heartbeat_period:
+                raise ValueError(
+                    f"parameter 'canopen.consumer_timeout' = {layout.consumer_timeout} s must "
+                    f'exceed 1.5 / rate_hz + canopen.heartbeat_period = '
+                    f'{gap + layout.heartbeat_period:.3g} s (the heartbeat goes out with the '
+                    'setpoints)')
+            feedback = layout.feedback
+        else:
+            layout = can_params.layout_from_parameters(p, n)
+            feedback = layout.feedback_base_id is not None
         bus = can_params.bus_arguments(p)
         config = DriverConfig(
             actuators=actuators, p_max=p['p_max'], safe_pressure=p['safe_pressure'],
             command_timeout=p['command_timeout'], rate_hz=p['rate_hz'],
             reject_stale_commands=p['reject_stale_commands'] and self._message_info,
-            feedback=layout.feedback_base_id is not None,
-            feedback_timeout=p['feedback_timeout'],
+            feedback=feedback, feedback_timeout=p['feedback_timeout'],
             feedback_tolerance=p['feedback_tolerance'], full_scale_mpa=layout.full_scale_mpa)
         return config, {'layout': layout, **bus}
 
@@ -166,10 +185,18 @@ class ValveDriverNode(Node):
                 self.get_logger().error(f'configure failed: {exc}')
             return TransitionCallbackReturn.FAILURE
         try:
-            output = ValveBus(bus['layout'], len(config.actuators), bus['interface'],
-                              bus['channel'], bitrate=bus['bitrate'],
-                              bus_kwargs=bus['bus_kwargs'], clock=self._now,
-                              feedback_limit=config.feedback_limit)
+            if self._protocol == 'canopen':
+                # imported here: the raw layout does not load the canopen package
+                from agonist_ros.devices.canopen_valves import CanopenValveBus
+                output = CanopenValveBus(bus['layout'], len(config.actuators),
+                                         bus['interface'], bus['channel'],
+                                         bitrate=bus['bitrate'], bus_kwargs=bus['bus_kwargs'],
+                                         clock=self._now)
+            else:
+                output = ValveBus(bus['layout'], len(config.actuators), bus['interface'],
+                                  bus['channel'], bitrate=bus['bitrate'],
+                                  bus_kwargs=bus['bus_kwargs'], clock=self._now,
+                                  feedback_limit=config.feedback_limit)
             core = ValveDriverCore(config, self._latch)
         except ValueError as exc:   # a combination the checks above did not catch
             self._config_error = f'{type(exc).__name__}: {exc}'
@@ -178,6 +205,12 @@ class ValveDriverNode(Node):
             return TransitionCallbackReturn.FAILURE
         try:
             output.open()
+        except DeviceConfigError as exc:   # the devices refuse: a configuration error
+            output.close()
+            self._config_error = str(exc)
+            if not self._autostarting:
+                self.get_logger().error(f'configure failed: {exc}')
+            return TransitionCallbackReturn.FAILURE
         except ValveBusError as exc:
             core.output_down(str(exc))   # reported, and reopened with backoff
         self._core, self._output = core, output
@@ -212,6 +245,8 @@ class ValveDriverNode(Node):
                                              callback, common.COMMAND_QOS,
                                              event_callbacks=common.subscription_events())
         now = self._now()
+        if self._protocol == 'canopen':
+            self._output.activate()   # NMT start, this PC's first heartbeat
         self._send(now, self._core.activate(now))
         self._arm(reset=True)
         return super().on_activate(state)
@@ -220,6 +255,8 @@ class ValveDriverNode(Node):
         """Stop taking commands and vent (the reports keep coming)."""
         self._drop_subscription()
         self.vent('deactivated')
+        if self._protocol == 'canopen' and self._output is not None:
+            self._output.deactivate()   # vent again, then NMT pre-operational
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
@@ -420,7 +457,15 @@ class ValveDriverNode(Node):
             return
         now = self._now()
         level, message, pairs = core.diagnostics(now, output.status(), output.latest_feedback())
-        pairs += [('interface', output.interface), ('channel', output.channel)]
+        pairs += [('interface', output.interface), ('channel', output.channel),
+                  ('protocol', self._protocol)]
+        if self._protocol == 'canopen':
+            pairs += list(output.counters().items())
+            for node_id, m in output.modules().items():
+                pairs += [(f'module.{node_id}.{key}', m[key]) for key in (
+                    'nmt', 'heartbeat_age_s', 'lost', 'emcy_count', 'last_emcy')]
+                if m['emcy_active'] and level == 'ok':
+                    level, message = WARN, f'module {node_id} EMCY: {m["last_emcy"]}'
         pub.publish(common.diagnostic_array(self, [common.status(
             self, _LEVEL[level], message, pairs, hardware_id=output.hardware_id)]))
 

@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
 
-from agonist_ros.devices.can_bus import RECEIVE_ERROR_RATE_LIMIT
+from agonist_ros.devices.can_bus import RECEIVE_ERROR_RATE_LIMIT, set_receive_filter
 from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
 from agonist_ros.devices.glove_stream import GloveSender, SEQ_MOD, UNIT_CODES
 import can
@@ -82,18 +82,14 @@ class RegulatorEmulator:
         if isinstance(bus_or_config, can.BusABC):
             self.bus, self._owns_bus = bus_or_config, False
         elif isinstance(bus_or_config, Mapping):
-            config = dict(bus_or_config)
-            self.bus, self._owns_bus = can.Bus(**config), True
+            self.bus, self._owns_bus = can.Bus(**dict(bus_or_config)), True
             first = layout.command_base_id
             try:
-                self.bus.set_filters([{'can_id': i, 'can_mask': 0x1FFFFFFF}
-                                      for i in range(first, first + self.codec.n_frames)])
+                self.receive_filter = set_receive_filter(
+                    self.bus, range(first, first + self.codec.n_frames))
             except BaseException:
                 self.bus.shutdown()
                 raise
-            self.receive_filter = ('kernel (CAN_RAW_FILTER): command IDs'
-                                   if config.get('interface') == 'socketcan'
-                                   else 'receive thread: command IDs')
         else:
             raise ValueError('bus_or_config must be a can.BusABC or a mapping of can.Bus '
                              f'arguments, got {type(bus_or_config).__name__}')

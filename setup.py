@@ -6,7 +6,7 @@ from setuptools import find_packages, setup
 
 package_name = 'agonist_ros'
 
-# One console script per executable (docs/architecture.md, section 2).
+# One console script per executable (docs/architecture.md, section Executables).
 EXECUTABLES = {
     # the node executables start through agonist_ros.nodes.entry (a signal during start-up
     # ends them cleanly); each runs the main() of agonist_ros.nodes.<name>

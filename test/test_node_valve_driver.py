@@ -32,6 +32,7 @@ from node_harness import (CanRecorder, Commander, diagnostics_of, Graph, StallPr
                           wait_until)
 import pytest
 import rclpy
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -353,9 +354,9 @@ def test_watchdog_vents_within_command_timeout_plus_50ms(rig):
             if conclusive == 3:
                 break
     assert conclusive >= 3, f'only {conclusive} conclusive rounds: {notes}'
-    status = r.diag_where(lambda s: s.level == DiagnosticStatus.WARN
-                          and 'watchdog' in s.message)
-    assert status and int(values_of(status)['watchdog_trips']) >= 3
+    status = r.diag_where(lambda s: s.level == DiagnosticStatus.WARN and 'watchdog' in
+                          s.message and int(values_of(s)['watchdog_trips']) >= 3)
+    assert status, [(s.message, values_of(s)['watchdog_trips']) for s in r.diag()[-3:]]
 
 
 @pytest.mark.parametrize('reject', [True, False])
@@ -580,6 +581,17 @@ def test_a_configuration_error_names_parameter_value_and_rule(context, tmp_path,
         assert node.trigger_configure() == TransitionCallbackReturn.FAILURE   # still not
     finally:
         node.destroy_node()
+
+
+def test_p_max_above_the_muscles_rating_is_refused(context, tmp_path):
+    """The rating bounds p_max (its descriptor range); the layout's full scale bounds it too."""
+    overrides = [Parameter('actuators', value=['a', 'b']), Parameter('autostart', value=False),
+                 Parameter('can.channel', value=f'vd-{uuid.uuid4().hex}'),
+                 Parameter('stop_latch_file', value=str(tmp_path / 'latch')),
+                 Parameter('layout.full_scale_mpa', value=0.5), Parameter('p_max', value=0.25)]
+    with pytest.raises(InvalidParameterValueException,
+                       match=r'p_max out of range Min: 0\.0, Max: 0\.2, value: 0\.25'):
+        ValveDriverNode(context=context, parameter_overrides=overrides)
 
 
 def test_a_bus_that_cannot_be_opened_is_reported_and_retried_until_it_appears(rig):

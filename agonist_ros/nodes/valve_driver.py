@@ -37,10 +37,10 @@ import time
 from typing import Optional, Tuple
 
 from agonist_ros.core.params import ParamSpec
+from agonist_ros.core.ratings import RATED_PRESSURE
 from agonist_ros.devices import can_params
 from agonist_ros.devices.can_bus import (
     BusHealth, DeviceConfigError, ValveBus, ValveBusError, ValveOutput)
-from agonist_ros.devices.can_codec import DEFAULT_FULL_SCALE_MPA
 from agonist_ros.devices.valve_driver_core import (
     default_latch_path, DriverConfig, ERROR, LatchFile, ValveDriverCore, WARN)
 from agonist_ros.nodes import common
@@ -116,9 +116,10 @@ class ValveDriverNode(Node):
                       '(sets the channel count)', array='string_array'),)
             + can_params.CAN_PARAMETERS
             + can_params.LAYOUT_PARAMETERS))
-        p['p_max'] = d(self, 'p_max', DEFAULT_FULL_SCALE_MPA, 'Largest pressure ever sent, '
-                       'MPa (muscles rated 0.2 MPa); commands are clamped to [0, p_max]', 0.0,
-                       DEFAULT_FULL_SCALE_MPA, read_only=True)
+        p['p_max'] = d(self, 'p_max', RATED_PRESSURE, 'Largest pressure ever sent, MPa; '
+                       "commands are clamped to [0, p_max]. At most the muscles' rating (this "
+                       "range) and layout.full_scale_mpa (the encoder's range, checked at "
+                       'configure)', 0.0, RATED_PRESSURE, read_only=True)
         p['safe_pressure'] = d(self, 'safe_pressure', 0.0, 'Pressure of the safe state '
                                '(watchdog, stop, deactivate, exit, a lost bus), MPa; 0 = vent',
                                0.0, p['p_max'], read_only=True)
@@ -139,7 +140,7 @@ class ValveDriverNode(Node):
             'times this, s', 0.001, 10.0, read_only=True)
         p['feedback_tolerance'] = d(
             self, 'feedback_tolerance', 0.01, 'Feedback above p_max + this is counted and '
-            'reported (WARN), MPa', 0.0, DEFAULT_FULL_SCALE_MPA, read_only=True)
+            'reported (WARN), MPa', 0.0, RATED_PRESSURE, read_only=True)
         p['stop_latch_file'] = d(
             self, 'stop_latch_file', '', 'File that keeps a ~/stop latch across a crash or a '
             'restart (exists while latched); empty = $ROS_HOME/agonist_ros/<node>.stop_latch '

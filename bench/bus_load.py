@@ -110,7 +110,8 @@ def measure(config, protocol, cycles):
     """Frames and bits per command cycle, per feedback cycle and per second (periodic)."""
     benchlib.use_checkout()
     from agonist_ros.core.params import config_path, load_parameters
-    from agonist_ros.devices.can_valves import RawLayout, ValveBus
+    from agonist_ros.devices.can_bus import ValveBus
+    from agonist_ros.devices.can_codec import RawLayout
     from agonist_ros.devices.canopen_layout import CanopenLayout
     from agonist_ros.devices.canopen_valves import CanopenValveBus
     from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator

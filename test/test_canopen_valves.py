@@ -10,7 +10,7 @@ import threading
 import time
 import uuid
 
-from agonist_ros.devices.can_valves import BusHealth, ValveBusError
+from agonist_ros.devices.can_bus import BusHealth, ValveBusError
 from agonist_ros.devices.canopen_layout import CanopenLayout
 from agonist_ros.devices.canopen_valves import CanopenConfigError, CanopenValveBus
 from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator, EMCY_HEARTBEAT

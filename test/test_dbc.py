@@ -3,7 +3,7 @@
 import subprocess
 import sys
 
-from agonist_ros.devices.can_valves import RawCodec, RawLayout
+from agonist_ros.devices.can_codec import RawCodec, RawLayout
 from agonist_ros.devices.dbc import main, raw_layout_database
 import cantools
 import pytest

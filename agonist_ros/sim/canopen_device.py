@@ -28,11 +28,11 @@ import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
+from agonist_ros.devices.can_bus import set_receive_filter
 from agonist_ros.devices.canopen_layout import (
     CanopenLayout, COUNTS_MAX, COUNTS_MIN, HeartbeatWatch, OBJ_ANALOG_INPUT_16,
     OBJ_ANALOG_OUTPUT_16, OBJ_CONSUMER_HEARTBEAT, OBJ_ERROR_BEHAVIOUR, OBJ_OUTPUT_ERROR_MODE,
     OBJ_OUTPUT_ERROR_VALUE, OBJ_RPDO_COMM, plan_modules)
-from agonist_ros.devices.receive_filter import apply_receive_filter
 import can
 import canopen
 from canopen.sdo import SdoAbortedError
@@ -113,7 +113,7 @@ class CanopenRegulatorEmulator:
         elif isinstance(bus_or_config, Mapping):
             bus, self._owns_bus = can.Bus(**dict(bus_or_config)), True
             try:
-                self.receive_filter = apply_receive_filter(bus, self._listened_ids())
+                self.receive_filter = set_receive_filter(bus, self._listened_ids())
             except BaseException:
                 bus.shutdown()
                 raise

@@ -11,7 +11,8 @@ Shared by ``test_graph.py`` and the fault suite ``test_faults.py``:
   codec: a bug in the codec cannot hide itself. Frames are timed by their kernel receive
   stamps, so a pause of the test process does not move them.
 * :class:`BusInjector` plays a second sender on the bus: frames (marked, so the listener can
-  tell them from the driver's) and arbitrary datagrams.
+  tell them from the driver's) and arbitrary datagrams; :class:`Junk` sends the datagrams
+  python-can cannot decode (issue 12, defect 1) at a rate.
 * :class:`Observer` is the test-side ROS node: topics, a command publisher, service clients.
 
 Deadlines everywhere; no bare sleep decides an outcome.
@@ -33,7 +34,7 @@ from agonist_ros.core.params import config_path
 import can
 from diagnostic_msgs.msg import DiagnosticArray
 import msgpack
-from node_harness import Graph
+from node_harness import Graph, undecodable_datagram
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -163,7 +164,7 @@ class BusListener:
         self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
                               socket.inet_aton(group) + struct.pack('@I', socket.INADDR_ANY))
         self._sock.settimeout(0.05)
-        self._wall_minus_monotonic = clock_offset()
+        self.wall_minus_monotonic = clock_offset()
         self._lock = threading.Lock()
         #: every frame in python-can's udp_multicast encoding, in order of arrival
         self.frames: List[Frame] = []
@@ -171,8 +172,9 @@ class BusListener:
         self.commands: List[Tuple[float, Tuple[float, ...]]] = []
         #: (t, MPa of the first n_actuators slots) of feedback frame 0 sent by the graph
         self.feedback: List[Tuple[float, Tuple[float, ...]]] = []
-        #: (t, length) of datagrams on the group that are not a frame in that encoding
-        self.undecodable: List[Tuple[float, int]] = []
+        #: how many datagrams on the group were not a frame in that encoding, and when
+        self.undecodable = 0
+        self.undecodable_times: List[float] = []
         self._run = True
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
@@ -194,11 +196,12 @@ class BusListener:
             # does not depend on when this thread got to read it (the test process's other
             # threads and garbage collections hold the GIL at times). One socket's stamps
             # come in order, so the lists stay sorted for since().
-            t = (stamp if stamp is not None else time.time()) - self._wall_minus_monotonic
+            t = (stamp if stamp is not None else time.time()) - self.wall_minus_monotonic
             frame = _parse_datagram(t, data)
             with self._lock:
                 if frame is None:
-                    self.undecodable.append((t, len(data)))
+                    self.undecodable += 1
+                    self.undecodable_times.append(t)
                     continue
                 self.frames.append(frame)
                 if frame.injected or len(frame.data) != DATA_LENGTH or frame.remote \
@@ -308,6 +311,32 @@ class BusInjector:
         self._raw.close()
 
 
+class Junk(threading.Thread):
+    """Send datagrams python-can cannot decode to the CAN group at ``rate`` per second."""
+
+    def __init__(self, group, port, rate=200.0):
+        super().__init__(daemon=True)
+        self.target, self.period = (group, port), 1.0 / rate
+        self.halt = threading.Event()
+        self.sent = 0
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+
+    def run(self):
+        datagrams = [undecodable_datagram(0x280), undecodable_datagram(0x200)]
+        t_next = time.monotonic()
+        while not self.halt.is_set():
+            self.sock.sendto(datagrams[self.sent % 2], self.target)
+            self.sent += 1
+            t_next += self.period
+            self.halt.wait(max(0.0, t_next - time.monotonic()))
+
+    def stop(self):
+        self.halt.set()
+        self.join(timeout=2.0)
+        self.sock.close()
+
+
 class Processes:
     """The graph's executables started as separate processes with --params-file."""
 
@@ -323,6 +352,7 @@ class Processes:
         self.extra: Dict[str, Dict[str, object]] = {k: dict(v) for k, v in
                                                     (extra or {}).items()}
         self.procs = {}
+        self.ended = []   # (process, log) of the runs a restart replaced
         self.starts: Dict[str, int] = {}
         #: names this rig killed with SIGKILL and has not restarted since
         self.killed = set()
@@ -350,9 +380,9 @@ class Processes:
             for k, v in params.items():
                 args += ['-p', f'{name}:{k}:={v}']   # node-specific: beats the YAML block
             self.starts[name] = self.starts.get(name, 0) + 1
-            log = open(self.tmp / f'{name}.log', 'a')
-            log.write(f'=== start {self.starts[name]} of {name} at {time.time():.6f}\n')
-            log.flush()
+            if name in self.procs:   # a restart: stop() still waits for the earlier run
+                self.ended.append(self.procs.pop(name))
+            log = open(self._log_path(name, self.starts[name]), 'w')
             self.procs[name] = (subprocess.Popen(args, env=self.env, stdout=log,
                                                  stderr=subprocess.STDOUT), log)
             self.killed.discard(name)
@@ -376,8 +406,12 @@ class Processes:
         proc, log = self.procs[name]
         if proc.poll() is None:
             raise AssertionError(f'{name} is still running (pid {proc.pid})')
-        log.close()
         self.start(name, extra=extra)
+
+    def wait_up(self, obs, names, timeout=30.0):
+        """Wait until every node of ``names`` published /diagnostics (its process is up)."""
+        wanted = {f'/{n}' for n in names}
+        return wait_for(lambda: wanted <= {s.name for _, s in obs.diags}, timeout)
 
     def alive(self, name):
         """Return True while process ``name`` runs."""
@@ -392,12 +426,22 @@ class Processes:
         return {name: proc.poll() for name, (proc, _) in self.procs.items()
                 if proc.poll() is not None and name not in self.killed}
 
-    def log_text(self, name) -> str:
-        """Return everything process ``name`` wrote, over all its starts."""
+    def _log_path(self, name, run):
+        """Return the log file of run ``run`` (1, 2, ...) of ``name``."""
+        return self.tmp / (f'{name}.log' if run == 1 else f'{name}.{run - 1}.log')
+
+    def log(self, name) -> str:
+        """Return what the current run of ``name`` logged so far."""
         log = self.procs[name][1]
         if not log.closed:
             log.flush()
-        return (self.tmp / f'{name}.log').read_text()
+        return self._log_path(name, self.starts[name]).read_text()
+
+    def log_text(self, name) -> str:
+        """Return everything ``name`` logged, over all its runs (a line between runs)."""
+        self.log(name)   # flushed
+        return ''.join(f'=== run {run} of {name}\n' + self._log_path(name, run).read_text()
+                       for run in range(1, self.starts[name] + 1))
 
     def logs(self, tail=3000):
         """Return the last ``tail`` characters of every process's log, for failure messages."""
@@ -405,10 +449,11 @@ class Processes:
 
     def stop(self):
         """SIGINT every running process, wait for each (SIGKILL after 10 s), close the logs."""
-        for proc, _ in self.procs.values():
+        every = list(self.procs.values()) + self.ended
+        for proc, _ in every:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
-        for proc, log in self.procs.values():
+        for proc, log in every:
             try:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:

@@ -40,10 +40,10 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from graph_rig import (BEST_EFFORT, BusInjector, BusListener, COMMAND_BASE_ID, COUNTS_MAX,
-                       FEEDBACK_BASE_ID, FULL_SCALE_MPA, Observer, Processes, since, wait_for)
+                       FEEDBACK_BASE_ID, FULL_SCALE_MPA, Junk, Observer, Processes, since,
+                       wait_for)
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-import msgpack
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
@@ -522,21 +522,6 @@ def test_a_second_publisher_on_joint_states_is_reported(rig):
 
 
 # -- CAN bus -------------------------------------------------------------------------------
-def _undecodable_datagram() -> bytes:
-    """
-    Return the issue's 38-byte datagram: python-can's encoding of a feedback frame, cut off.
-
-    Its head is that of a real frame on feedback ID 0x280 (so a filter on the IDs lets it
-    through), but python-can cannot unpack it (``CanOperationError``).
-    """
-    whole = msgpack.packb({'timestamp': 0.0, 'arbitration_id': FEEDBACK_BASE_ID,
-                           'is_extended_id': False, 'is_remote_frame': False,
-                           'is_error_frame': False, 'channel': None, 'dlc': 8,
-                           'data': bytes(8), 'is_fd': False, 'bitrate_switch': False,
-                           'error_state_indicator': False}, use_bin_type=True)
-    return whole[:38]
-
-
 class _Sender(threading.Thread):
     """Send ``make()`` every ``period`` s from a thread until stopped; count what went out."""
 
@@ -572,21 +557,18 @@ def test_undecodable_datagrams_on_the_can_group_do_not_block_the_vent(rig):
 
     The command frames keep their rate, and the vent comes within command_timeout + 50 ms.
     """
-    injector = BusInjector(rig.procs.group, rig.procs.port)
-    garbage = _undecodable_datagram()
-    assert len(garbage) == 38
-    sender = _Sender(lambda: injector.datagram(garbage), 1.0 / 200.0)
+    junk = Junk(rig.procs.group, rig.procs.port, rate=200.0)   # the issue's 38-byte datagrams
     t_base = time.monotonic()
     try:
         time.sleep(1.0)
         base_rate, base_gap = _frame_rate_and_gap(rig.listener.commands, t_base,
                                                   time.monotonic())
         t_g = time.monotonic()
-        sender.start()
+        junk.start()
         time.sleep(1.5)
         t_g1 = time.monotonic()
         rate, gap = _frame_rate_and_gap(rig.listener.commands, t_g + 0.2, t_g1)
-        arrived = len(since(rig.listener.undecodable, t_g))
+        arrived = sum(t >= t_g for t in rig.listener.undecodable_times)
         rig.measure('garbage_frame_rate_ratio', rate / base_rate)
         rig.measure('garbage_longest_frame_gap_s', gap)
         assert arrived >= 100, f'only {arrived} datagrams reached the group in 1.5 s'
@@ -603,9 +585,8 @@ def test_undecodable_datagrams_on_the_can_group_do_not_block_the_vent(rig):
             f'vent {t_vent - t_kill:.3f} s after the kill; '
             + _driver_pause(rig, t_kill - 0.05, t_vent) + '\n' + rig.procs.logs())
     finally:
-        sender.stop()
-        rig.counts['can_datagrams_injected'] += sender.sent
-        injector.close()
+        junk.stop()
+        rig.counts['can_datagrams_injected'] += junk.sent
     status = rig.wait_status('valve_driver',
                              lambda s: int(status_values(s).get('receive_errors', 0)) > 0,
                              t_g, 3.0)

@@ -13,7 +13,9 @@ error type (``ProtocolError``, ``PacketError``, a refusing ``Verdict``, ``Contro
   map on what decodes, and ``GloveReceiver`` over UDP; tracker records through
   ``RecordFilter`` and ``HingeMap.angles`` (the ATC3DG backend's path to joint angles).
 * ``SafetyGate.submit``: what rclpy delivers (``array.array('d')`` of any bit pattern and
-  length) and arbitrary Python values, interleaved with output, stop and reset.
+  length) and arbitrary Python values, interleaved with output, stop and reset; the valve
+  driver's whole policy (``ValveDriverCore``: commands with any age and label, ticks, failed
+  sends, stop/reset, deactivate/activate) and its ``DriverConfig`` validation.
 * The controller core: ``ArAcController.step`` with hostile targets, measurements and stamps.
 * Parameter validation of the core: ``HandModel.from_parameters`` / ``with_parameters`` on
   mutated shipped configs, ``ControllerConfig.validate``, ``PidGains.validate``.
@@ -38,10 +40,11 @@ from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
 from agonist_ros.core.params import config_path, load_parameters
 from agonist_ros.core.pid import PidGains
 from agonist_ros.devices.atc3dg import RecordFilter, SensorRecord, TrackerSample
-from agonist_ros.devices.can_valves import (
-    BusHealth, COUNTS_MAX, ProtocolError, RawCodec, RawLayout, ValveBus)
+from agonist_ros.devices.can_bus import BusHealth, ValveBus
+from agonist_ros.devices.can_codec import COUNTS_MAX, ProtocolError, RawCodec, RawLayout
 from agonist_ros.devices.glove_stream import (
     ChannelMap, decode_packet, GloveReceiver, JointChannel, MappingError, PacketError)
+from agonist_ros.devices.valve_driver_core import DriverConfig, NOTHING, ValveDriverCore
 from agonist_ros.devices.valve_safety import GateState, SafetyGate
 import can
 from hypothesis import given, HealthCheck, note, settings
@@ -545,3 +548,89 @@ def test_pid_gains_are_valid_or_refused(values):
     except ValueError:
         return
     assert gains.u_min < gains.u_max
+
+
+# -- the node policy cores -------------------------------------------------------------------
+driver_ops = st.lists(st.one_of(
+    st.tuples(st.just('command'), st.floats(0.0, 0.15), st.one_of(from_ros, from_code),
+              st.one_of(st.none(), any_float),
+              st.sampled_from(['', 'actuators', 'joints', 'x'])),
+    st.tuples(st.just('tick'), st.floats(0.0, 0.15), st.booleans()),
+    st.tuples(st.just('sent'), st.floats(0.0, 0.01), st.booleans()),
+    st.tuples(st.just('stop'), st.floats(0.0, 0.05)),
+    st.tuples(st.just('reset'), st.floats(0.0, 0.05)),
+    st.tuples(st.just('deactivate'), st.floats(0.0, 0.05)),
+    st.tuples(st.just('activate'), st.floats(0.0, 0.05))), max_size=30)
+
+
+@FUZZ
+@given(driver_ops)
+def test_the_valve_driver_core_only_ever_asks_to_send_safe_values(ops):
+    """
+    The valve driver's core under any commands, ticks, send results, stop/reset, lifecycle.
+
+    Whatever it returns to send is nothing or one finite value in [0, p_max] per actuator;
+    from a stop until the reset, only the safe output.
+    """
+    config = DriverConfig(actuators=tuple(f'a{k}' for k in range(N_GATE)), p_max=GATE_P_MAX,
+                          safe_pressure=GATE_SAFE, command_timeout=0.1)
+    core = ValveDriverCore(config)
+    now = 0.0
+    stopped = False
+    sends = [core.activate(now)]
+    last = None
+    for op in ops:
+        now += op[1]
+        kind = op[0]
+        if kind == 'command':
+            note(f'on_command({now}, {op[2]!r}, age={op[3]!r}, label={op[4]!r})')
+            out = core.on_command(now, op[2], op[3], op[4])
+        elif kind == 'tick':
+            out = core.on_tick(now, op[2])
+        elif kind == 'sent':
+            if last:
+                core.sent(now, last, op[2], '' if op[2] else 'fuzz: send failed')
+            out = NOTHING
+        elif kind == 'stop':
+            out, stopped = core.stop(now, 'fuzz'), True
+        elif kind == 'reset':
+            core.reset(now)
+            out, stopped = NOTHING, False
+        elif kind == 'deactivate':
+            out = core.deactivate(now)
+        else:
+            out = core.activate(now)
+        sends.append(out)
+        if out:
+            last = out
+            assert len(out) == N_GATE
+            assert all(type(x) is float and math.isfinite(x) and 0.0 <= x <= GATE_P_MAX
+                       for x in out), out
+            if stopped:
+                assert out == (GATE_SAFE,) * N_GATE, f'{out} while stopped'
+        core.events.clear()
+
+
+@FUZZ
+@given(st.fixed_dictionaries({
+    'actuators': st.one_of(st.lists(st.text(max_size=4), max_size=4).map(tuple),
+                           st.just(('a', 'b'))),
+    'p_max': st.one_of(st.floats(0.0, 0.3), any_float),
+    'safe_pressure': st.one_of(st.floats(0.0, 0.3), any_float),
+    'command_timeout': st.one_of(st.floats(0.001, 1.0), any_float),
+    'rate_hz': st.one_of(st.floats(1.0, 1000.0), any_float),
+    'feedback_timeout': st.one_of(st.floats(0.001, 1.0), any_float),
+    'feedback_tolerance': st.one_of(st.floats(0.0, 0.1), any_float),
+    'full_scale_mpa': st.one_of(st.just(0.2), st.floats(0.0, 1.0), any_float)}))
+def test_the_valve_driver_configuration_is_valid_or_refused(values):
+    """What the parameters can give (doubles, string lists): a valid DriverConfig or refused."""
+    try:
+        config = DriverConfig(**values)
+    except ValueError as exc:
+        assert str(exc)
+        return
+    assert len(set(config.actuators)) == len(config.actuators) >= 1
+    assert 0.0 < config.p_max <= config.full_scale_mpa
+    assert 0.0 <= config.safe_pressure <= config.p_max
+    assert config.command_timeout > 0.0 and config.rate_hz > 0.0
+    ValveDriverCore(config)

@@ -10,6 +10,7 @@ import time
 import uuid
 
 from agonist_ros.devices.canopen_layout import CanopenLayout
+from agonist_ros.nodes.common import ConfigError
 from agonist_ros.nodes.valve_driver import ValveDriverNode
 from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -38,7 +39,7 @@ def context():
 class Rig:
     """The emulated module, a canopen valve_driver on its channel, a command publisher."""
 
-    def __init__(self, context, refuse=None, **params):
+    def __init__(self, context, tmp_path, refuse=None, **params):
         self.channel = f'vdco-{uuid.uuid4().hex}'
         self.emu = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': self.channel},
                                             CanopenLayout(), N)
@@ -46,12 +47,18 @@ class Rig:
             self.emu.refuse_write(*refuse)
         overrides = {'can.channel': self.channel, 'actuators': [f'a{i}' for i in range(N)],
                      'p_max': 0.2, 'command_timeout': 0.1, 'rate_hz': 100.0,
-                     'layout.protocol': 'canopen'}
+                     'layout.protocol': 'canopen',
+                     'stop_latch_file': str(tmp_path / f'latch-{uuid.uuid4().hex}')}
         overrides.update(params)
         self.graph = Graph(context)
-        self.node = self.graph.add(ValveDriverNode(
-            context=context,
-            parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()]))
+        try:
+            node = ValveDriverNode(context=context, parameter_overrides=[
+                Parameter(k, value=v) for k, v in overrides.items()])
+        except BaseException:
+            self.graph.close()
+            self.emu.close()
+            raise
+        self.node = self.graph.add(node)
         h = self.graph.helper
         self.pub = h.create_publisher(Float64MultiArray, '/pressure_commands', 10)
         self.diagnostics, self.states = [], []
@@ -71,16 +78,15 @@ class Rig:
 
     def close(self):
         self.graph.close()
-        self.node.vent_and_close()
         self.emu.close()
 
 
 @pytest.fixture
-def rig(context):
+def rig(context, tmp_path):
     rigs = []
 
     def make(**kwargs):
-        r = Rig(context, **kwargs)
+        r = Rig(context, tmp_path, **kwargs)
         rigs.append(r)
         return r
 
@@ -128,13 +134,30 @@ def test_a_silent_module_is_a_diagnostics_error_naming_it(rig):
     assert values_of(r.diag())['module.2.lost'] == 'True'
 
 
-def test_an_sdo_abort_at_configure_fails_configure_with_the_reason(rig, caplog):
-    r = rig(refuse=(2, 0x1016, 1, 0x06010002))
-    assert r.node.valve_bus is None                 # configure failed: not active
-    assert r.emu.nmt_state(2) == 'PRE-OPERATIONAL'
-    time.sleep(0.05)
-    assert not r.emu.commanded()[0].any()
-    assert r.node.trigger_configure() == TransitionCallbackReturn.FAILURE
+def test_an_sdo_abort_at_configure_is_a_configuration_error_with_the_reason(context, tmp_path):
+    """With autostart the node ends (main: one line, exit 2); the module is never started."""
+    channel = f'vdco-{uuid.uuid4().hex}'
+    emu = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': channel},
+                                   CanopenLayout(), N)
+    emu.refuse_write(2, 0x1016, 1, 0x06010002)
+    params = [Parameter('can.channel', value=channel),
+              Parameter('actuators', value=[f'a{i}' for i in range(N)]),
+              Parameter('layout.protocol', value='canopen'),
+              Parameter('stop_latch_file', value=str(tmp_path / 'latch'))]
+    try:
+        with pytest.raises(ConfigError, match=r'0x1016:01.*SDO abort 0x06010002'):
+            ValveDriverNode(context=context, parameter_overrides=params)
+        assert emu.nmt_state(2) == 'PRE-OPERATIONAL'
+        time.sleep(0.05)
+        assert not emu.commanded()[0].any()
+        node = ValveDriverNode(context=context, parameter_overrides=params + [
+            Parameter('autostart', value=False)])
+        try:
+            assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        finally:
+            node.destroy_node()
+    finally:
+        emu.close()
 
 
 def test_an_unknown_protocol_is_refused_at_start_with_the_allowed_values(context):
@@ -143,10 +166,13 @@ def test_an_unknown_protocol_is_refused_at_start_with_the_allowed_values(context
                         parameter_overrides=[Parameter('layout.protocol', value='canbus')])
 
 
-def test_a_consumer_time_the_send_cadence_cannot_keep_fails_configure(rig):
-    r = rig(**{'canopen.consumer_timeout': 0.03})   # 1.5 / 100 Hz + 0.02 s = 0.035 s
-    assert r.node.valve_bus is None
-    assert r.emu.nmt_state(2) == 'PRE-OPERATIONAL'
+def test_a_consumer_time_the_send_cadence_cannot_keep_is_a_configuration_error(context):
+    # 1.5 / 100 Hz + 0.02 s = 0.035 s
+    with pytest.raises(ConfigError, match=r"'canopen.consumer_timeout' = 0.03 s must exceed"):
+        ValveDriverNode(context=context, parameter_overrides=[
+            Parameter('actuators', value=['a', 'b']),
+            Parameter('layout.protocol', value='canopen'),
+            Parameter('canopen.consumer_timeout', value=0.03)])
 
 
 def test_the_watchdog_vents_the_module_outputs_when_commands_stop(rig):

@@ -3,9 +3,10 @@ Pressure regulators behind CiA 401 analogue-output modules, through the ``canope
 
 :class:`CanopenValveBus` is the driver side of the ``canopen`` layout
 (:mod:`agonist_ros.devices.canopen_layout`, ``docs/can_protocol.md``). It offers what the valve
-driver uses of :class:`~agonist_ros.devices.can_valves.ValveBus` (``open``, ``close``,
-``send(pressures) -> bool``, ``health``, ``status()``, ``latest_feedback()``,
-``maybe_reconnect(now)``) plus the NMT side of the lifecycle (``activate``, ``deactivate``):
+driver uses of an output, :class:`~agonist_ros.devices.can_bus.ValveOutput` (``open``,
+``close``, ``send(pressures) -> bool``, ``health``, ``status()``, ``latest_feedback()``,
+``maybe_reconnect(now)``, ``hardware_id``, ``describe()``) plus the NMT side of the lifecycle
+(``activate``, ``deactivate``):
 
 * ``open()``: the python-can bus, a ``canopen.Network`` with one ``RemoteNode`` per module
   (its EDS), NMT pre-operational, then the configure sequence of the plan by SDO, each write
@@ -33,12 +34,12 @@ import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from agonist_ros.devices.can_valves import (
-    BusHealth, BusStatus, FeedbackSnapshot, ValveBusError)
+from agonist_ros.devices.can_bus import (
+    BusHealth, BusStatus, DeviceConfigError, FeedbackSnapshot, RECEIVE_ERROR_RATE_LIMIT,
+    set_receive_filter, ValveBusError, ValveOutput)
 from agonist_ros.devices.canopen_layout import (
     CanopenLayout, HeartbeatWatch, ModulePlan, OBJ_ANALOG_INPUT_16, OBJ_ANALOG_OUTPUT_16,
     plan_modules, SdoWrite)
-from agonist_ros.devices.receive_filter import apply_receive_filter
 import can
 import canopen
 from canopen.emcy import EmcyError
@@ -54,7 +55,7 @@ _NMT_CODE = {'OPERATIONAL': 0x01, 'STOPPED': 0x02, 'PRE-OPERATIONAL': 0x80}
 _STATE_CODE = {'OPERATIONAL': 5, 'STOPPED': 4, 'PRE-OPERATIONAL': 127}
 
 
-class CanopenConfigError(ValveBusError):
+class CanopenConfigError(DeviceConfigError):
     """A module could not be configured (the message names module, object and cause)."""
 
 
@@ -63,17 +64,28 @@ def _hex(value: Any) -> str:
 
 
 class _Listener(can.Listener):
-    """Turns a receive error of the Notifier thread into health ERROR (the thread stays)."""
+    """
+    Counts a receive error of the Notifier thread (the thread stays; sends are not affected).
+
+    As :class:`~agonist_ros.devices.can_bus.ValveBus`'s: the thread waits ``notifier_timeout``
+    only when errors come faster than ``RECEIVE_ERROR_RATE_LIMIT`` (a dead socket).
+    """
 
     def __init__(self, owner: 'CanopenValveBus', generation: int) -> None:
         self._owner, self._generation = owner, generation
+        self._window_start, self._window_errors = -math.inf, 0
 
     def on_message_received(self, msg: can.Message) -> None:
         pass
 
     def on_error(self, exc: Exception) -> None:
         self._owner._on_receive_error(self._generation, exc)
-        time.sleep(self._owner.notifier_timeout)
+        now = time.monotonic()
+        if now - self._window_start >= 0.1:
+            self._window_start, self._window_errors = now, 0
+        self._window_errors += 1
+        if self._window_errors > RECEIVE_ERROR_RATE_LIMIT * 0.1:
+            time.sleep(self._owner.notifier_timeout)
 
 
 class _ModuleState:
@@ -88,7 +100,7 @@ class _ModuleState:
         self.boot_ups = 0
 
 
-class CanopenValveBus:
+class CanopenValveBus(ValveOutput):
     """
     The ``canopen`` layout's modules on one python-can bus (see the module docstring).
 
@@ -147,6 +159,8 @@ class CanopenValveBus:
         self._next_retry: Optional[float] = None
         self._interval = self.backoff_initial
         self._receive_filter = ''
+        self._last_receive_error = ''
+        self._last_receive_error_time = math.nan
         self._fb_pressures = np.full(self.n_channels, np.nan)
         self._fb_stamps = np.full(self.n_channels, np.nan)
         self._stop = threading.Event()
@@ -225,7 +239,7 @@ class CanopenValveBus:
             n = plan.node_id
             ids += [0x580 + n, 0x700 + n, 0x80 + n] + [t.cob_id for t in plan.tpdos]
         try:
-            receive_filter = apply_receive_filter(bus, ids)
+            receive_filter = set_receive_filter(bus, ids)
         except (can.CanError, OSError, ValueError) as exc:
             bus.shutdown()
             raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
@@ -476,7 +490,8 @@ class CanopenValveBus:
             if generation != self._generation:
                 return
             self._counts['receive_errors'] += 1
-        self._set_error(f'receive failed: {type(exc).__name__}: {exc}')
+            self._last_receive_error = f'{type(exc).__name__}: {exc}'
+            self._last_receive_error_time = self._clock()
 
     # -- commands ----------------------------------------------------------------------------
     def send(self, pressures: Sequence[float]) -> bool:
@@ -574,6 +589,22 @@ class CanopenValveBus:
         return self._bus
 
     @property
+    def full_scale_mpa(self) -> float:
+        """Return the largest pressure the modules' outputs encode, MPa."""
+        return self.layout.full_scale_mpa
+
+    @property
+    def hardware_id(self) -> str:
+        """Return ``interface:channel`` (the diagnostics' hardware_id)."""
+        return f'{self.interface}:{self.channel}'
+
+    def describe(self) -> str:
+        """Return e.g. ``socketcan 'can0' (canopen: modules [2] configured, ...)``."""
+        return (f'{self.interface} {self.channel!r} (canopen: modules '
+                f'{list(self.layout.node_ids)} configured, {self.n_frames} RPDOs, PC heartbeat '
+                f'node {self.layout.pc_node_id})')
+
+    @property
     def n_frames(self) -> int:
         """Return the RPDOs of one setpoint cycle."""
         return sum(len(p.rpdos) for p in self.plans)
@@ -586,7 +617,10 @@ class CanopenValveBus:
                 health=self._health, last_error=self._last_error,
                 frames_sent=c['frames_sent'], send_failures=c['send_failures'],
                 feedback_frames=c['feedback_frames'], malformed_frames=0, foreign_frames=0,
-                receive_errors=c['receive_errors'], reconnects=c['reconnects'],
+                receive_errors=c['receive_errors'],
+                last_receive_error=self._last_receive_error,
+                last_receive_error_time=self._last_receive_error_time,
+                reconnects=c['reconnects'],
                 reconnect_attempts=c['reconnect_attempts'], next_retry=self._next_retry,
                 receive_filter=self._receive_filter)
 

@@ -153,7 +153,7 @@ class SafetyGate:
                 age: Optional[float] = None) -> Verdict:
         self._update(now)
         if self._state is GateState.STOPPED:
-            return self._refuse(f'stopped ({self._stop_reason}); call reset() first')
+            return self._refuse(f'stopped ({self._stop_reason}): latched until reset')
         t_pub = now
         if age is not None:
             if not math.isfinite(age):

@@ -158,7 +158,9 @@ def test_a_module_that_stops_its_heartbeat_errors_and_vents_the_driver(co_graph)
     last_beat = observer.of(0x700 + MODULE)[-1][0]
     t_vent = next(t for t, d in observer.of(0x200 + MODULE, t0)
                   if d[:4] == bytes(4))
-    assert MODULE_TIMEOUT - 0.002 <= t_vent - last_beat <= MODULE_TIMEOUT + 0.05, \
+    # (an upper bound only: a stall of the whole machine may vent earlier, by the watchdog;
+    # that the heartbeat loss was seen is checked by the ERROR below)
+    assert t_vent - last_beat <= MODULE_TIMEOUT + 0.05, \
         f'vent {t_vent - last_beat:.3f} s after the module last beat\n' + procs.logs()
 
     def error_reported():

@@ -47,7 +47,12 @@ from canopen.nmt import NMT_STATES
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 import numpy as np
 
-logging.getLogger('canopen').setLevel(logging.WARNING)   # every SDO transfer is INFO there
+# The canopen package logs every SDO transfer (INFO) and each client-side abort (WARNING) on
+# its own; this module turns every failure into an error naming module, index, sub-index and
+# abort code, which the node logs. Without a handler of its own, Python's last-resort handler
+# would print the library's warnings to stderr beside the node's log.
+logging.getLogger('canopen').addHandler(logging.NullHandler())
+logging.getLogger('canopen').setLevel(logging.WARNING)
 
 #: NMT state code in the PC's own heartbeat (it is operational while it produces one).
 PC_STATE_OPERATIONAL = 0x05

@@ -38,7 +38,7 @@ def _modules():
     """Import the package from this checkout (the script is run without installing it)."""
     benchlib.use_checkout()
     from agonist_ros.core.params import config_path, load_parameters
-    from agonist_ros.devices.glove_stream import GloveSender
+    from agonist_ros.devices.glove_sender import GloveSender
     from agonist_ros.nodes import bringup
     return config_path, load_parameters, GloveSender, bringup
 

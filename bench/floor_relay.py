@@ -31,7 +31,7 @@ from std_msgs.msg import Float64MultiArray
 
 def hop_a(node: Node, args) -> Callable[[], None]:
     """Relay UDP -> JointState, published from the receive thread; return the closer."""
-    from agonist_ros.devices.glove_stream import HEADER_SIZE
+    from agonist_ros.devices.glove_wire import HEADER_SIZE
     from agonist_ros.nodes import common
     pub = node.create_publisher(JointState, '/joint_states', common.SENSOR_QOS,
                                 event_callbacks=common.publisher_events())

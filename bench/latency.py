@@ -109,7 +109,7 @@ class Config:
         from agonist_ros.core.hand import HandModel
         from agonist_ros.core.params import config_path, load_parameters
         from agonist_ros.devices.can_valves import RawCodec, RawLayout
-        from agonist_ros.devices.glove_stream import ChannelMap
+        from agonist_ros.devices.channel_map import ChannelMap
         from agonist_ros.nodes.valve_driver import LAYOUT_DEFAULTS
         self.name = name
         self.path = config_path(name)
@@ -147,7 +147,7 @@ class Config:
 
     def packet(self, k: int) -> Tuple[bytes, np.ndarray]:
         """Return packet ``k`` and the counts of frame 0x200 the nodes should answer with."""
-        from agonist_ros.devices.glove_stream import decode_packet, encode_packet
+        from agonist_ros.devices.glove_wire import decode_packet, encode_packet
         data = encode_packet(k, k * 1e-3, (self.targets + sweep(k)).tolist())
         measured = self._map.apply(decode_packet(data))
         self._t += 1e-3
@@ -158,7 +158,7 @@ class Config:
     @staticmethod
     def floor_key(data: bytes) -> np.ndarray:
         """Return what the floor's frame carries for packet ``data``: its first angle."""
-        from agonist_ros.devices.glove_stream import HEADER_SIZE
+        from agonist_ros.devices.glove_wire import HEADER_SIZE
         return np.array(struct.unpack_from('<f', data, HEADER_SIZE), dtype=float)
 
 
@@ -385,7 +385,7 @@ class Session:
     def __init__(self, chain: str, config: Config, executor: str, logdir: str,
                  timeout: float, recorder_poll: float = 0.0, domain: int = 0):
         benchlib.use_checkout()
-        from agonist_ros.devices.glove_stream import GloveSender
+        from agonist_ros.devices.glove_sender import GloveSender
         self.chain, self.config, self.timeout = chain, config, timeout
         self.graph = Graph(chain, config, executor, logdir, domain)
         self.recorder = Recorder(self.graph.group, self.graph.port, recorder_poll)

@@ -6,7 +6,7 @@ import uuid
 
 from agonist_ros.core.params import config_path
 from agonist_ros.devices.can_valves import RawCodec, RawLayout
-from agonist_ros.devices.glove_stream import GloveReceiver
+from agonist_ros.devices.glove_receiver import GloveReceiver
 from agonist_ros.nodes.plant_sim import bus_kwargs, PlantSimNode
 import can
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus

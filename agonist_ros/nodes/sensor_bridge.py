@@ -1,7 +1,7 @@
 """
 sensor_bridge: device samples -> calibrated joint angles on ``/joint_states`` (lifecycle).
 
-A thin shell over a :class:`~agonist_ros.devices.glove_stream.SensorBackend` chosen by the
+A thin shell over a :class:`~agonist_ros.devices.sensor_backend.SensorBackend` chosen by the
 ``backend`` parameter from :data:`BACKENDS` (``glove_stream`` now: the UDP stream of
 ``docs/sensor_stream.md``; a tracker backend adds one entry). The backend decodes and drops
 malformed and out-of-order packets in its own thread; this node maps channels to joints
@@ -33,8 +33,10 @@ import math
 import sys
 from typing import Any, Callable, Dict, Optional
 
-from agonist_ros.devices.glove_stream import (
-    ChannelMap, GloveReceiver, JumpGuard, MappingError, SensorBackend)
+from agonist_ros.devices.channel_map import ChannelMap, MappingError
+from agonist_ros.devices.glove_receiver import GloveReceiver
+from agonist_ros.devices.jump_guard import JumpGuard
+from agonist_ros.devices.sensor_backend import SensorBackend
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np

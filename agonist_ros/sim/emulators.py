@@ -17,7 +17,8 @@ import time
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 from agonist_ros.devices.can_valves import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
-from agonist_ros.devices.glove_stream import GloveSender, SEQ_MOD, UNIT_CODES
+from agonist_ros.devices.glove_sender import GloveSender
+from agonist_ros.devices.glove_wire import SEQ_MOD, UNIT_CODES
 from agonist_ros.devices.receive_filter import apply_receive_filter
 import can
 import numpy as np

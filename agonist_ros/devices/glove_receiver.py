@@ -1,0 +1,157 @@
+"""
+Glove stream receiver: a :class:`SensorBackend` reading the UDP socket in its own thread.
+
+Decodes (:mod:`~agonist_ros.devices.glove_wire`), filters by sequence
+(:class:`~agonist_ros.devices.sequence_filter.SequenceFilter`) and calls
+``on_sample(sample, receive_time)``.
+"""
+
+import math
+import socket
+import threading
+import time
+from typing import Any, Callable, Dict, Optional, Tuple
+
+from agonist_ros.devices.glove_wire import decode_packet, KIND_COUNT, MAX_CHANNELS, PacketError
+from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
+from agonist_ros.devices.sequence_filter import SequenceFilter
+
+
+class GloveReceiver(SensorBackend):
+    """
+    UDP glove stream receiver: decode + :class:`SequenceFilter` in a daemon thread.
+
+    The socket is bound in the constructor (``port=0`` picks an ephemeral port; see
+    :attr:`address`), so bind errors surface at configure time as ``OSError``. Call
+    :meth:`start` to begin; :meth:`close` stops the thread (within ``poll_timeout``) and
+    closes the socket.
+    """
+
+    def __init__(self, host: str = '127.0.0.1', port: int = 0,
+                 on_sample: Optional[OnSample] = None, *,
+                 expected_channels: Optional[int] = None, poll_timeout: float = 0.05,
+                 clock: Callable[[], float] = time.monotonic,
+                 sequence_filter: Optional[SequenceFilter] = None) -> None:
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f'port must be an integer in [0, 65535], got {port!r}')
+        if not (isinstance(poll_timeout, (int, float)) and math.isfinite(poll_timeout)
+                and poll_timeout > 0):
+            raise ValueError(f'poll_timeout must be a finite number > 0 s, got {poll_timeout!r}')
+        if expected_channels is not None and not 1 <= expected_channels <= MAX_CHANNELS:
+            raise ValueError(f'expected_channels = {expected_channels} is outside '
+                             f'[1, {MAX_CHANNELS}]')
+        self._on_sample = on_sample
+        self._expected = expected_channels
+        self._clock = clock
+        self._filter = sequence_filter or SequenceFilter()
+        self._lock = threading.Lock()
+        self._stop_event = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+        self._received = 0
+        self._malformed = 0
+        self._by_kind: Dict[str, int] = {}
+        self._callback_errors = 0
+        self._last_error = ''
+        self._last_sample_time = math.nan
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind((host, port))
+        except OSError as exc:
+            self._sock.close()
+            raise OSError(exc.errno, f'cannot bind UDP {host}:{port}: {exc.strerror}') from exc
+        self._sock.settimeout(poll_timeout)
+
+    @property
+    def address(self) -> Tuple[str, int]:
+        """Bound (host, port)."""
+        return self._sock.getsockname()[:2]
+
+    def start(self, on_sample: Optional[OnSample] = None) -> None:
+        """Start the receive thread; ``on_sample`` overrides the constructor's callback."""
+        if on_sample is not None:
+            self._on_sample = on_sample
+        if self._on_sample is None:
+            raise ValueError('on_sample callback is required (constructor or start())')
+        if self._sock.fileno() < 0:
+            raise RuntimeError('receiver is closed')
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop_event.clear()
+        self._thread = threading.Thread(target=self._run, name=f'glove-rx {self.address}',
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread (returns within about ``poll_timeout``)."""
+        self._stop_event.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
+        self._thread = None
+
+    def close(self) -> None:
+        """Stop and close the socket (idempotent)."""
+        self.stop()
+        self._sock.close()
+
+    def __enter__(self) -> 'GloveReceiver':
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+    def stats(self) -> BackendStats:
+        """Counters snapshot."""
+        f = self._filter
+        with self._lock:
+            return BackendStats(
+                received=self._received, accepted=f.accepted, malformed=self._malformed,
+                malformed_by_kind=dict(self._by_kind), duplicates=f.duplicates,
+                out_of_order=f.out_of_order, lost=f.lost, restarts=f.restarts,
+                callback_errors=self._callback_errors, last_error=self._last_error,
+                last_sample_time=self._last_sample_time,
+                running=self._thread is not None and self._thread.is_alive())
+
+    def _count_malformed(self, kind: str, detail: str, received: bool = False) -> None:
+        with self._lock:
+            self._received += received
+            self._malformed += 1
+            self._by_kind[kind] = self._by_kind.get(kind, 0) + 1
+            self._last_error = detail
+
+    def _run(self) -> None:
+        while not self._stop_event.is_set():
+            try:
+                data, _ = self._sock.recvfrom(65535)
+            except socket.timeout:
+                continue
+            except OSError as exc:  # socket closed under us, or a network error
+                if self._stop_event.is_set() or self._sock.fileno() < 0:
+                    return
+                with self._lock:
+                    self._last_error = f'recv failed: {exc}'
+                self._stop_event.wait(0.05)
+                continue
+            now = self._clock()
+            try:
+                sample = decode_packet(data)
+            except PacketError as exc:
+                self._count_malformed(exc.kind, str(exc), received=True)
+                continue
+            if self._expected is not None and len(sample.values) != self._expected:
+                self._count_malformed(KIND_COUNT, f'{len(sample.values)} channels, expected '
+                                      f'{self._expected}', received=True)
+                continue
+            with self._lock:            # one lock per packet: count, filter, stamp
+                self._received += 1
+                verdict = self._filter.accept(sample.sequence, now)
+                if verdict.accepted:
+                    self._last_sample_time = now
+            if not verdict.accepted:
+                continue
+            try:
+                self._on_sample(sample, now)
+            except Exception as exc:  # the callback's fault: count it, keep receiving
+                with self._lock:
+                    self._callback_errors += 1
+                    self._last_error = f'on_sample raised {type(exc).__name__}: {exc}'

@@ -1,6 +1,7 @@
 """GloveReceiver over UDP on 127.0.0.1 against GloveSender and the glove emulator."""
 
 import math
+import socket
 import threading
 import time
 
@@ -155,3 +156,99 @@ def test_glove_emulator_validation():
     with GloveEmulator('127.0.0.1', 9, 2) as emu:
         with pytest.raises(ValueError, match='expected 2 angles'):
             emu.send_angles([0.0])
+
+
+class _Udp:
+    """A plain UDP socket of its own (its own source port) sending to a receiver."""
+
+    def __init__(self, rx):
+        self.rx = rx
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(('127.0.0.1', 0))
+        self.address = '127.0.0.1:%d' % self.sock.getsockname()[1]
+
+    def send(self, seq, values):
+        """Send one packet and wait until the receiver has counted it."""
+        n = self.rx.stats().received
+        self.sock.sendto(encode_packet(seq, 0.0, values), self.rx.address)
+        assert wait_until(lambda: self.rx.stats().received == n + 1, 2.0)
+
+    def close(self):
+        self.sock.close()
+
+
+def test_a_second_sender_cannot_lock_out_the_one_the_stream_is_bound_to():
+    """Higher sequence numbers from another address are refused while the first is live."""
+    now = [100.0]       # the receiver's clock, stepped by the test (binary fractions: exact)
+    got = _Collector()
+    with GloveReceiver('127.0.0.1', 0, got, source_timeout=0.125, clock=lambda: now[0]) as rx:
+        rx.start()
+        real, stray = _Udp(rx), _Udp(rx)
+        try:
+            real.send(10, [0.1])                  # binds the stream
+            stray.send(1_000_000, [9.0])          # far ahead: would win the sequence filter
+            for k in range(11, 15):
+                now[0] += 1 / 64
+                real.send(k, [0.1])
+                stray.send(1_000_000 + k, [9.0])
+            stats = rx.stats()
+            assert [s.sequence for s, _ in got.samples] == [10, 11, 12, 13, 14]
+            assert stats.source == real.address
+            assert stats.foreign_packets == 5 and stats.foreign_source == stray.address
+            assert stats.received == 10 and stats.accepted == 5
+            # the bound sender stops: after source_timeout the stream is stale, and the next
+            # valid packet binds it again, with that sender's own sequence numbers
+            now[0] += 0.125
+            stray.send(3, [7.0])
+            stats = rx.stats()
+            assert [s.sequence for s, _ in got.samples][-1] == 3
+            assert stats.source == stray.address and stats.source_changes == 1
+            real.send(15, [0.1])                  # and now the other one is refused
+            assert rx.stats().foreign_packets == 6
+        finally:
+            real.close()
+            stray.close()
+
+
+def test_a_malformed_packet_does_not_bind_the_stream():
+    got = _Collector()
+    with GloveReceiver('127.0.0.1', 0, got, source_timeout=10.0) as rx:
+        rx.start()
+        junk, real = _Udp(rx), _Udp(rx)
+        try:
+            n = rx.stats().received
+            junk.sock.sendto(b'AGLV junk', rx.address)
+            assert wait_until(lambda: rx.stats().received == n + 1, 2.0)
+            real.send(0, [0.1])
+            assert got.wait(1) and rx.stats().source == real.address
+        finally:
+            junk.close()
+            real.close()
+
+
+def test_fewer_channels_than_the_map_needs_are_a_count_mismatch():
+    got = _Collector()
+    with GloveReceiver('127.0.0.1', 0, got, min_channels=3) as rx:
+        rx.start()
+        tx = _Udp(rx)
+        try:
+            tx.send(0, [0.1, 0.2])
+            tx.send(1, [0.1, 0.2, 0.3, 0.4])      # more than needed is fine
+            assert got.wait(1)
+        finally:
+            tx.close()
+        stats = rx.stats()
+    assert [s.sequence for s, _ in got.samples] == [1]
+    assert stats.malformed_by_kind == {KIND_COUNT: 1}
+    assert '2 channels' in stats.last_error and 'at least 3' in stats.last_error
+
+
+@pytest.mark.parametrize('kwargs, words', [
+    ({'min_channels': 0}, ['min_channels', '0']),
+    ({'min_channels': 2000}, ['min_channels', '2000']),
+    ({'source_timeout': 0.0}, ['timeout', '0.0']),
+])
+def test_receiver_options_are_validated(kwargs, words):
+    with pytest.raises(ValueError) as err:
+        GloveReceiver('127.0.0.1', 0, **kwargs)
+    assert all(w in str(err.value) for w in words)

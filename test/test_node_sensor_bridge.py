@@ -153,12 +153,16 @@ def test_malformed_and_out_of_order_packets_are_counted_not_published(rig):
     assert v['published'] == '6'
 
 
-def test_too_few_channels_for_the_map_is_dropped(rig):
+def test_too_few_channels_for_the_map_is_a_count_mismatch(rig):
     r = rig(**{'map.mp.channel': 7})
     r.send_raw(_packet(0, 1.0, [0.1, 0.2, 0.3, 0.4]))
-    assert wait_until(lambda: r.node._counts['mapping_errors'] == 1)
     r.send_raw(_packet(1, 1.0, [0.1] * 8))
     assert wait_until(lambda: len(r.states) == 1)
+    status = wait_until(lambda: [s for s in r.diag() if values_of(s)['received'] == '2'], 3.0)
+    assert status, [values_of(s) for s in r.diag()]
+    v = values_of(status[-1])
+    assert v['malformed.count_mismatch'] == '1' and v['mapping_errors'] == '0', v
+    assert '4 channels' in v['last_error'] and 'at least 8' in v['last_error'], v
 
 
 def test_jump_guard_refuses_implausible_steps_then_reacquires(rig):

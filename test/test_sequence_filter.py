@@ -57,3 +57,11 @@ def test_repeated_duplicates_never_resync():
     f = SequenceFilter(restart_gap=10.0)
     f.accept(3, 0.0)
     assert all(f.accept(3, 0.0) is SeqVerdict.DUPLICATE for _ in range(10))
+
+
+def test_forget_accepts_the_next_packet_and_keeps_the_counters():
+    f = SequenceFilter()
+    assert [f.accept(s, 0.0).accepted for s in (100, 100, 101)] == [True, False, True]
+    f.forget()                                    # e.g. another sender took the stream over
+    assert f.accept(3, 0.01) is SeqVerdict.ACCEPTED
+    assert (f.accepted, f.duplicates, f.restarts) == (3, 1, 0)

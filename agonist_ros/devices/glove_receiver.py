@@ -1,9 +1,10 @@
 """
 Glove stream receiver: a :class:`SensorBackend` reading the UDP socket in its own thread.
 
-Decodes (:mod:`~agonist_ros.devices.glove_wire`), filters by sequence
-(:class:`~agonist_ros.devices.sequence_filter.SequenceFilter`) and calls
-``on_sample(sample, receive_time)``.
+Decodes (:mod:`~agonist_ros.devices.glove_wire`), keeps to one sender
+(:class:`~agonist_ros.devices.source_lock.SourceLock`), refuses packets with too few
+channels, filters by sequence (:class:`~agonist_ros.devices.sequence_filter.SequenceFilter`)
+and calls ``on_sample(sample, receive_time)``.
 """
 
 import math
@@ -15,21 +16,30 @@ from typing import Any, Callable, Dict, Optional, Tuple
 from agonist_ros.devices.glove_wire import decode_packet, KIND_COUNT, MAX_CHANNELS, PacketError
 from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
 from agonist_ros.devices.sequence_filter import SequenceFilter
+from agonist_ros.devices.source_lock import SourceLock
 
 
 class GloveReceiver(SensorBackend):
     """
-    UDP glove stream receiver: decode + :class:`SequenceFilter` in a daemon thread.
+    UDP glove stream receiver: decode, one sender, channel count, sequence, in a thread.
 
     The socket is bound in the constructor (``port=0`` picks an ephemeral port; see
     :attr:`address`), so bind errors surface at configure time as ``OSError``. Call
     :meth:`start` to begin; :meth:`close` stops the thread (within ``poll_timeout``) and
     closes the socket.
+
+    Per datagram, in this order: a packet from another address than the sender the stream
+    is bound to is refused while that sender is live (:class:`SourceLock`, ``source_timeout``)
+    and counted as foreign; then it is decoded (a malformed one is counted by kind); one with
+    fewer channels than ``min_channels`` (the channel map's need) or, if set, another count
+    than ``expected_channels`` is ``count_mismatch``; then the :class:`SequenceFilter`
+    decides. The first packet that passes binds the stream to its sender.
     """
 
     def __init__(self, host: str = '127.0.0.1', port: int = 0,
                  on_sample: Optional[OnSample] = None, *,
-                 expected_channels: Optional[int] = None, poll_timeout: float = 0.05,
+                 expected_channels: Optional[int] = None, min_channels: int = 1,
+                 source_timeout: float = 1.0, poll_timeout: float = 0.05,
                  clock: Callable[[], float] = time.monotonic,
                  sequence_filter: Optional[SequenceFilter] = None) -> None:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
@@ -40,8 +50,13 @@ class GloveReceiver(SensorBackend):
         if expected_channels is not None and not 1 <= expected_channels <= MAX_CHANNELS:
             raise ValueError(f'expected_channels = {expected_channels} is outside '
                              f'[1, {MAX_CHANNELS}]')
+        if isinstance(min_channels, bool) or not isinstance(min_channels, int) \
+                or not 1 <= min_channels <= MAX_CHANNELS:
+            raise ValueError(f'min_channels = {min_channels!r} is outside [1, {MAX_CHANNELS}]')
         self._on_sample = on_sample
         self._expected = expected_channels
+        self._min_channels = min_channels
+        self._source = SourceLock(source_timeout)
         self._clock = clock
         self._filter = sequence_filter or SequenceFilter()
         self._lock = threading.Lock()
@@ -102,7 +117,7 @@ class GloveReceiver(SensorBackend):
 
     def stats(self) -> BackendStats:
         """Counters snapshot."""
-        f = self._filter
+        f, src = self._filter, self._source
         with self._lock:
             return BackendStats(
                 received=self._received, accepted=f.accepted, malformed=self._malformed,
@@ -110,7 +125,10 @@ class GloveReceiver(SensorBackend):
                 out_of_order=f.out_of_order, lost=f.lost, restarts=f.restarts,
                 callback_errors=self._callback_errors, last_error=self._last_error,
                 last_sample_time=self._last_sample_time,
-                running=self._thread is not None and self._thread.is_alive())
+                running=self._thread is not None and self._thread.is_alive(),
+                source=_address_text(src.source), foreign_packets=src.foreign_packets,
+                foreign_source=_address_text(src.foreign_source),
+                source_changes=src.source_changes)
 
     def _count_malformed(self, kind: str, detail: str, received: bool = False) -> None:
         with self._lock:
@@ -120,9 +138,10 @@ class GloveReceiver(SensorBackend):
             self._last_error = detail
 
     def _run(self) -> None:
+        source = self._source
         while not self._stop_event.is_set():
             try:
-                data, _ = self._sock.recvfrom(65535)
+                data, address = self._sock.recvfrom(65535)
             except socket.timeout:
                 continue
             except OSError as exc:  # socket closed under us, or a network error
@@ -133,19 +152,27 @@ class GloveReceiver(SensorBackend):
                 self._stop_event.wait(0.05)
                 continue
             now = self._clock()
+            if not source.admits(address, now):     # another sender is bound and live
+                with self._lock:
+                    self._received += 1
+                continue
             try:
                 sample = decode_packet(data)
             except PacketError as exc:
                 self._count_malformed(exc.kind, str(exc), received=True)
                 continue
-            if self._expected is not None and len(sample.values) != self._expected:
-                self._count_malformed(KIND_COUNT, f'{len(sample.values)} channels, expected '
-                                      f'{self._expected}', received=True)
+            count = len(sample.values)
+            if count < self._min_channels or (self._expected is not None
+                                              and count != self._expected):
+                self._count_malformed(KIND_COUNT, self._count_rule(count), received=True)
                 continue
-            with self._lock:            # one lock per packet: count, filter, stamp
+            with self._lock:            # one lock per packet: count, bind, filter, stamp
                 self._received += 1
+                if source.rebinds(address):
+                    self._filter.forget()   # another sender: its own sequence numbers
                 verdict = self._filter.accept(sample.sequence, now)
                 if verdict.accepted:
+                    source.accepted(address, now)
                     self._last_sample_time = now
             if not verdict.accepted:
                 continue
@@ -155,3 +182,13 @@ class GloveReceiver(SensorBackend):
                 with self._lock:
                     self._callback_errors += 1
                     self._last_error = f'on_sample raised {type(exc).__name__}: {exc}'
+
+    def _count_rule(self, count: int) -> str:
+        if count < self._min_channels:
+            return (f'{count} channels, the channel map needs at least {self._min_channels} '
+                    f'(min_channels)')
+        return f'{count} channels, expected {self._expected} (expected_channels)'
+
+
+def _address_text(address: Optional[Tuple[str, int]]) -> str:
+    return '' if address is None else f'{address[0]}:{address[1]}'

@@ -10,6 +10,7 @@ SensorBackend``) keeps working; new code imports from the module that holds the 
   :class:`MappingError`;
 * :mod:`~agonist_ros.devices.sequence_filter`: :class:`SequenceFilter`, :class:`SeqVerdict`;
 * :mod:`~agonist_ros.devices.jump_guard`: :class:`JumpGuard`, :class:`JumpVerdict`;
+* :mod:`~agonist_ros.devices.source_lock`: :class:`SourceLock`;
 * :mod:`~agonist_ros.devices.sensor_backend`: :class:`SensorBackend`, :class:`BackendStats`,
   ``OnSample``;
 * :mod:`~agonist_ros.devices.glove_receiver`: :class:`GloveReceiver`;
@@ -26,12 +27,13 @@ from agonist_ros.devices.glove_wire import (
 from agonist_ros.devices.jump_guard import JumpGuard, JumpVerdict
 from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
 from agonist_ros.devices.sequence_filter import SequenceFilter, SeqVerdict
+from agonist_ros.devices.source_lock import SourceLock
 
 __all__ = [
     'BackendStats', 'ChannelMap', 'decode_packet', 'encode_packet', 'GloveReceiver',
     'GloveSample', 'GloveSender', 'HEADER', 'HEADER_SIZE', 'JointChannel', 'JumpGuard',
     'JumpVerdict', 'KIND_COUNT', 'KIND_MAGIC', 'KIND_NON_FINITE', 'KIND_SHORT', 'KIND_UNIT',
     'KIND_VERSION', 'MAGIC', 'MappingError', 'MAX_CHANNELS', 'OnSample', 'PacketError',
-    'SEQ_MOD', 'SensorBackend', 'SeqVerdict', 'SequenceFilter', 'UNIT_CODES',
+    'SEQ_MOD', 'SensorBackend', 'SeqVerdict', 'SequenceFilter', 'SourceLock', 'UNIT_CODES',
     'UNIT_NAMES', 'VALUE', 'VERSION',
 ]

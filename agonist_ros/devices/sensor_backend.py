@@ -32,6 +32,14 @@ class BackendStats:
     #: receive time (backend clock) of the last accepted sample, NaN if none
     last_sample_time: float = math.nan
     running: bool = False
+    #: the sender the stream is bound to (``host:port``; '' if none or not applicable)
+    source: str = ''
+    #: samples refused because they came from another sender than ``source``
+    foreign_packets: int = 0
+    #: the last such sender ('' if none)
+    foreign_source: str = ''
+    #: times the stream was bound to another sender after the bound one went stale
+    source_changes: int = 0
 
 
 class SensorBackend(abc.ABC):

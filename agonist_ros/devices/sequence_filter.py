@@ -52,15 +52,19 @@ class SequenceFilter:
 
     def reset(self) -> None:
         """Forget the stream (the next packet is accepted) and zero the counters."""
-        self._last: Optional[int] = None
-        self._t_last = -math.inf
-        self._cand: Optional[int] = None
-        self._cand_n = 0
+        self.forget()
         self.accepted = 0
         self.duplicates = 0
         self.out_of_order = 0
         self.lost = 0
         self.restarts = 0
+
+    def forget(self) -> None:
+        """Forget the stream (the next packet is accepted), keeping the counters."""
+        self._last: Optional[int] = None
+        self._t_last = -math.inf
+        self._cand: Optional[int] = None
+        self._cand_n = 0
 
     @property
     def last_sequence(self) -> Optional[int]:

@@ -71,8 +71,12 @@ def _declare_glove_stream(node: Node) -> None:
 
 def _create_glove_stream(node: Node, channel_map: ChannelMap,
                          clock: Callable[[], float]) -> Backend:
+    # The stream keeps to its first sender until that one is stale for stale_timeout; a
+    # packet with fewer channels than the map reads is refused as count_mismatch.
     receiver = GloveReceiver(node.get_parameter('glove.host').value,
-                             node.get_parameter('glove.port').value, clock=clock)
+                             node.get_parameter('glove.port').value, clock=clock,
+                             min_channels=channel_map.required_channels,
+                             source_timeout=node.get_parameter('stale_timeout').value)
     host, port = receiver.address
     return Backend(device=receiver, to_angles=channel_map.apply_list, hardware_id=f'{host}:{port}',
                    close=receiver.close)

@@ -85,7 +85,6 @@ def run_case(case, rate, count, n_joints):
             Parameter('joints', value=joints), Parameter('glove.port', value=0),
             Parameter('publish_from', value=case), Parameter('stale_timeout', value=10.0),
             Parameter('jump_guard.max_step', value=0.0)])
-        pub = node._pub
         host, port = node.address.rsplit(':', 1)
         sender = GloveEmulator(host, int(port), n_joints)
 
@@ -99,7 +98,7 @@ def run_case(case, rate, count, n_joints):
         if proc.stdout.readline().strip() != 'ready':
             raise RuntimeError('subscriber did not start')
         deadline = time.monotonic() + 20.0
-        while pub.get_subscription_count() == 0:
+        while node.count_subscribers('/joint_states') == 0:
             if time.monotonic() > deadline:
                 raise RuntimeError('subscriber not discovered')
             time.sleep(0.01)

@@ -34,7 +34,10 @@ sensor_bridge:
     glove.host: 0.0.0.0             # listen on every interface (127.0.0.1 = this host only)
     glove.port: 50000
     jump_guard.max_step: 0.5        # rad between two samples; larger steps are refused
-    stale_timeout: 0.1              # s without a sample -> diagnostics ERROR
+    stale_timeout: 0.1              # s without a sample -> stale: diagnostics ERROR, and
+                                    # the stream may be taken by another sender
+    startup_grace: 5.0              # s with no sample at all since start -> ERROR (WARN
+                                    # before, nothing logged: a quiet start)
     # angle = sign * scale * channel value (rad) + offset; defaults: channel = joint index,
     # sign 1, scale 1, offset 0. Set sign -1 if the glove counts flexion positive.
     map.hinge.channel: 0

@@ -4,7 +4,7 @@ import threading
 import time
 
 from lifecycle_msgs.msg import Transition
-from lifecycle_msgs.srv import ChangeState
+from lifecycle_msgs.srv import ChangeState, GetState
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -61,6 +61,14 @@ class Graph:
             request = ChangeState.Request()
             request.transition.id = TRANSITIONS[transition]
             return self.call(client, request, timeout).success
+        finally:
+            self.helper.destroy_client(client)
+
+    def state(self, node_name, timeout=3.0):
+        """Return the lifecycle state label of ``node_name`` (as `ros2 lifecycle get`)."""
+        client = self.helper.create_client(GetState, f'/{node_name}/get_state')
+        try:
+            return self.call(client, GetState.Request(), timeout).current_state.label
         finally:
             self.helper.destroy_client(client)
 

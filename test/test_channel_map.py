@@ -2,7 +2,7 @@
 
 import math
 
-from agonist_ros.devices.channel_map import ChannelMap, JointChannel, MappingError
+from agonist_ros.devices.channel_map import ChannelError, ChannelMap, JointChannel, MappingError
 from agonist_ros.devices.glove_wire import GloveSample
 import pytest
 
@@ -55,3 +55,17 @@ def test_channel_map_validation(d, joints, words):
         ChannelMap.from_dict(d, joints)
     for word in words:
         assert word in str(err.value)
+
+
+@pytest.mark.parametrize('params, message', [
+    ({'map.mp.channel': 0, 'map.mp.sign': 0.5}, "parameter 'map.mp.sign' = 0.5: sign must be "
+     '+1 or -1'),
+    ({'map.mp.channel': 0, 'map.mp.scale': 0.0}, "parameter 'map.mp.scale' = 0.0: scale must "
+     'be > 0'),
+    ({'map.mp.channel': 4000}, "parameter 'map.mp.channel' = 4000: channel must be an integer "
+     'in [0, 1023]'),
+])
+def test_from_flat_names_the_parameter_the_value_and_the_rule(params, message):
+    with pytest.raises(ChannelError) as err:
+        ChannelMap.from_flat(params, ['mp'], prefix='map')
+    assert str(err.value).startswith(message), str(err.value)

@@ -5,17 +5,16 @@ import socket
 import struct
 import time
 
+from agonist_ros.nodes.common import ConfigError
 from agonist_ros.nodes.sensor_bridge import SensorBridgeNode
 from agonist_ros.nodes.valve_driver import ValveDriverNode
 from agonist_ros.sim.emulators import GloveEmulator
 from conftest import REPO
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from lifecycle_msgs.msg import State
 from node_harness import diagnostics_of, Graph, values_of, wait_until
 import pytest
 import rclpy
 from rclpy.exceptions import InvalidParameterValueException
-from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -56,11 +55,15 @@ class Rig:
         self.states = []
         self.diagnostics = []
         h = self.graph.helper
-        h.create_subscription(JointState, '/joint_states', self._on_state,
-                              QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.sub = h.create_subscription(
+            JointState, '/joint_states', self._on_state,
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
         h.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
-        assert wait_until(lambda: self.node._pub is not None
-                          and self.node._pub.get_subscription_count() > 0, 5.0)
+        assert self.discovered()
+
+    def discovered(self):
+        """Wait until the bridge's /joint_states publisher is matched with ours."""
+        return wait_until(lambda: self.sub.get_publisher_count() > 0, 5.0)
 
     def _on_state(self, msg):
         self.states.append((msg, self.node.get_clock().now().nanoseconds * 1e-9))
@@ -70,6 +73,12 @@ class Rig:
 
     def diag(self):
         return diagnostics_of(self.diagnostics, self.hardware_id)
+
+    def report(self, predicate, timeout=3.0):
+        """Wait for a diagnostics status whose key/values satisfy ``predicate``; return them."""
+        found = wait_until(lambda: [s for s in self.diag() if predicate(values_of(s))], timeout)
+        assert found, [values_of(s) for s in self.diag()]
+        return found[-1]
 
     def close(self):
         self.graph.close()
@@ -116,7 +125,7 @@ def test_packets_become_joint_states_with_mapping_and_stamps(rig, publish_from, 
         assert msg.position == pytest.approx(_expected(values), abs=1e-6)   # float32 wire
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         assert t_before <= stamp <= t_received
-    assert r.node._counts['published'] == 20
+    r.report(lambda v: v['published'] == '20' and v['received'] == '20')
 
 
 def test_malformed_and_out_of_order_packets_are_counted_not_published(rig):
@@ -139,7 +148,7 @@ def test_malformed_and_out_of_order_packets_are_counted_not_published(rig):
     ]
     for data in bad:
         r.send_raw(data)
-    assert wait_until(lambda: r.node._backend.device.stats().received == 15)
+    r.report(lambda v: v['received'] == '15')
     r.send_raw(_packet(5, 1.05, [0.11, 0.2, 0.3, 0.4]))
     assert wait_until(lambda: len(r.states) == 6)
     assert r.states[-1][0].position[0] == pytest.approx(0.11, abs=1e-6)
@@ -173,12 +182,12 @@ def test_jump_guard_refuses_implausible_steps_then_reacquires(rig):
     r.glove.send_angles([0.05, 0.0, 0.0, 0.0])  # back to plausible: published
     assert wait_until(lambda: len(r.states) == 2)
     assert r.states[-1][0].position[0] == pytest.approx(0.05, abs=1e-6)
-    assert r.node._counts['jump_rejected'] == 1
+    r.report(lambda v: v['jump_rejected'] == '1' and v['received'] == '3')
     for _ in range(3):                           # a real move: re-acquired on the third
         r.glove.send_angles([0.05, 0.0, -1.0, 0.0])
     assert wait_until(lambda: len(r.states) == 3)
     assert r.states[-1][0].position[2] == pytest.approx(-1.0, abs=1e-6)
-    assert r.node._counts['jump_reacquired'] == 1
+    r.report(lambda v: v['jump_reacquired'] == '1' and v['jump_rejected'] == '3')
 
 
 def test_stale_stream_is_a_diagnostics_error_and_recovers(rig):
@@ -213,10 +222,44 @@ def test_stale_is_reported_when_the_newest_sample_turns_stale(rig):
         assert 0.1 < age <= 0.1 + 0.02, age
 
 
-def test_no_sample_after_activation_is_stale(rig):
-    r = rig(**{'stale_timeout': 0.05})
-    err = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.ERROR], 1.0)
-    assert err and 'stale' in err[0].message
+def test_start_up_is_quiet_then_warns_then_errors_after_the_grace_period(rig, capfd):
+    """No sample at all: nothing logged and WARN at first; ERROR once startup_grace is over."""
+    capfd.readouterr()
+    r = rig(**{'stale_timeout': 0.05, 'startup_grace': 1.0})
+    warn = r.report(lambda v: v['state'] == 'waiting' and float(v['age_s']) > 0.05)
+    assert warn.level == DiagnosticStatus.WARN and 'no sample yet' in warn.message
+    assert '[ERROR]' not in capfd.readouterr().err
+    err = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.ERROR], 3.0)
+    assert err and 'since activation' in err[0].message, [s.message for s in r.diag()]
+    assert float(values_of(err[0])['age_s']) >= 1.0
+    logged = capfd.readouterr().err
+    assert logged.count('[ERROR]') == 1 and 'startup_grace 1 s' in logged, logged
+    # the first sample ends it, logged at INFO
+    r.glove.send_angles([0.1] * N_CHANNELS)
+    r.report(lambda v: v['state'] == 'flowing')
+    assert 'first sample' in capfd.readouterr().err
+
+
+def test_a_second_sender_cannot_lock_out_the_glove(rig):
+    """A stray sender with higher sequence numbers is refused, counted and reported."""
+    r = rig()
+    host, port = r.hardware_id.rsplit(':', 1)
+    warned = []
+    with GloveEmulator(host, int(port), N_CHANNELS, start_sequence=10_000_000) as stray:
+        deadline = time.monotonic() + 5.0
+        k = 0
+        while not warned and time.monotonic() < deadline:   # both at ~200 Hz, until reported
+            r.glove.send_angles([0.001 * k, 0.2, 0.3, 0.4])
+            stray.send_angles([-1.0, -1.0, -1.0, -1.0])
+            k += 1
+            time.sleep(0.005)
+            warned = [s for s in r.diag() if s.level == DiagnosticStatus.WARN]
+    assert warned, [(s.message, values_of(s)) for s in r.diag()]
+    assert 'packets from another sender' in warned[0].message, warned[0].message
+    v = values_of(warned[0])
+    assert int(v['foreign_packets']) > 0 and v['source_changes'] == '0'
+    assert wait_until(lambda: len(r.states) == k), (len(r.states), k)   # every real packet
+    assert all(m.position[1] == pytest.approx(0.2, abs=1e-6) for m, _ in r.states)
 
 
 def test_deactivate_stops_publishing_and_activate_resumes(rig):
@@ -228,7 +271,7 @@ def test_deactivate_stops_publishing_and_activate_resumes(rig):
     time.sleep(0.1)
     assert len(r.states) == 1
     assert r.graph.change_state('sensor_bridge', 'activate')
-    assert wait_until(lambda: r.node._pub.get_subscription_count() > 0, 5.0)
+    assert r.discovered()
 
     def resumed():
         r.glove.send_angles([0.3] * N_CHANNELS)
@@ -240,44 +283,50 @@ def test_port_in_use_fails_configure_with_the_reason(context, capfd):
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     blocker.bind(('127.0.0.1', 0))
     port = blocker.getsockname()[1]
-    node = SensorBridgeNode(context=context, parameter_overrides=[
+    graph = Graph(context)
+    graph.add(SensorBridgeNode(context=context, parameter_overrides=[
         Parameter('joints', value=JOINTS), Parameter('glove.port', value=port),
-        Parameter('autostart', value=False)])
+        Parameter('autostart', value=False)]))
     try:
         capfd.readouterr()
-        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
-        assert f'127.0.0.1:{port}' in capfd.readouterr().err
-        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
+        assert graph.change_state('sensor_bridge', 'configure') is False
+        logged = capfd.readouterr().err
+        assert f'127.0.0.1:{port}' in logged and 'glove.port' in logged, logged
+        assert graph.state('sensor_bridge') == 'unconfigured'
     finally:
-        node.destroy_node()
+        graph.close()
         blocker.close()
 
 
-@pytest.mark.parametrize('params, words', [
-    ({'backend': 'atc3dg_not_yet'}, ['atc3dg_not_yet', 'glove_stream']),
-    ({}, ['joints']),
+def test_port_in_use_at_start_is_a_configuration_error(context):
+    """With autostart the configure failure is not swallowed: the node cannot be built."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as blocker:
+        blocker.bind(('127.0.0.1', 0))
+        port = blocker.getsockname()[1]
+        with pytest.raises(ConfigError, match=f'cannot bind UDP 127.0.0.1:{port}.*glove.port'):
+            SensorBridgeNode(context=context, parameter_overrides=[
+                Parameter('joints', value=JOINTS), Parameter('glove.port', value=port)])
+
+
+@pytest.mark.parametrize('params, message', [
+    ({'backend': 'atc3dg_not_yet'},
+     "parameter 'backend' = 'atc3dg_not_yet' is not one of ['glove_stream']"),
+    ({'joints': None}, "parameter 'joints' is not set"),
+    ({'joints': ['dip', 'pip', 'dip']},
+     "parameter 'joints' = ['dip', 'pip', 'dip'] lists 'dip' twice"),
+    ({'map.pip.sign': 0.5}, "parameter 'map.pip.sign' = 0.5: sign must be +1 or -1"),
+    ({'map.pip.sign': 0.0}, "parameter 'map.pip.sign' = 0.0: sign must be +1 or -1"),
+    ({'publish_from': 'timer'},
+     "parameter 'publish_from' = 'timer' is not one of ['receive_thread', 'executor']"),
 ])
-def test_bad_construction_parameters_name_the_problem(context, params, words):
-    overrides = {'autostart': False}
+def test_bad_configuration_names_the_parameter_the_value_and_the_rule(
+        context, params, message):
+    overrides = {'autostart': False, 'joints': JOINTS, 'glove.port': 0}
     overrides.update(params)
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(ConfigError) as err:
         SensorBridgeNode(context=context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in overrides.items()])
-    assert all(w in str(err.value) for w in words)
-
-
-@pytest.mark.parametrize('sign', [0.5, 0.0, -0.9])
-def test_bad_mapping_fails_configure_with_the_reason(context, sign, capfd):
-    node = SensorBridgeNode(context=context, parameter_overrides=[
-        Parameter('joints', value=JOINTS), Parameter('glove.port', value=0),
-        Parameter('autostart', value=False), Parameter('map.pip.sign', value=sign)])
-    try:
-        capfd.readouterr()
-        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
-        logged = capfd.readouterr().err
-        assert 'pip' in logged and 'sign' in logged, logged
-    finally:
-        node.destroy_node()
+            Parameter(k, value=v) for k, v in overrides.items() if v is not None])
+    assert str(err.value).startswith(message), str(err.value)
 
 
 def test_mapping_outside_the_descriptor_range_is_refused_at_start(context):

@@ -17,6 +17,26 @@ import numpy as np
 _DEG = math.pi / 180.0
 
 
+class ChannelError(ValueError):
+    """
+    A channel-map entry that breaks a rule: the field, its value and the rule.
+
+    With ``joint`` it names the joint; with ``prefix`` too (:meth:`ChannelMap.from_flat`),
+    the flat parameter ``<prefix>.<joint>.<field>``.
+    """
+
+    def __init__(self, field: str, value: Any, rule: str, joint: Optional[str] = None,
+                 prefix: Optional[str] = None) -> None:
+        self.field, self.value, self.rule, self.joint = field, value, rule, joint
+        if joint is not None and prefix is not None:
+            text = f"parameter '{prefix}.{joint}.{field}' = {value!r}: {field} {rule}"
+        else:
+            text = f'{field} {rule}, got {value!r}'
+            if joint is not None:
+                text = f'joint {joint!r}: {text}'
+        super().__init__(text)
+
+
 @dataclass(frozen=True)
 class JointChannel:
     """``angle_rad = sign * scale * value_rad + offset`` for one joint."""
@@ -29,17 +49,17 @@ class JointChannel:
     def __post_init__(self) -> None:
         if isinstance(self.channel, bool) or not isinstance(self.channel, (int, np.integer)) \
                 or not 0 <= self.channel < MAX_CHANNELS:
-            raise ValueError(f'channel must be an integer in [0, {MAX_CHANNELS - 1}], '
-                             f'got {self.channel!r}')
-        if self.sign not in (1, -1):
-            raise ValueError(f'sign must be +1 or -1, got {self.sign!r}')
+            raise ChannelError('channel', self.channel,
+                               f'must be an integer in [0, {MAX_CHANNELS - 1}]')
+        if isinstance(self.sign, bool) or self.sign not in (1, -1):
+            raise ChannelError('sign', self.sign, 'must be +1 or -1')
         for name in ('offset', 'scale'):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value):
-                raise ValueError(f'{name} must be a finite number, got {value!r}')
+                raise ChannelError(name, value, 'must be a finite number')
         if self.scale <= 0.0:
-            raise ValueError(f'scale must be > 0 (use sign for direction), got {self.scale}')
+            raise ChannelError('scale', self.scale, 'must be > 0 (use sign for direction)')
         object.__setattr__(self, 'channel', int(self.channel))
         object.__setattr__(self, 'sign', float(self.sign))
         object.__setattr__(self, 'offset', float(self.offset))
@@ -107,21 +127,30 @@ class ChannelMap:
                 raise ValueError(f'joint {joint!r} needs a channel')
             try:
                 channels[joint] = JointChannel(**dict(spec))
-            except ValueError as exc:
-                raise ValueError(f'joint {joint!r}: {exc}') from None
+            except ChannelError as exc:
+                raise ChannelError(exc.field, exc.value, exc.rule, joint) from None
         return cls(list(d) if joints is None else joints, channels)
 
     @classmethod
     def from_flat(cls, params: Mapping[str, Any], joints: Sequence[str],
                   prefix: str = 'glove') -> 'ChannelMap':
-        """From flat ROS parameters ``<prefix>.<joint>.<field>`` (e.g. ``glove.mp.channel``)."""
+        """
+        From flat ROS parameters ``<prefix>.<joint>.<field>`` (e.g. ``glove.mp.channel``).
+
+        A value that breaks a rule raises :class:`ChannelError` naming the flat parameter.
+        """
         nested: Dict[str, Dict[str, Any]] = {}
         for joint in joints:
             for fld in cls.FIELDS:
                 key = f'{prefix}.{joint}.{fld}'
                 if key in params:
                     nested.setdefault(joint, {})[fld] = params[key]
-        return cls.from_dict(nested, joints)
+        try:
+            return cls.from_dict(nested, joints)
+        except ChannelError as exc:
+            if exc.joint is None:
+                raise
+            raise ChannelError(exc.field, exc.value, exc.rule, exc.joint, prefix) from None
 
     def apply(self, sample) -> np.ndarray:
         """Joint angles in rad, in ``joints`` order."""

@@ -2,10 +2,14 @@
 sensor_bridge: device samples -> calibrated joint angles on ``/joint_states`` (lifecycle).
 
 A thin shell over a :class:`~agonist_ros.devices.sensor_backend.SensorBackend` chosen by the
-``backend`` parameter from :data:`BACKENDS` (``glove_stream`` now: the UDP stream of
-``docs/sensor_stream.md``; a tracker backend adds one entry). The backend decodes and drops
-malformed and out-of-order packets in its own thread; this node maps channels to joints
-(``map.<joint>.channel|sign|offset|scale``), applies the jump guard and publishes.
+``backend`` parameter from :data:`BACKENDS` (``glove_stream``: the UDP stream of
+``docs/sensor_stream.md``; a tracker backend adds one entry) and over
+:class:`~agonist_ros.core.bridge_policy.BridgePolicy`, which holds the rules: the channel
+map, the jump guard and the counts per sample, the stream's state (waiting, flowing, stale,
+silent), what is logged and when the stale check runs. The backend decodes and drops
+malformed and out-of-order packets, and packets of other senders, in its own thread. This
+node declares the parameters, wires the backend, the timers and the publishers to the
+policy, and publishes.
 
 Stamps: ``header.stamp`` is the node-clock time at which the receive thread read the
 datagram (right after ``recvfrom``). The device timestamp in each packet is on the glove
@@ -18,35 +22,39 @@ publishers are thread-safe), so no executor wake-up lies between the packet and
 ``/joint_states``; ``publish_from: executor`` hands samples to the executor through a guard
 condition instead. Measured (bench/bridge_publish.py, UDP send -> subscriber in another
 process): receive_thread is at the floor of a bare UDP->rclpy relay, the hand-off adds about
-0.15-0.25 ms at the median and has longer tails (docs/benchmarks.md).
+0.15-0.25 ms at the median and has longer tails (docs/benchmarks.md). The receive thread
+reuses one JointState message and allocates only the angle list per sample.
 
-The executor thread shares the GIL with the receive thread, so it wakes as seldom as it can:
-while samples flow, the staleness check is timed for the moment the newest sample would turn
-stale (``stale_timeout`` after it, once per ``stale_timeout``); only while the stream is stale
-does it poll every half ``stale_timeout`` (at most 50 ms) for samples coming back. The
-publishers go without rclpy's default QoS-event handlers (fewer waitables per wake).
+The executor thread shares the GIL with the receive thread, so the stale timer wakes only
+when the policy asks (:meth:`BridgePolicy.next_wake`). The publishers go without rclpy's
+default QoS-event handlers (fewer waitables per wake).
+
+Configuration errors (an unknown backend, a bad ``joints`` list, a channel map that breaks a
+rule, a glove port that cannot be bound at start) end the process with one line naming the
+parameter, the value and the rule (exit status 2, :func:`common.build_or_exit`).
 """
 
 from collections import deque
 from dataclasses import dataclass
 import math
 import sys
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, List, Optional
 
-from agonist_ros.devices.channel_map import ChannelMap, MappingError
+from agonist_ros.core.bridge_policy import BridgePolicy, Refusal
+from agonist_ros.core.node_policy import check_names
+from agonist_ros.devices.channel_map import ChannelMap
 from agonist_ros.devices.glove_receiver import GloveReceiver
 from agonist_ros.devices.jump_guard import JumpGuard
 from agonist_ros.devices.sensor_backend import SensorBackend
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
-import numpy as np
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 PUBLISH_FROM = ('receive_thread', 'executor')
-#: s after the newest sample would turn stale at which the staleness check runs
-STALE_CHECK_MARGIN = 0.001
+#: diagnostics level (core int) -> DiagnosticStatus level
+_LEVELS = {0: common.OK, 1: common.WARN, 2: common.ERROR}
 
 
 @dataclass
@@ -55,7 +63,7 @@ class Backend:
 
     device: SensorBackend
     #: sample -> joint angles (rad, ``joints`` order; a list of floats or an array); may raise
-    #: MappingError
+    #: ValueError (e.g. MappingError)
     to_angles: Callable[[Any], Any]
     #: what to show in diagnostics (``host:port``, serial number, ...)
     hardware_id: str
@@ -71,12 +79,17 @@ def _declare_glove_stream(node: Node) -> None:
 
 def _create_glove_stream(node: Node, channel_map: ChannelMap,
                          clock: Callable[[], float]) -> Backend:
+    host = node.get_parameter('glove.host').value
+    port = node.get_parameter('glove.port').value
     # The stream keeps to its first sender until that one is stale for stale_timeout; a
     # packet with fewer channels than the map reads is refused as count_mismatch.
-    receiver = GloveReceiver(node.get_parameter('glove.host').value,
-                             node.get_parameter('glove.port').value, clock=clock,
-                             min_channels=channel_map.required_channels,
-                             source_timeout=node.get_parameter('stale_timeout').value)
+    try:
+        receiver = GloveReceiver(host, port, clock=clock,
+                                 min_channels=channel_map.required_channels,
+                                 source_timeout=node.get_parameter('stale_timeout').value)
+    except OSError as exc:
+        raise OSError(exc.errno, f'{exc.strerror} (parameters glove.host = {host!r}, '
+                      f'glove.port = {port})') from exc
     host, port = receiver.address
     return Backend(device=receiver, to_angles=channel_map.apply_list, hardware_id=f'{host}:{port}',
                    close=receiver.close)
@@ -95,45 +108,57 @@ class SensorBridgeNode(Node):
         super().__init__('sensor_bridge', **kwargs)
         common.harden(self)   # invalid lifecycle/parameter requests are refused
         self._now = common.clock_seconds(self)   # node clock, s
-        self._declare_parameters()
+        self._joints, self._channel_map = self._declare_parameters()
+        max_step = self.get_parameter('jump_guard.max_step').value
+        self._policy = BridgePolicy(
+            self._joints, self._channel_map.apply_list,
+            JumpGuard(max_step) if max_step > 0 else None,
+            stale_timeout=self.get_parameter('stale_timeout').value,
+            startup_grace=self.get_parameter('startup_grace').value)
         self._backend: Optional[Backend] = None
         self._pub = None
         self._pub_diag = None
         self._diag_timer = None
         self._stale_timer = None
-        self._guard: Optional[JumpGuard] = None
         self._handoff = deque(maxlen=64)
-        self._msg = JointState()        # the receive thread's reused message
+        self._msg = JointState(name=self._joints)   # the receive thread's reused message
         self._handoff_gc = None
-        self._stale = False
-        self._t_activated = 0.0
-        self._stale_timeout = 0.1
-        self._counts: Dict[str, int] = dict.fromkeys(
-            ('published', 'jump_rejected', 'jump_reacquired', 'mapping_errors'), 0)
-        self._offsets = deque(maxlen=1000)   # receive - device time, s
-        self._last_diag = (0, math.nan)      # (published, time) at the last report
+        self._configure_error = ''
+        self._starting = False
         if self.get_parameter('autostart').value:
-            if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-                self.trigger_activate()
+            self._starting = True
+            try:
+                if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                    # the lifecycle layer swallowed the reason; on_configure kept it
+                    raise common.ConfigError(self._configure_error or 'configure failed')
+            finally:
+                self._starting = False
+            self.trigger_activate()
 
     # -- parameters --------------------------------------------------------------------------
-    def _declare_parameters(self) -> None:
+    def _declare_parameters(self):
+        """Declare every parameter; return (joints, channel map) or raise ConfigError."""
         d = common.declare
         d(self, 'autostart', True, 'Configure and activate at start (so `ros2 run` just works)',
           read_only=True)
         backend = d(self, 'backend', 'glove_stream', 'Sensor device: ' + ' | '.join(BACKENDS),
                     read_only=True, constraints='one of: ' + ', '.join(BACKENDS))
         if backend not in BACKENDS:
-            raise ValueError(f'backend {backend!r} is unknown; known: {sorted(BACKENDS)}')
+            raise common.ConfigError(f"parameter 'backend' = {backend!r} is not one of "
+                                     f'{sorted(BACKENDS)}')
         BACKENDS[backend][0](self)
         joints = self.declare_parameter(
             'joints', Parameter.Type.STRING_ARRAY, common.describe(
                 'Joint names, the order of /joint_states', read_only=True)).value
         if not joints:
-            raise ValueError('parameter "joints" is not set: start with --ros-args '
-                             '--params-file <share>/agonist_ros/config/<config>.yaml')
-        self._joints = list(joints)
-        for k, j in enumerate(self._joints):
+            raise common.ConfigError(
+                "parameter 'joints' is not set: start with --ros-args --params-file "
+                '<share>/agonist_ros/config/<config>.yaml')
+        try:
+            joints = check_names('joints', joints)
+        except ValueError as exc:
+            raise common.ConfigError(str(exc)) from None
+        for k, j in enumerate(joints):
             d(self, f'map.{j}.channel', k, f'Device channel of joint {j}', 0, 1023,
               read_only=True)
             d(self, f'map.{j}.sign', 1.0, f'Direction of joint {j}: +1 or -1 (flexion is '
@@ -144,36 +169,41 @@ class SensorBridgeNode(Node):
               read_only=True)
         d(self, 'jump_guard.max_step', 0.5, 'Largest plausible change of a joint between two '
           'samples, rad (0 = no jump guard)', 0.0, 2 * math.pi, read_only=True)
-        d(self, 'stale_timeout', 0.1, 'No sample for this long -> diagnostics ERROR, s',
+        d(self, 'stale_timeout', 0.1, 'No sample for this long -> stale (diagnostics ERROR '
+          'once the stream has flowed); also how long the stream keeps to its sender, s',
           0.001, 60.0, read_only=True)
-        d(self, 'publish_from', 'receive_thread', 'Where /joint_states is published: '
-          + ' | '.join(PUBLISH_FROM) + ' (receive_thread has the lower latency)',
-          read_only=True, constraints='one of: ' + ', '.join(PUBLISH_FROM))
+        d(self, 'startup_grace', 5.0, 'No sample in this long since activation -> '
+          'diagnostics ERROR and one log line (before: WARN, nothing logged), s',
+          0.0, 600.0, read_only=True)
+        publish_from = d(self, 'publish_from', 'receive_thread', 'Where /joint_states is '
+                         'published: ' + ' | '.join(PUBLISH_FROM) + ' (receive_thread has the '
+                         'lower latency)', read_only=True,
+                         constraints='one of: ' + ', '.join(PUBLISH_FROM))
+        if publish_from not in PUBLISH_FROM:
+            raise common.ConfigError(f"parameter 'publish_from' = {publish_from!r} is not one "
+                                     f'of {list(PUBLISH_FROM)}')
+        return joints, self._build_channel_map(joints)
 
-    def _channel_map(self) -> ChannelMap:
-        params = {}
-        for j in self._joints:
-            for fld in ChannelMap.FIELDS:
-                params[f'map.{j}.{fld}'] = self.get_parameter(f'map.{j}.{fld}').value
-        return ChannelMap.from_flat(params, self._joints, prefix='map')
+    def _build_channel_map(self, joints: List[str]) -> ChannelMap:
+        params = {f'map.{j}.{fld}': self.get_parameter(f'map.{j}.{fld}').value
+                  for j in joints for fld in ChannelMap.FIELDS}
+        try:
+            return ChannelMap.from_flat(params, joints, prefix='map')
+        except ValueError as exc:   # ChannelError names the parameter
+            raise common.ConfigError(str(exc)) from None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def on_configure(self, state: State) -> TransitionCallbackReturn:
-        """Build the mapping and open the device; FAILURE (reason logged) on error."""
+        """Open the device; FAILURE (reason logged, or kept for the start) on error."""
         backend_name = self.get_parameter('backend').value
-        publish_from = self.get_parameter('publish_from').value
         try:
-            if publish_from not in PUBLISH_FROM:
-                raise ValueError(f'publish_from {publish_from!r} is not one of {PUBLISH_FROM}')
-            channel_map = self._channel_map()
-            backend = BACKENDS[backend_name][1](self, channel_map, self._now)
+            backend = BACKENDS[backend_name][1](self, self._channel_map, self._now)
         except (ValueError, OSError) as exc:
-            self.get_logger().error(f'configure failed: {exc}')
+            self._configure_error = f'{backend_name}: {exc}'
+            if not self._starting:   # at start the reason ends the process (one line)
+                self.get_logger().error(f'configure failed: {self._configure_error}')
             return TransitionCallbackReturn.FAILURE
-        max_step = self.get_parameter('jump_guard.max_step').value
-        self._guard = JumpGuard(max_step) if max_step > 0 else None
         self._backend = backend
-        self._stale_timeout = self.get_parameter('stale_timeout').value
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
                                                event_callbacks=common.publisher_events())
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
@@ -185,16 +215,18 @@ class SensorBridgeNode(Node):
         """Start publishing and receiving."""
         self._pub = self.create_publisher(JointState, '/joint_states', common.SENSOR_QOS,
                                           event_callbacks=common.publisher_events())
-        self._t_activated = self._now()
-        self._stale = False
-        # no sample yet: stale when stale_timeout has passed since now (then re-armed)
-        self._stale_timer = self.create_timer(self._stale_timeout + STALE_CHECK_MARGIN,
-                                              self._check_stale)
+        now = self._now()
+        self._policy.activate(now)
+        self._stale_timer = self.create_timer(self._policy.next_wake(now) - now,
+                                              self._on_stale_timer)
+        if self.get_clock().ros_time_is_active and now == 0.0:
+            self.get_logger().warning(
+                'use_sim_time is true but no /clock message has been received: samples are '
+                'stamped 0 and the stale check waits until /clock is published')
         if self.get_parameter('publish_from').value == 'executor':
             self._handoff_gc = self.create_guard_condition(self._drain)
             self._backend.device.start(self._on_sample_handoff)
         else:
-            self._msg = JointState(name=self._joints)
             self._backend.device.start(self._on_sample)
         return super().on_activate(state)
 
@@ -221,6 +253,7 @@ class SensorBridgeNode(Node):
     def _stop_io(self) -> None:
         if self._backend is not None:
             self._backend.device.stop()   # no sample callback runs after this
+        self._policy.deactivate()
         for entity, destroy in ((self._stale_timer, self.destroy_timer),
                                 (self._handoff_gc, self.destroy_guard_condition),
                                 (self._pub, self.destroy_publisher)):
@@ -254,49 +287,34 @@ class SensorBridgeNode(Node):
         return self._backend.hardware_id if self._backend is not None else ''
 
     # -- samples (receive thread) ------------------------------------------------------------
-    def _to_message(self, sample, receive_time: float,
-                    msg: Optional[JointState] = None) -> Optional[JointState]:
-        """Map, guard and stamp one sample into ``msg`` (a new one if None); None if dropped."""
-        try:
-            angles = self._backend.to_angles(sample)
-        except MappingError as exc:
-            self._counts['mapping_errors'] += 1
-            self.get_logger().warning(f'dropped sample: {exc}', throttle_duration_sec=2.0)
-            return None
-        if self._guard is not None:
-            verdict = self._guard.check(angles)
-            if verdict.reacquired:
-                self._counts['jump_reacquired'] += len(verdict.reacquired)
-            if not verdict.accepted:
-                self._counts['jump_rejected'] += 1
-                self.get_logger().warning(f'jump guard: {verdict.reason}',
-                                          throttle_duration_sec=2.0)
-                return None
-        device_time = getattr(sample, 'device_time', None)
-        if device_time is not None:
-            self._offsets.append(receive_time - device_time)
-        if msg is None:
-            msg = JointState(name=self._joints)
+    def _stamped(self, msg: JointState, angles: List[float], receive_time: float) -> JointState:
         ns = int(round(receive_time * 1e9))
         stamp = msg.header.stamp
         stamp.sec, stamp.nanosec = divmod(ns, 1_000_000_000)
-        msg.position = angles if isinstance(angles, list) else angles.tolist()
+        msg.position = angles
         return msg
 
     def _on_sample(self, sample, receive_time: float) -> None:
         # One message, reused: publish() has serialised it when it returns, and only the
         # receive thread calls this.
-        msg = self._to_message(sample, receive_time, self._msg)
-        pub = self._pub
-        if msg is not None and pub is not None:
-            pub.publish(msg)
-            self._counts['published'] += 1
+        out = self._policy.on_sample(receive_time, sample)
+        if type(out) is list:
+            pub = self._pub
+            if pub is not None:
+                pub.publish(self._stamped(self._msg, out, receive_time))
+        elif out.log:
+            self.get_logger().warning(out.reason)
 
     def _on_sample_handoff(self, sample, receive_time: float) -> None:
-        msg = self._to_message(sample, receive_time)
+        out = self._policy.on_sample(receive_time, sample)
+        if isinstance(out, Refusal):
+            if out.log:
+                self.get_logger().warning(out.reason)
+            return
         gc = self._handoff_gc
-        if msg is not None and gc is not None:
-            self._handoff.append(msg)
+        if gc is not None:
+            self._handoff.append(self._stamped(JointState(name=self._joints), out,
+                                               receive_time))
             gc.trigger()
 
     def _drain(self) -> None:
@@ -305,74 +323,33 @@ class SensorBridgeNode(Node):
             msg = self._handoff.popleft()
             if pub is not None:
                 pub.publish(msg)
-                self._counts['published'] += 1
 
-    # -- staleness, diagnostics --------------------------------------------------------------
-    def _age(self) -> float:
-        """Seconds since the last accepted sample (since activation if none yet)."""
-        backend = self._backend
-        if backend is None:
-            return math.inf
-        last = backend.device.stats().last_sample_time
-        if math.isnan(last):
-            last = self._t_activated
-        return self._now() - last
-
-    def _check_stale(self) -> None:
-        age = self._age()
-        stale = age > self._stale_timeout
-        if stale != self._stale:
-            self._stale = stale
-            if stale:
-                self.get_logger().error(f'no sample for {age:.3f} s (stale_timeout '
-                                        f'{self._stale_timeout} s)')
-            else:
-                self.get_logger().info('samples flowing again')
+    # -- the stale timer, diagnostics --------------------------------------------------------
+    def _on_stale_timer(self) -> None:
+        now = self._now()
+        tick = self._policy.on_tick(now)
+        # one call site per level: rclpy's logger refuses a severity change at one site
+        if tick.log_level == 'error':
+            self.get_logger().error(tick.log)
+        elif tick.log_level == 'warning':
+            self.get_logger().warning(tick.log)
+        elif tick.log_level == 'info':
+            self.get_logger().info(tick.log)
+        if tick.report:
             self._publish_diagnostics()   # report the change at once
         timer = self._stale_timer
         if timer is not None:
-            # Next check: when the newest sample turns stale (samples flowing), or the next
-            # poll for samples coming back (stale).
-            wait = (min(self._stale_timeout / 2, 0.05) if stale
-                    else self._stale_timeout - age + STALE_CHECK_MARGIN)
-            timer.timer_period_ns = max(int(wait * 1e9), 1_000_000)
+            timer.timer_period_ns = max(int((tick.next_wake - now) * 1e9), 1_000_000)
             timer.reset()
 
     def _publish_diagnostics(self) -> None:
         pub, backend = self._pub_diag, self._backend
         if pub is None or backend is None:
             return
-        st = backend.device.stats()
-        now = self._now()
-        published = self._counts['published']
-        n0, t0 = self._last_diag
-        rate = (published - n0) / (now - t0) if now > t0 else math.nan
-        self._last_diag = (published, now)
-        active = self._pub is not None
-        age = self._age() if active else math.nan
-        if not active:
-            level, message = common.OK, 'inactive'
-        elif age > self._stale_timeout:
-            level, message = common.ERROR, (f'stale: no sample for {age:.3f} s '
-                                            f'(stale_timeout {self._stale_timeout} s)')
-        elif st.malformed or st.out_of_order or st.duplicates or self._counts['jump_rejected']:
-            level, message = common.OK, 'streaming (some packets dropped, see counters)'
-        else:
-            level, message = common.OK, 'streaming'
-        offsets = np.array(self._offsets) if self._offsets else None
-        pairs = [('backend', self.get_parameter('backend').value), ('age_s', age),
-                 ('rate_hz', rate), ('received', st.received), ('accepted', st.accepted),
-                 ('malformed', st.malformed), ('duplicates', st.duplicates),
-                 ('out_of_order', st.out_of_order), ('lost', st.lost),
-                 ('restarts', st.restarts), ('callback_errors', st.callback_errors),
-                 ('last_error', st.last_error)]
-        pairs += [(f'malformed.{k}', v) for k, v in sorted(st.malformed_by_kind.items())]
-        pairs += list(self._counts.items())
-        if offsets is not None:
-            pairs += [('clock_offset_min_s', float(offsets.min())),
-                      ('clock_offset_spread_ms', float((offsets.max() - offsets.min()) * 1e3))]
+        level, message, pairs = self._policy.diagnostics(self._now(), backend.device.stats())
+        pairs = [('backend', self.get_parameter('backend').value)] + pairs
         pub.publish(common.diagnostic_array(self, [common.status(
-            self, level, message, pairs, hardware_id=backend.hardware_id)]))
+            self, _LEVELS[level], message, pairs, hardware_id=backend.hardware_id)]))
 
 
 def main(args=None) -> int:
@@ -380,7 +357,8 @@ def main(args=None) -> int:
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
         'Parameters: backend (' + ', '.join(BACKENDS) + '), glove.host, glove.port, joints, '
         'map.<joint>.{channel, sign, offset, scale}, jump_guard.max_step, stale_timeout, '
-        'publish_from, autostart. Publishes /joint_states and /diagnostics.'),
+        'startup_grace, publish_from, autostart. Publishes /joint_states and /diagnostics. '
+        'A configuration error ends it with one line and exit status 2.'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('sensor_bridge', args)
     node = common.build_or_exit('sensor_bridge', SensorBridgeNode)

@@ -50,6 +50,8 @@ ar_ac_controller:
     mode: feedforward               # the paper's section 6 experiment (eq. 8-17 only)
     rate_hz: 200.0
     stale_timeout: 0.1
+    future_tolerance: 0.05          # s: /joint_states stamped further ahead of this node's
+                                    # clock are refused (a clock not in sync)
     joint.dip.flexor: p1
     joint.dip.extensor: pe
     joint.dip.theta_min: -1.5707963267948966

@@ -50,6 +50,8 @@ ar_ac_controller:
     mode: feedback                  # paper section 5: u = PID(e), Ar by eq. 7
     rate_hz: 200.0
     stale_timeout: 0.1              # s without a fresh /joint_states -> stale policy
+    future_tolerance: 0.05          # s: /joint_states stamped further ahead of this node's
+                                    # clock are refused (a clock not in sync)
     joint.hinge.flexor: flexor
     joint.hinge.extensor: extensor
     joint.hinge.theta_min: -1.5707963267948966   # -90 deg (Table 2: 180 deg range)

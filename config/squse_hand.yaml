@@ -98,6 +98,8 @@ ar_ac_controller:
     mode: feedforward
     rate_hz: 200.0
     stale_timeout: 0.1
+    future_tolerance: 0.05          # s: /joint_states stamped further ahead of this node's
+                                    # clock are refused (a clock not in sync)
     # index_dip: shares extensor index_e (eq. 13)
     joint.index_dip.flexor: index_dip_f
     joint.index_dip.extensor: index_e

@@ -1,13 +1,17 @@
 """ar_ac_controller as a live rclpy node: parameters (what `ros2 param` does), topics, safety."""
 
 import math
+import time
 
 from agonist_ros.core.params import config_path
 from agonist_ros.nodes.ar_ac_controller import ArAcControllerNode, STATE_FIELDS
+from agonist_ros.nodes.common import ConfigError
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from node_harness import Graph, wait_until
+from node_harness import Graph, values_of, wait_until
 import pytest
 import rclpy
+from rclpy.duration import Duration
+from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -63,10 +67,19 @@ class ControllerGraph:
         return [p.double_value if p.type == 3 else p
                 for p in self.call(self.params.get_parameters(list(names))).values]
 
-    def measure(self, **angles):
+    def measure(self, ahead=0.0, **angles):
+        """Publish a measurement stamped now (plus ``ahead`` s) on the node clock."""
         msg = JointState(name=list(angles), position=[float(v) for v in angles.values()])
-        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.header.stamp = (self.node.get_clock().now()
+                            + Duration(nanoseconds=int(ahead * 1e9))).to_msg()
         self.meas_pub.publish(msg)
+
+    def report(self, predicate, timeout=3.0):
+        """Wait for a diagnostics status whose (status, key/values) satisfy ``predicate``."""
+        found = wait_until(lambda: [s for s in self.diags if predicate(s, values_of(s))],
+                           timeout)
+        assert found, [(s.message, values_of(s)) for s in self.diags[-3:]]
+        return found[-1]
 
     def target(self, **angles):
         self.target_pub.publish(JointState(name=list(angles),
@@ -196,7 +209,7 @@ def test_bad_targets_are_refused_counted_and_the_last_valid_target_stays(one_dof
     assert one_dof.wait(lambda: one_dof.commands and
                         one_dof.commands[-1] == pytest.approx(sixty))
     one_dof.target_pub.publish(msg)
-    assert one_dof.wait(lambda: one_dof.node._counts['refused_targets'] == 1)
+    one_dof.report(lambda s, v: v['refused_targets'] == '1')
     assert one_dof.next_command() == pytest.approx(sixty)   # still -60 deg
 
 
@@ -226,11 +239,93 @@ def test_safe_output_on_shutdown(one_dof):
     assert one_dof.wait(lambda: [0.0, 0.0] in one_dof.commands[n:])
 
 
+def test_a_measurement_stamped_in_the_future_cannot_keep_a_dead_sensor_fresh(one_dof):
+    """
+    The sensor dies, then one /joint_states stamped 30 s ahead arrives (feedback mode).
+
+    It is refused and counted; the measurement turns stale and the stale policy runs
+    feedforward (eq. 5, integrators held) instead of a PID winding up on the frozen angle.
+    """
+    assert one_dof.get_params('mode')[0].string_value == 'feedback'
+    for _ in range(20):                     # the bridge, alive: the joint straight (0 rad)
+        one_dof.measure(hinge=0.0)
+        time.sleep(0.01)
+    one_dof.next_command()
+    # ... dead. One message stamped 30 s ahead (sent three times: best effort QoS)
+    for _ in range(3):
+        one_dof.measure(ahead=30.0, hinge=0.0)
+    n = len(one_dof.commands)               # stale_timeout (0.1 s) later: 20 timer cycles
+    assert one_dof.wait(lambda: len(one_dof.commands) >= n + 40, timeout=5.0)
+    # feedforward of -30 deg at Ac 0.15: Ar = 1/3, Pf = 0.1, Pe = 0.05, and it stays there
+    n = len(one_dof.commands)
+    assert one_dof.wait(lambda: len(one_dof.commands) >= n + 200, timeout=5.0)
+    feedforward = [0.1, 0.05]
+    assert all(c == pytest.approx(feedforward, abs=1e-9) for c in one_dof.commands[n:]), \
+        f'flexor up to {max(c[0] for c in one_dof.commands[n:]):.4f} MPa'
+    status = one_dof.report(lambda s, v: v.get('future_stamps', '0') != '0'
+                            and 'stale' in s.message)
+    assert status.level == DiagnosticStatus.WARN and 'running' not in status.message
+    assert 'ahead refused' in status.message, status.message
+
+
+def test_a_second_publisher_on_joint_states_is_a_warning(one_dof):
+    one_dof.report(lambda s, v: v['joint_states_publishers'] == '1')
+    stray = one_dof.graph.add(Node('stray_joint_states', context=one_dof.ctx))
+    stray.create_publisher(JointState, '/joint_states', 5)
+    status = one_dof.report(lambda s, v: v['joint_states_publishers'] == '2', timeout=5.0)
+    assert status.level == DiagnosticStatus.WARN
+    assert '2 publishers on /joint_states' in status.message, status.message
+    assert '/stray_joint_states' in status.message, status.message
+
+
+def test_use_sim_time_without_a_clock_says_so_and_commands_nothing(capfd):
+    capfd.readouterr()
+    g = ControllerGraph('one_dof', ['-p', 'ar_ac_controller:use_sim_time:=true'])
+    try:
+        g.target(hinge=-0.3)
+        g.measure(hinge=-0.2)
+        status = g.report(lambda s, v: v['no_clock'] != '0', timeout=5.0)
+        assert status.level == DiagnosticStatus.ERROR and '/clock' in status.message
+        assert g.commands == []
+        logged = capfd.readouterr().err
+        assert 'no /clock message has been received' in logged, logged
+        assert 'went backwards' not in logged
+    finally:
+        g.close()
+
+
+def test_ac_and_target_are_declared_only_where_the_configuration_gives_them(finger):
+    listed = finger.call(finger.params.list_parameters(prefixes=['joint'])).result.names
+    assert 'joint.mp.ac' in listed and 'joint.dip.ac' not in listed
+    assert {'joint.dip.target', 'joint.pip.target', 'joint.mp.target'} <= set(listed)
+
+
 def test_starting_without_a_config_explains_itself():
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=[])
     try:
-        with pytest.raises(ValueError, match='--params-file'):
+        with pytest.raises(ConfigError, match="parameter 'joints' is not set.*--params-file"):
             ArAcControllerNode(context=ctx)
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+@pytest.mark.parametrize('overrides, message', [
+    ({'joints': ['hinge', 'hinge']}, "parameter 'joints' = ['hinge', 'hinge'] lists 'hinge' "
+     'twice'),
+    ({'actuators': ['flexor', 'extensor', 'flexor']}, "parameter 'actuators' = ['flexor', "
+     "'extensor', 'flexor'] lists 'flexor' twice"),
+    ({'joint.hinge.flexor': ''}, "parameter 'joint.hinge.flexor' is not set"),
+    ({'joint.hinge.flexor': 'biceps'}, "joint.hinge.flexor = 'biceps' is not an actuator "
+     "(actuators: ['flexor', 'extensor'])"),
+])
+def test_a_bad_configuration_names_the_parameter_the_value_and_the_rule(overrides, message):
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file', config_path('one_dof')])
+    try:
+        with pytest.raises(ConfigError) as err:
+            ArAcControllerNode(context=ctx, parameter_overrides=[
+                Parameter(k, value=v) for k, v in overrides.items()])
+        assert str(err.value).startswith(message), str(err.value)
     finally:
         rclpy.shutdown(context=ctx)

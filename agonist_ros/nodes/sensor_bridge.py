@@ -48,6 +48,7 @@ from agonist_ros.devices.jump_guard import JumpGuard
 from agonist_ros.devices.sensor_backend import SensorBackend
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -206,7 +207,9 @@ class SensorBridgeNode(Node):
         self._backend = backend
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
                                                event_callbacks=common.publisher_events())
-        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        # the report runs on the steady clock: it also comes while no /clock is received
+        self._diag_timer = self.create_timer(
+            1.0, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'{backend_name} on {backend.hardware_id}: '
                                f'{len(self._joints)} joints {self._joints}')
         return TransitionCallbackReturn.SUCCESS

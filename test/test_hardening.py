@@ -10,11 +10,13 @@ import os
 import random
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
 
 from agonist_ros.core.params import config_path
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from node_harness import Graph
@@ -229,6 +231,88 @@ def test_a_value_out_of_range_or_of_the_wrong_type_ends_the_node_with_one_line(
     assert 'Traceback' not in out, out
     lines = [line for line in out.splitlines() if 'configuration error' in line]
     assert len(lines) == 1 and expected in lines[0], out
+
+
+def _edited(tmp_path, edits):
+    """Write one_dof.yaml with ``edits`` ((old line, new line) pairs) applied; return its path."""
+    text = open(config_path('one_dof')).read()
+    for old, new in edits:
+        assert old in text, f'{old!r} is not in one_dof.yaml'
+        text = text.replace(old, new, 1)
+    path = tmp_path / 'edited.yaml'
+    path.write_text(text)
+    return path
+
+
+_FATAL_STAMP = re.compile(r'\[FATAL\] \[(\d+\.\d+)\] \[[a-z_]+\]: configuration error: (.*)')
+
+
+@pytest.mark.parametrize('node, edits, extra, expected', [
+    ('ar_ac_controller', [('joints: [hinge]', 'joints: [hinge, hinge]')], [],
+     "parameter 'joints' = ['hinge', 'hinge'] lists 'hinge' twice"),
+    ('sensor_bridge', [('joints: [hinge]', 'joints: [hinge, hinge]')], [],
+     "parameter 'joints' = ['hinge', 'hinge'] lists 'hinge' twice"),
+    ('ar_ac_controller', [('    joint.hinge.flexor: flexor\n', '')], [],
+     "parameter 'joint.hinge.flexor' is not set"),
+    ('ar_ac_controller', [('joint.hinge.flexor: flexor', 'joint.hinge.flexor: biceps')], [],
+     "joint.hinge.flexor = 'biceps' is not an actuator (actuators: ['flexor', 'extensor'])"),
+    ('ar_ac_controller', [('actuators: [flexor, extensor]', 'actuators: [flexor]')], [],
+     "joint.hinge.extensor = 'extensor' is not an actuator (actuators: ['flexor'])"),
+    ('ar_ac_controller', [], ['ar_ac_controller:future_tolerance:=-1.0'],
+     "parameter 'future_tolerance' = -1.0 is outside its range [0.0, 10.0]"),
+    ('sensor_bridge', [('map.hinge.sign: 1.0', 'map.hinge.sign: 0.5')], [],
+     "parameter 'map.hinge.sign' = 0.5: sign must be +1 or -1"),
+    ('sensor_bridge', [('backend: glove_stream', 'backend: tracker')], [],
+     "parameter 'backend' = 'tracker' is not one of ['glove_stream']"),
+    ('sensor_bridge', [], ['sensor_bridge:startup_grace:=-2.0'],
+     "parameter 'startup_grace' = -2.0 is outside its range [0.0, 600.0]"),
+])
+def test_a_configuration_error_of_the_bridge_or_the_controller_ends_it_with_one_line(
+        colcon_install, env, tmp_path, node, edits, extra, expected):
+    """One [FATAL] line naming parameter, value and rule; exit 2 within 5 s of the start."""
+    t_start = time.time()
+    proc = _start(colcon_install, env, node, _edited(tmp_path, edits), extra)
+    out, _ = _one_line_exit(proc)
+    assert proc.returncode == 2, out
+    assert 'Traceback' not in out and '[ERROR]' not in out, out
+    lines = [m for m in map(_FATAL_STAMP.search, out.splitlines()) if m]
+    assert len(lines) == 1 and lines[0][2].startswith(expected), out
+    # the node's own log stamp: how long it took, whatever this test process was doing
+    assert float(lines[0][1]) - t_start <= 5.0, out
+
+
+def test_the_bridge_exits_when_it_cannot_bind_the_glove_port_at_start(colcon_install, env):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as blocker:
+        blocker.bind(('127.0.0.1', 0))
+        port = blocker.getsockname()[1]
+        proc = _start(colcon_install, env, 'sensor_bridge', config_path('one_dof'),
+                      ['sensor_bridge:glove.host:=127.0.0.1', f'sensor_bridge:glove.port:={port}'])
+        out, _ = _one_line_exit(proc)
+    assert proc.returncode == 2, out
+    lines = [line for line in out.splitlines() if 'configuration error' in line]
+    assert len(lines) == 1, out
+    assert f'cannot bind UDP 127.0.0.1:{port}' in lines[0] and 'glove.port' in lines[0], out
+    assert 'Traceback' not in out and '[ERROR]' not in out, out
+
+
+def test_the_bridge_starts_quietly_without_a_glove(colcon_install, env, client):
+    """No sample yet: WARN in /diagnostics after stale_timeout, no ERROR logged before grace."""
+    seen = []
+    sub = client.helper.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda m: seen.extend(s for s in m.status if s.name.endswith('sensor_bridge')), 10)
+    proc = _start(colcon_install, env, 'sensor_bridge', config_path('one_dof'),
+                  ['sensor_bridge:startup_grace:=30.0'])
+    try:
+        assert wait_until(lambda: any(s.level == DiagnosticStatus.WARN
+                                      and 'no sample yet' in s.message for s in seen), 20.0), \
+            [s.message for s in seen]
+        assert proc.poll() is None
+    finally:
+        client.helper.destroy_subscription(sub)
+        out = _finish(proc)
+    assert proc.returncode == 0, out
+    assert '[ERROR]' not in out and 'Traceback' not in out, out
 
 
 # -- parent death ----------------------------------------------------------------------------

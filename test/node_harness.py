@@ -89,3 +89,15 @@ def diagnostics_of(messages, hardware_id):
 def values_of(status):
     """Return a DiagnosticStatus's key/values as a dict."""
     return {kv.key: kv.value for kv in status.values}
+
+
+def wait_for_status(statuses, predicate, timeout=3.0):
+    """
+    Wait for a DiagnosticStatus of ``statuses()`` with ``predicate(status, values)``; return it.
+
+    ``values`` is the status's key/values as a dict; the last matching status is returned, and
+    the assertion message lists the last three statuses seen.
+    """
+    found = wait_until(lambda: [s for s in statuses() if predicate(s, values_of(s))], timeout)
+    assert found, [(s.message, values_of(s)) for s in statuses()[-3:]]
+    return found[-1]

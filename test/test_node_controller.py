@@ -7,7 +7,7 @@ from agonist_ros.core.params import config_path
 from agonist_ros.nodes.ar_ac_controller import ArAcControllerNode, STATE_FIELDS
 from agonist_ros.nodes.common import ConfigError
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from node_harness import Graph, values_of, wait_until
+from node_harness import Graph, wait_for_status, wait_until
 import pytest
 import rclpy
 from rclpy.duration import Duration
@@ -76,10 +76,7 @@ class ControllerGraph:
 
     def report(self, predicate, timeout=3.0):
         """Wait for a diagnostics status whose (status, key/values) satisfy ``predicate``."""
-        found = wait_until(lambda: [s for s in self.diags if predicate(s, values_of(s))],
-                           timeout)
-        assert found, [(s.message, values_of(s)) for s in self.diags[-3:]]
-        return found[-1]
+        return wait_for_status(lambda: self.diags, predicate, timeout)
 
     def target(self, **angles):
         self.target_pub.publish(JointState(name=list(angles),

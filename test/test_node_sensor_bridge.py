@@ -11,7 +11,7 @@ from agonist_ros.nodes.valve_driver import ValveDriverNode
 from agonist_ros.sim.emulators import GloveEmulator
 from conftest import REPO
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from node_harness import diagnostics_of, Graph, values_of, wait_until
+from node_harness import diagnostics_of, Graph, values_of, wait_for_status, wait_until
 import pytest
 import rclpy
 from rclpy.exceptions import InvalidParameterValueException
@@ -75,10 +75,8 @@ class Rig:
         return diagnostics_of(self.diagnostics, self.hardware_id)
 
     def report(self, predicate, timeout=3.0):
-        """Wait for a diagnostics status whose key/values satisfy ``predicate``; return them."""
-        found = wait_until(lambda: [s for s in self.diag() if predicate(values_of(s))], timeout)
-        assert found, [values_of(s) for s in self.diag()]
-        return found[-1]
+        """Wait for a diagnostics status whose key/values satisfy ``predicate``; return it."""
+        return wait_for_status(self.diag, lambda s, v: predicate(v), timeout)
 
     def close(self):
         self.graph.close()

@@ -223,15 +223,16 @@ def test_stale_is_reported_when_the_newest_sample_turns_stale(rig):
 def test_start_up_is_quiet_then_warns_then_errors_after_the_grace_period(rig, capfd):
     """No sample at all: nothing logged and WARN at first; ERROR once startup_grace is over."""
     capfd.readouterr()
-    r = rig(**{'stale_timeout': 0.05, 'startup_grace': 1.0})
+    r = rig(**{'stale_timeout': 0.05, 'startup_grace': 3.0})   # reports come at 1 Hz
     warn = r.report(lambda v: v['state'] == 'waiting' and float(v['age_s']) > 0.05)
     assert warn.level == DiagnosticStatus.WARN and 'no sample yet' in warn.message
+    assert float(values_of(warn)['age_s']) < 3.0
     assert '[ERROR]' not in capfd.readouterr().err
-    err = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.ERROR], 3.0)
+    err = wait_until(lambda: [s for s in r.diag() if s.level == DiagnosticStatus.ERROR], 5.0)
     assert err and 'since activation' in err[0].message, [s.message for s in r.diag()]
-    assert float(values_of(err[0])['age_s']) >= 1.0
+    assert float(values_of(err[0])['age_s']) >= 3.0
     logged = capfd.readouterr().err
-    assert logged.count('[ERROR]') == 1 and 'startup_grace 1 s' in logged, logged
+    assert logged.count('[ERROR]') == 1 and 'startup_grace 3 s' in logged, logged
     # the first sample ends it, logged at INFO
     r.glove.send_angles([0.1] * N_CHANNELS)
     r.report(lambda v: v['state'] == 'flowing')

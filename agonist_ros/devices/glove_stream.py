@@ -2,7 +2,8 @@
 The glove stream's names in one module: re-exports of the modules that hold each idea.
 
 Code written against this single module (``from agonist_ros.devices.glove_stream import
-SensorBackend``) keeps working; new code imports from the module that holds the idea:
+SensorBackend``) keeps working; nothing in agonist_ros imports it, and new code imports from
+the module that holds the idea:
 
 * :mod:`~agonist_ros.devices.glove_wire`: packet format, :func:`encode_packet`,
   :func:`decode_packet`, :class:`PacketError` and its kinds, :class:`GloveSample`;

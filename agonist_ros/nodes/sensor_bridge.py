@@ -30,8 +30,12 @@ when the policy asks (:meth:`BridgePolicy.next_wake`). The publishers go without
 default QoS-event handlers (fewer waitables per wake).
 
 Configuration errors (an unknown backend, a bad ``joints`` list, a channel map that breaks a
-rule, a glove port that cannot be bound at start) end the process with one line naming the
-parameter, the value and the rule (exit status 2, :func:`common.build_or_exit`).
+rule) end the process with one line naming the parameter, the value and the rule (exit status
+2, :func:`common.build_or_exit`); so does a device that cannot be opened at start (a glove
+port in use): the lifecycle layer would swallow the configure failure and leave the node
+unconfigured, so with ``autostart`` it is raised as a :class:`common.ConfigError`. (The bridge
+drives nothing: without it the controller's measurements go stale and its ``stale_policy``
+runs.) Through ``<node>/change_state`` a configure failure is logged and answered FAILURE.
 """
 
 from collections import deque
@@ -199,7 +203,7 @@ class SensorBridgeNode(Node):
         backend_name = self.get_parameter('backend').value
         try:
             backend = BACKENDS[backend_name][1](self, self._channel_map, self._now)
-        except (ValueError, OSError) as exc:
+        except (ValueError, OSError, RuntimeError) as exc:   # e.g. a device that is not there
             self._configure_error = f'{backend_name}: {exc}'
             if not self._starting:   # at start the reason ends the process (one line)
                 self.get_logger().error(f'configure failed: {self._configure_error}')

@@ -222,22 +222,20 @@ class ArAcControllerNode(Node):
                                                       for p in parameters))
 
     # -- inputs, cycles ----------------------------------------------------------------------
+    # The clock is read under the lock: cycles see their times in the order they run.
     def _on_target(self, msg: JointState) -> None:
-        now = self._now()
         with self._lock:
-            self._act(self._policy.on_target(now, msg.name, msg.position))
+            self._act(self._policy.on_target(self._now(), msg.name, msg.position))
 
     def _on_measurement(self, msg: JointState) -> None:
         stamp = msg.header.stamp
-        now = self._now()
         with self._lock:
-            self._act(self._policy.on_measurement(now, msg.name, msg.position,
+            self._act(self._policy.on_measurement(self._now(), msg.name, msg.position,
                                                   stamp.sec + stamp.nanosec * 1e-9))
 
     def _on_timer(self) -> None:
-        now = self._now()
         with self._lock:
-            self._act(self._policy.on_tick(now))
+            self._act(self._policy.on_tick(self._now()))
 
     def _act(self, out) -> None:
         """Publish a cycle's command (and state), or log a refusal the policy wants logged."""

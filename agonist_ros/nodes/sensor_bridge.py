@@ -42,7 +42,7 @@ from collections import deque
 from dataclasses import dataclass
 import math
 import sys
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from agonist_ros.core.bridge_policy import BridgePolicy, Refusal
 from agonist_ros.core.node_policy import check_names
@@ -73,6 +73,8 @@ class Backend:
     #: what to show in diagnostics (``host:port``, serial number, ...)
     hardware_id: str
     close: Callable[[], None]
+    #: the backend's own key/values for the report (sensors, status bits, ...), if any
+    diagnostics: Callable[[], List[Tuple[str, Any]]] = list
 
 
 def _declare_glove_stream(node: Node) -> None:
@@ -355,6 +357,7 @@ class SensorBridgeNode(Node):
             return
         level, message, pairs = self._policy.diagnostics(self._now(), backend.device.stats())
         pairs = [('backend', self.get_parameter('backend').value)] + pairs
+        pairs += backend.diagnostics()
         pub.publish(common.diagnostic_array(self, [common.status(
             self, _LEVELS[level], message, pairs, hardware_id=backend.hardware_id)]))
 

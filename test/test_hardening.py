@@ -263,7 +263,7 @@ _FATAL_STAMP = re.compile(r'\[FATAL\] \[(\d+\.\d+)\] \[[a-z_]+\]: configuration 
     ('sensor_bridge', [('map.hinge.sign: 1.0', 'map.hinge.sign: 0.5')], [],
      "parameter 'map.hinge.sign' = 0.5: sign must be +1 or -1"),
     ('sensor_bridge', [('backend: glove_stream', 'backend: tracker')], [],
-     "parameter 'backend' = 'tracker' is not one of ['glove_stream']"),
+     "parameter 'backend' = 'tracker' is not one of ['atc3dg', 'glove_stream', 'replay']"),
     ('sensor_bridge', [], ['sensor_bridge:startup_grace:=-2.0'],
      "parameter 'startup_grace' = -2.0 is outside its range [0.0, 600.0]"),
 ])

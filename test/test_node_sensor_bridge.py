@@ -309,7 +309,7 @@ def test_port_in_use_at_start_is_a_configuration_error(context):
 
 @pytest.mark.parametrize('params, message', [
     ({'backend': 'atc3dg_not_yet'},
-     "parameter 'backend' = 'atc3dg_not_yet' is not one of ['glove_stream']"),
+     "parameter 'backend' = 'atc3dg_not_yet' is not one of ['atc3dg', 'glove_stream', 'replay']"),
     ({'joints': None}, "parameter 'joints' is not set"),
     ({'joints': ['dip', 'pip', 'dip']},
      "parameter 'joints' = ['dip', 'pip', 'dip'] lists 'dip' twice"),

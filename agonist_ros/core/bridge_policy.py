@@ -191,12 +191,16 @@ class BridgePolicy:
         return now + min(self.stale_timeout / 2, MAX_POLL)
 
     # -- the report --------------------------------------------------------------------------
-    def diagnostics(self, now: float, stats: Any) -> Tuple[int, str, List[Tuple[str, Any]]]:
+    def diagnostics(self, now: float, stats: Any, problem: str = '',
+                    refusal_label: str = 'malformed') -> Tuple[int, str, List[Tuple[str, Any]]]:
         """
         Return (level, message, key/values) of the report at ``now``.
 
-        ``stats`` is the backend's :class:`~agonist_ros.devices.sensor_backend.BackendStats`.
-        The rate and "packets from another sender" cover the time since the last report.
+        ``stats`` is the backend's :class:`~agonist_ros.devices.sensor_backend.BackendStats`;
+        ``problem`` why the device's last reading was refused ('' if it was not: a WARN while
+        the stream flows); ``refusal_label`` the key of the backend's dropped readings
+        (``malformed`` packets of the glove, ``refused`` tracker records). The rate and
+        "packets from another sender" cover the time since the last report.
         """
         state, age = self._classify(now)
         published = self.published
@@ -204,14 +208,15 @@ class BridgePolicy:
         rate = (published - n0) / (now - t0) if now > t0 else math.nan
         foreign = getattr(stats, 'foreign_packets', 0)
         self._last_report = (published, now, foreign)
-        level, message = self._level(state, age, stats, foreign - f0)
+        level, message = self._level(state, age, stats, foreign - f0, problem)
         pairs = [('state', state), ('age_s', age), ('rate_hz', rate),
                  ('received', stats.received), ('accepted', stats.accepted),
-                 ('malformed', stats.malformed), ('duplicates', stats.duplicates),
+                 (refusal_label, stats.malformed), ('duplicates', stats.duplicates),
                  ('out_of_order', stats.out_of_order), ('lost', stats.lost),
                  ('restarts', stats.restarts), ('callback_errors', stats.callback_errors),
                  ('last_error', stats.last_error)]
-        pairs += [(f'malformed.{k}', v) for k, v in sorted(stats.malformed_by_kind.items())]
+        pairs += [(f'{refusal_label}.{k}', v)
+                  for k, v in sorted(stats.malformed_by_kind.items())]
         pairs += [('published', published), ('jump_rejected', self.jump_rejected),
                   ('jump_reacquired', self.jump_reacquired),
                   ('mapping_errors', self.mapping_errors),
@@ -224,7 +229,8 @@ class BridgePolicy:
             pairs += [('clock_offset_min_s', lo), ('clock_offset_spread_ms', (hi - lo) * 1e3)]
         return level, message, pairs
 
-    def _level(self, state: str, age: float, stats: Any, new_foreign: int) -> Tuple[int, str]:
+    def _level(self, state: str, age: float, stats: Any, new_foreign: int,
+               problem: str) -> Tuple[int, str]:
         if state == 'inactive':
             return OK, 'inactive'
         if state == 'stale':
@@ -238,6 +244,8 @@ class BridgePolicy:
                 return WARN, (f'no sample yet, {age:.3f} s since activation (ERROR after '
                               f'startup_grace {self.startup_grace:g} s)')
             return OK, 'waiting for the first sample'
+        if problem:
+            return WARN, problem
         if new_foreign > 0:
             return WARN, (f'{new_foreign} packets from another sender '
                           f'({getattr(stats, "foreign_source", "")}) refused: the stream is '

@@ -2,14 +2,25 @@
 sensor_bridge: device samples -> calibrated joint angles on ``/joint_states`` (lifecycle).
 
 A thin shell over a :class:`~agonist_ros.devices.sensor_backend.SensorBackend` chosen by the
-``backend`` parameter from :data:`BACKENDS` (``glove_stream``: the UDP stream of
-``docs/sensor_stream.md``; a tracker backend adds one entry) and over
-:class:`~agonist_ros.core.bridge_policy.BridgePolicy`, which holds the rules: the channel
-map, the jump guard and the counts per sample, the stream's state (waiting, flowing, stale,
-silent), what is logged and when the stale check runs. The backend decodes and drops
-malformed and out-of-order packets, and packets of other senders, in its own thread. This
-node declares the parameters, wires the backend, the timers and the publishers to the
-policy, and publishes.
+``backend`` parameter from :data:`BACKENDS`:
+
+* ``glove_stream``: the UDP stream of ``docs/sensor_stream.md``; the backend decodes and drops
+  malformed and out-of-order packets, and packets of other senders, in its own thread, the
+  channel map (``map.<joint>.channel|sign|offset|scale``) turns channels into joint angles;
+* ``replay``: a recorded session (``replay.path``: a CSV file or a rosbag2 directory of
+  ``/joint_states``, :mod:`agonist_ros.devices.glove_replay`) played at its recorded pace
+  (``replay.speed``, ``replay.loop``) through the same channel map;
+* ``atc3dg``: a 3D Guidance tracker through the vendor's ATC3DG library
+  (:mod:`agonist_ros.devices.atc3dg`, parameters ``tracker.*``); per joint the twist of the
+  distal sensor's rotation in the proximal sensor's frame about the calibrated hinge axis
+  (:mod:`agonist_ros.core.hinge`); refused records are counted by kind (``refused.<kind>``)
+  and the sensors' status is in ``/diagnostics``.
+
+Each backend's parameters are declared from its own entry. The rules are
+:class:`~agonist_ros.core.bridge_policy.BridgePolicy`'s: the mapping, the jump guard and the
+counts per sample, the stream's state (waiting, flowing, stale, silent), what is logged and
+when the stale check runs. This node declares the parameters, wires the backend, the timers
+and the publishers to the policy, and publishes.
 
 Stamps: ``header.stamp`` is the node-clock time at which the receive thread read the
 datagram (right after ``recvfrom``). The device timestamp in each packet is on the glove
@@ -42,22 +53,27 @@ from collections import deque
 from dataclasses import dataclass
 import math
 import sys
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from agonist_ros.core.bridge_policy import BridgePolicy, Refusal
 from agonist_ros.core.node_policy import check_names
-from agonist_ros.devices.channel_map import ChannelMap
+from agonist_ros.devices import atc3dg, glove_replay
+from agonist_ros.devices.channel_map import ChannelMap, MappingError
 from agonist_ros.devices.glove_receiver import GloveReceiver
 from agonist_ros.devices.jump_guard import JumpGuard
 from agonist_ros.devices.sensor_backend import SensorBackend
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 PUBLISH_FROM = ('receive_thread', 'executor')
+#: rad of a tracker joint's rotation about other axes than its hinge's beyond which the
+#: calibration no longer fits (diagnostics WARN; calibrate_tracker refuses the same)
+MAX_SWING = math.radians(5.0)
 #: diagnostics level (core int) -> DiagnosticStatus level
 _LEVELS = {0: common.OK, 1: common.WARN, 2: common.ERROR}
 
@@ -73,19 +89,49 @@ class Backend:
     #: what to show in diagnostics (``host:port``, serial number, ...)
     hardware_id: str
     close: Callable[[], None]
-    #: the backend's own key/values for the report (sensors, status bits, ...), if any
+    #: extra (key, value) pairs for /diagnostics
     diagnostics: Callable[[], List[Tuple[str, Any]]] = list
+    #: why the device's last reading was refused ('' if it was not): diagnostics WARN
+    problem: Callable[[], str] = str
+    #: the prefix of the per-kind counts of dropped readings in /diagnostics
+    refusal_label: str = 'malformed'
 
 
-def _declare_glove_stream(node: Node) -> None:
+def _declare_channel_map(node: Node, joints: Sequence[str]) -> None:
+    """Declare ``map.<joint>.*`` and check the map they make (ConfigError naming the value)."""
+    d = common.declare
+    for k, j in enumerate(joints):
+        d(node, f'map.{j}.channel', k, f'Device channel of joint {j}', 0, 1023,
+          read_only=True)
+        d(node, f'map.{j}.sign', 1.0, f'Direction of joint {j}: +1 or -1 (flexion is '
+          'negative)', -1.0, 1.0, read_only=True, constraints='+1.0 or -1.0')
+        d(node, f'map.{j}.offset', 0.0, f'Added to joint {j} after sign and scale, rad',
+          -2 * math.pi, 2 * math.pi, read_only=True)
+        d(node, f'map.{j}.scale', 1.0, f'Gain of joint {j} (> 0)', 1e-6, 100.0,
+          read_only=True)
+    try:
+        _channel_map(node, joints)
+    except ValueError as exc:   # ChannelError names the parameter
+        raise common.ConfigError(str(exc)) from None
+
+
+def _channel_map(node: Node, joints: Sequence[str]) -> ChannelMap:
+    params = {f'map.{j}.{fld}': node.get_parameter(f'map.{j}.{fld}').value
+              for j in joints for fld in ChannelMap.FIELDS}
+    return ChannelMap.from_flat(params, joints, prefix='map')
+
+
+def _declare_glove_stream(node: Node, joints: Sequence[str]) -> None:
     common.declare(node, 'glove.host', '127.0.0.1', 'Address to receive the glove stream on',
                    read_only=True)
     common.declare(node, 'glove.port', 50000, 'UDP port of the glove stream (0 = any free '
                    'port)', 0, 65535, read_only=True)
+    _declare_channel_map(node, joints)
 
 
-def _create_glove_stream(node: Node, channel_map: ChannelMap,
+def _create_glove_stream(node: Node, joints: Sequence[str],
                          clock: Callable[[], float]) -> Backend:
+    channel_map = _channel_map(node, joints)
     host = node.get_parameter('glove.host').value
     port = node.get_parameter('glove.port').value
     # The stream keeps to its first sender until that one is stale for stale_timeout; a
@@ -102,9 +148,98 @@ def _create_glove_stream(node: Node, channel_map: ChannelMap,
                    close=receiver.close)
 
 
-#: backend name -> (declare its parameters at construction, create it at configure)
+def _declare_replay(node: Node, joints: Sequence[str]) -> None:
+    d = common.declare
+    d(node, 'replay.path', '', 'Recorded session to play: a .csv file or a rosbag2 directory '
+      '(docs/sensor_stream.md, "Recorded sessions")', read_only=True)
+    d(node, 'replay.topic', '/joint_states', 'JointState topic of a bag', read_only=True)
+    d(node, 'replay.speed', 1.0, 'Replay speed (1 = as recorded)', 0.01, 100.0, read_only=True)
+    d(node, 'replay.loop', False, 'Start over after the last sample', read_only=True)
+    _declare_channel_map(node, joints)
+
+
+def _create_replay(node: Node, joints: Sequence[str], clock: Callable[[], float]) -> Backend:
+    path = node.get_parameter('replay.path').value
+    if not path:
+        raise ValueError('replay.path is not set: give a recorded session (.csv or a bag)')
+    recording = glove_replay.load_recording(path, node.get_parameter('replay.topic').value)
+    channel_map = _channel_map(node, joints)
+    if len(recording.channels) < channel_map.required_channels:
+        raise ValueError(f'{path} has {len(recording.channels)} channels, the channel map '
+                         f'(map.<joint>.channel) needs {channel_map.required_channels}')
+    player = glove_replay.ReplayBackend(recording, speed=node.get_parameter('replay.speed').value,
+                                        loop=node.get_parameter('replay.loop').value,
+                                        clock=clock)
+    return Backend(device=player, to_angles=channel_map.apply_list,
+                   hardware_id=glove_replay.describe(recording), close=player.close)
+
+
+def _declare_atc3dg(node: Node, joints: Sequence[str]) -> None:
+    for name, default, description, lo, hi, choices in atc3dg.PARAMETERS:
+        common.declare(node, f'tracker.{name}', default, description, lo, hi, read_only=True,
+                       constraints=('one of: ' + ', '.join(choices)) if choices else '')
+    for k, joint in enumerate(joints):
+        for name, description, default in atc3dg.JOINT_PARAMETERS:
+            text = description.format(joint=joint)
+            if default is None:      # a calibration: no default
+                node.declare_parameter(f'tracker.{joint}.{name}', Parameter.Type.DOUBLE_ARRAY,
+                                       common.describe(text, read_only=True))
+            else:
+                common.declare(node, f'tracker.{joint}.{name}', default(k), text, 0, 7,
+                               read_only=True)
+
+
+def _create_atc3dg(node: Node, joints: Sequence[str], clock: Callable[[], float]) -> Backend:
+    names = [f'tracker.{n[0]}' for n in atc3dg.PARAMETERS] + [
+        f'tracker.{j}.{n[0]}' for j in joints for n in atc3dg.JOINT_PARAMETERS]
+    values = {}
+    for n in names:
+        try:
+            values[n] = node.get_parameter(n).value
+        except ParameterUninitializedException:    # a calibration not given
+            values[n] = None
+    config = atc3dg.TrackerConfig.from_parameters(values, joints)
+    hinges = config.hinge_map()
+    convention = config.quaternion_convention
+    tracker = config.open_tracker(clock)
+    last: Dict[str, Any] = {}                 # the newest mapped sample's orientations
+
+    def to_angles(sample: atc3dg.TrackerSample) -> List[float]:
+        orientations = sample.orientations(convention)
+        last['orientations'] = orientations
+        try:
+            return hinges.angles(orientations)
+        except ValueError as exc:
+            raise MappingError(str(exc)) from None
+
+    def swings() -> List[Tuple[str, float]]:
+        o = last.get('orientations')
+        return [] if o is None else list(zip(hinges.joints, hinges.swings(o)))
+
+    def diagnostics() -> List[Tuple[str, Any]]:
+        return tracker.diagnostics() + [(f'joint.{j}.swing_deg', math.degrees(v))
+                                        for j, v in swings()]
+
+    def problem() -> str:
+        bad = [(j, v) for j, v in swings() if v > MAX_SWING]
+        if tracker.problem() or not bad:
+            return tracker.problem()
+        return '; '.join(
+            f'joint {j}: {math.degrees(v):.1f} deg of rotation not about the calibrated hinge '
+            f'axis (> {math.degrees(MAX_SWING):.0f} deg): a sensor moved on its link or the '
+            'calibration is not of this mounting (run calibrate_tracker)' for j, v in bad)
+
+    return Backend(device=tracker, to_angles=to_angles, hardware_id=tracker.hardware_id,
+                   close=tracker.close, diagnostics=diagnostics, problem=problem,
+                   refusal_label='refused')
+
+
+#: backend name -> (declare its parameters at construction (node, joints), create it at
+#: configure (node, joints, clock) -> Backend)
 BACKENDS: Dict[str, tuple] = {
     'glove_stream': (_declare_glove_stream, _create_glove_stream),
+    'replay': (_declare_replay, _create_replay),
+    'atc3dg': (_declare_atc3dg, _create_atc3dg),
 }
 
 
@@ -115,13 +250,8 @@ class SensorBridgeNode(Node):
         super().__init__('sensor_bridge', **kwargs)
         common.harden(self)   # invalid lifecycle/parameter requests are refused
         self._now = common.clock_seconds(self)   # node clock, s
-        self._joints, self._channel_map = self._declare_parameters()
-        max_step = self.get_parameter('jump_guard.max_step').value
-        self._policy = BridgePolicy(
-            self._joints, self._channel_map.apply_list,
-            JumpGuard(max_step) if max_step > 0 else None,
-            stale_timeout=self.get_parameter('stale_timeout').value,
-            startup_grace=self.get_parameter('startup_grace').value)
+        self._joints = self._declare_parameters()
+        self._policy: Optional[BridgePolicy] = None   # built with the device, at configure
         self._backend: Optional[Backend] = None
         self._pub = None
         self._pub_diag = None
@@ -130,21 +260,22 @@ class SensorBridgeNode(Node):
         self._handoff = deque(maxlen=64)
         self._msg = JointState(name=self._joints)   # the receive thread's reused message
         self._handoff_gc = None
-        self._configure_error = ''
+        self._transition_error = ''
         self._starting = False
         if self.get_parameter('autostart').value:
             self._starting = True
             try:
-                if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                    # the lifecycle layer swallowed the reason; on_configure kept it
-                    raise common.ConfigError(self._configure_error or 'configure failed')
+                # the lifecycle layer swallows the reason of a failure; the callbacks keep it
+                for trigger in (self.trigger_configure, self.trigger_activate):
+                    if trigger() != TransitionCallbackReturn.SUCCESS:
+                        raise common.ConfigError(self._transition_error
+                                                 or f'{trigger.__name__[8:]} failed')
             finally:
                 self._starting = False
-            self.trigger_activate()
 
     # -- parameters --------------------------------------------------------------------------
     def _declare_parameters(self):
-        """Declare every parameter; return (joints, channel map) or raise ConfigError."""
+        """Declare every parameter; return the joints or raise ConfigError."""
         d = common.declare
         d(self, 'autostart', True, 'Configure and activate at start (so `ros2 run` just works)',
           read_only=True)
@@ -153,7 +284,6 @@ class SensorBridgeNode(Node):
         if backend not in BACKENDS:
             raise common.ConfigError(f"parameter 'backend' = {backend!r} is not one of "
                                      f'{sorted(BACKENDS)}')
-        BACKENDS[backend][0](self)
         joints = self.declare_parameter(
             'joints', Parameter.Type.STRING_ARRAY, common.describe(
                 'Joint names, the order of /joint_states', read_only=True)).value
@@ -165,15 +295,7 @@ class SensorBridgeNode(Node):
             joints = check_names('joints', joints)
         except ValueError as exc:
             raise common.ConfigError(str(exc)) from None
-        for k, j in enumerate(joints):
-            d(self, f'map.{j}.channel', k, f'Device channel of joint {j}', 0, 1023,
-              read_only=True)
-            d(self, f'map.{j}.sign', 1.0, f'Direction of joint {j}: +1 or -1 (flexion is '
-              'negative)', -1.0, 1.0, read_only=True, constraints='+1.0 or -1.0')
-            d(self, f'map.{j}.offset', 0.0, f'Added to joint {j} after sign and scale, rad',
-              -2 * math.pi, 2 * math.pi, read_only=True)
-            d(self, f'map.{j}.scale', 1.0, f'Gain of joint {j} (> 0)', 1e-6, 100.0,
-              read_only=True)
+        BACKENDS[backend][0](self, joints)
         d(self, 'jump_guard.max_step', 0.5, 'Largest plausible change of a joint between two '
           'samples, rad (0 = no jump guard)', 0.0, 2 * math.pi, read_only=True)
         d(self, 'stale_timeout', 0.1, 'No sample for this long -> stale (diagnostics ERROR '
@@ -189,27 +311,21 @@ class SensorBridgeNode(Node):
         if publish_from not in PUBLISH_FROM:
             raise common.ConfigError(f"parameter 'publish_from' = {publish_from!r} is not one "
                                      f'of {list(PUBLISH_FROM)}')
-        return joints, self._build_channel_map(joints)
-
-    def _build_channel_map(self, joints: List[str]) -> ChannelMap:
-        params = {f'map.{j}.{fld}': self.get_parameter(f'map.{j}.{fld}').value
-                  for j in joints for fld in ChannelMap.FIELDS}
-        try:
-            return ChannelMap.from_flat(params, joints, prefix='map')
-        except ValueError as exc:   # ChannelError names the parameter
-            raise common.ConfigError(str(exc)) from None
+        return joints
 
     # -- lifecycle ---------------------------------------------------------------------------
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         """Open the device; FAILURE (reason logged, or kept for the start) on error."""
         backend_name = self.get_parameter('backend').value
         try:
-            backend = BACKENDS[backend_name][1](self, self._channel_map, self._now)
+            backend = BACKENDS[backend_name][1](self, self._joints, self._now)
         except (ValueError, OSError, RuntimeError) as exc:   # e.g. a device that is not there
-            self._configure_error = f'{backend_name}: {exc}'
-            if not self._starting:   # at start the reason ends the process (one line)
-                self.get_logger().error(f'configure failed: {self._configure_error}')
-            return TransitionCallbackReturn.FAILURE
+            return self._failed('configure', f'{backend_name}: {exc}')
+        max_step = self.get_parameter('jump_guard.max_step').value
+        self._policy = BridgePolicy(
+            self._joints, backend.to_angles, JumpGuard(max_step) if max_step > 0 else None,
+            stale_timeout=self.get_parameter('stale_timeout').value,
+            startup_grace=self.get_parameter('startup_grace').value)
         self._backend = backend
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10,
                                                event_callbacks=common.publisher_events())
@@ -232,12 +348,23 @@ class SensorBridgeNode(Node):
             self.get_logger().warning(
                 'use_sim_time is true but no /clock message has been received: samples are '
                 'stamped 0 and the stale check waits until /clock is published')
-        if self.get_parameter('publish_from').value == 'executor':
-            self._handoff_gc = self.create_guard_condition(self._drain)
-            self._backend.device.start(self._on_sample_handoff)
-        else:
-            self._backend.device.start(self._on_sample)
+        try:
+            if self.get_parameter('publish_from').value == 'executor':
+                self._handoff_gc = self.create_guard_condition(self._drain)
+                self._backend.device.start(self._on_sample_handoff)
+            else:
+                self._backend.device.start(self._on_sample)
+        except (ValueError, OSError, RuntimeError) as exc:   # a device opened again here
+            self._stop_io()
+            return self._failed('activate', str(exc))
         return super().on_activate(state)
+
+    def _failed(self, transition: str, reason: str) -> TransitionCallbackReturn:
+        """Keep the reason (it ends the process at start, in one line), else log it."""
+        self._transition_error = reason
+        if not self._starting:
+            self.get_logger().error(f'{transition} failed: {reason}')
+        return TransitionCallbackReturn.FAILURE
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         """Stop receiving (joins the receive thread) and publishing."""
@@ -262,7 +389,8 @@ class SensorBridgeNode(Node):
     def _stop_io(self) -> None:
         if self._backend is not None:
             self._backend.device.stop()   # no sample callback runs after this
-        self._policy.deactivate()
+        if self._policy is not None:
+            self._policy.deactivate()
         for entity, destroy in ((self._stale_timer, self.destroy_timer),
                                 (self._handoff_gc, self.destroy_guard_condition),
                                 (self._pub, self.destroy_publisher)):
@@ -355,7 +483,9 @@ class SensorBridgeNode(Node):
         pub, backend = self._pub_diag, self._backend
         if pub is None or backend is None:
             return
-        level, message, pairs = self._policy.diagnostics(self._now(), backend.device.stats())
+        level, message, pairs = self._policy.diagnostics(
+            self._now(), backend.device.stats(), problem=backend.problem(),
+            refusal_label=backend.refusal_label)
         pairs = [('backend', self.get_parameter('backend').value)] + pairs
         pairs += backend.diagnostics()
         pub.publish(common.diagnostic_array(self, [common.status(
@@ -365,10 +495,15 @@ class SensorBridgeNode(Node):
 def main(args=None) -> int:
     """Run the node (``ros2 run agonist_ros sensor_bridge``)."""
     common.parse_cli(args, __doc__.strip().split('\n')[0] + '\n\n' + (
-        'Parameters: backend (' + ', '.join(BACKENDS) + '), glove.host, glove.port, joints, '
-        'map.<joint>.{channel, sign, offset, scale}, jump_guard.max_step, stale_timeout, '
-        'startup_grace, publish_from, autostart. Publishes /joint_states and /diagnostics. '
-        'A configuration error ends it with one line and exit status 2.'),
+        'Parameters: backend (' + ', '.join(BACKENDS) + '), joints, jump_guard.max_step, '
+        'stale_timeout, startup_grace, publish_from, autostart; glove_stream: glove.host, '
+        'glove.port, map.<joint>.{channel, sign, offset, scale}; replay: replay.{path, topic, '
+        'speed, loop}, map.<joint>.*; atc3dg: tracker.{'
+        + ', '.join(p[0] for p in atc3dg.PARAMETERS) + '}, tracker.<joint>.{'
+        + ', '.join(p[0] for p in atc3dg.JOINT_PARAMETERS) + '} (calibrate_tracker writes '
+        'axis and zero). Publishes /joint_states and /diagnostics. A configuration error '
+        '(also a device that cannot be opened at start) ends it with one line and exit '
+        'status 2.'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('sensor_bridge', args)
     node = common.build_or_exit('sensor_bridge', SensorBridgeNode)

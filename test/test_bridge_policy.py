@@ -186,3 +186,19 @@ def test_timeouts_are_validated(kwargs, words):
     with pytest.raises(ValueError) as err:
         BridgePolicy(['j'], lambda s: [0.0], **kwargs)
     assert all(w in str(err.value) for w in words)
+
+
+def test_a_backend_problem_is_a_warning_while_the_stream_flows():
+    p = _policy()
+    p.on_sample(T0, _sample([0.0, 0.0]))
+    p.on_tick(T0 + 0.001)
+    level, message, values = _report(p, T0 + 0.01)
+    assert level == OK
+    level, message, pairs = p.diagnostics(
+        T0 + 0.02, BackendStats(malformed=2, malformed_by_kind={'frozen': 2}),
+        problem='sensor 1: NOT_ATTACHED', refusal_label='refused')
+    values = dict(pairs)
+    assert (level, message) == (WARN, 'sensor 1: NOT_ATTACHED')
+    assert values['refused'] == 2 and values['refused.frozen'] == 2 and 'malformed' not in values
+    # stale wins over the problem
+    assert p.diagnostics(T0 + 0.5, BackendStats(), problem='x')[0] == ERROR

@@ -21,7 +21,7 @@ on ``/joint_states`` is a WARN in ``/diagnostics``.
 Latency: a cycle publishes ``/pressure_commands`` first, from preallocated layouts with the
 data as ``array.array`` (no per-element conversion); ``~/state`` follows, at most at
 ``state_rate_hz`` (the latest cycle's row; 0 = every cycle), because it costs about as much
-as the command and nothing waits for it (docs/benchmarks.md, latency).
+as the command and nothing waits for it (docs/benchmarks_log.md, latency).
 
 Configuration errors at start (a missing or duplicate name, an actuator named by a joint but
 absent from ``actuators``, a value out of range or of the wrong type) end the process with
@@ -37,9 +37,10 @@ from typing import Any, Dict, List, Optional
 from agonist_ros.core.controller import ArAcController, ControllerConfig, MODES, STALE_POLICIES
 from agonist_ros.core.controller_policy import (
     CONFIG_KEYS, ControllerPolicy, Cycle, FUTURE_TOLERANCE)
-from agonist_ros.core.hand import HandModel, RATED_PRESSURE
+from agonist_ros.core.hand import HandModel
 from agonist_ros.core.node_policy import check_names
 from agonist_ros.core.pid import ANTIWINDUP_MODES
+from agonist_ros.core.ratings import RATED_PRESSURE
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np

@@ -79,3 +79,15 @@ plant_sim:
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
     layout.protocol: raw            # as valve_driver's (canopen: emulated CiA 401 modules)
+
+# Named postures (rad), each sent as one command, confirmed from /ar_ac_controller/state:
+#   ros2 run agonist_ros send_targets --config one_dof --posture step_60
+send_targets:
+  ros__parameters:
+    posture:
+      straight:
+        hinge: 0.0
+      step_30:                      # -30 deg, Fig. 10
+        hinge: -0.5235987755982988
+      step_60:                      # -60 deg, Fig. 11
+        hinge: -1.0471975511965976

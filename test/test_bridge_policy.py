@@ -200,5 +200,17 @@ def test_a_backend_problem_is_a_warning_while_the_stream_flows():
     values = dict(pairs)
     assert (level, message) == (WARN, 'sensor 1: NOT_ATTACHED')
     assert values['refused'] == 2 and values['refused.frozen'] == 2 and 'malformed' not in values
-    # stale wins over the problem
+    # stale wins over the problem, from the tick that finds the stream stale
+    assert p.diagnostics(T0 + 0.5, BackendStats(), problem='x')[0] == WARN
+    p.on_tick(T0 + 0.5)
     assert p.diagnostics(T0 + 0.5, BackendStats(), problem='x')[0] == ERROR
+
+
+def test_the_report_says_stale_only_once_the_tick_has_found_and_logged_it():
+    p = _policy()
+    p.on_sample(T0, _sample([0.0, 0.0]))
+    p.on_tick(T0 + 0.001)
+    level, message, values = _report(p, T0 + 0.5)        # the tick is late: not yet
+    assert (level, values['state']) == (OK, 'flowing') and values['age_s'] == pytest.approx(0.5)
+    tick = p.on_tick(T0 + 0.5)
+    assert tick.log_level == 'error' and _report(p, T0 + 0.5)[0] == ERROR

@@ -200,9 +200,11 @@ class BridgePolicy:
         ``problem`` why the device's last reading was refused ('' if it was not: a WARN while
         the stream flows); ``refusal_label`` the key of the backend's dropped readings
         (``malformed`` packets of the glove, ``refused`` tracker records). The rate and
-        "packets from another sender" cover the time since the last report.
+        "packets from another sender" cover the time since the last report. The state is the
+        one of the last :meth:`on_tick` (a change is reported, and logged, by the tick that
+        finds it, so the report never says more than the log); the age is that at ``now``.
         """
-        state, age = self._classify(now)
+        state, age = self._state, self._classify(now)[1]
         published = self.published
         n0, t0, f0 = self._last_report
         rate = (published - n0) / (now - t0) if now > t0 else math.nan

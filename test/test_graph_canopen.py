@@ -69,7 +69,7 @@ class CanopenObserver(can.Listener):
 @pytest.fixture
 def co_graph(colcon_install, installed_env, tmp_path):
     domain = graph_domain()
-    env = dict(installed_env, ROS_DOMAIN_ID=str(domain))
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp_path / 'ros_home'))
     procs = Processes(colcon_install, env, tmp_path)
     observer = CanopenObserver(procs.group, procs.port)
     obs = Observer(domain)
@@ -172,7 +172,8 @@ def test_a_module_that_stops_its_heartbeat_errors_and_vents_the_driver(co_graph)
     assert wait_for(lambda: _pressurised(observer, t_vent + 0.01), 10.0), procs.logs()
 
 
-def test_an_sdo_abort_at_configure_leaves_the_driver_inactive(co_graph, tmp_path):
+def test_an_sdo_abort_at_configure_ends_the_driver_with_one_line(co_graph, tmp_path):
+    """The modules refuse their configuration: a configuration error (exit 2), never started."""
     procs, observer, obs = co_graph
     # the modules' EDS lacks 0x1029 (error behaviour) that the driver's EDS has
     text = open(resolve_eds(''), encoding='ascii').read()
@@ -187,12 +188,13 @@ def test_an_sdo_abort_at_configure_leaves_the_driver_inactive(co_graph, tmp_path
                    + '\n', encoding='ascii')
     _start_all(procs, plant_sim={'canopen.eds': f'[{eds}]'})
     log = procs.tmp / 'valve_driver.log'
-    assert wait_for(lambda: 'configure failed' in log.read_text(), 25.0), procs.logs()
-    line = next(x for x in log.read_text().splitlines() if 'configure failed' in x)
+    assert wait_for(lambda: not procs.alive('valve_driver'), 30.0), procs.logs()
+    assert procs.procs['valve_driver'][0].returncode == 2, procs.logs()
+    lines = [x for x in log.read_text().splitlines() if x.strip()]
+    assert len(lines) == 1 and 'configuration error' in lines[0], lines
     for word in ('module 2', '0x1029:01', 'SDO abort 0x06020000', 'Object does not exist'):
-        assert word in line, line
-    time.sleep(0.5)
+        assert word in lines[0], lines[0]
+    assert 'Traceback' not in log.read_text()
     assert not _operational(observer), 'a module went operational after a failed configure'
     assert not observer.of(0x200 + MODULE), 'setpoints reached a module'
-    assert not observer.of(PC_HEARTBEAT), 'the driver produces a heartbeat while inactive'
-    assert procs.alive('valve_driver')
+    assert not observer.of(PC_HEARTBEAT), 'the driver produced a heartbeat'

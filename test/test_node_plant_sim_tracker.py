@@ -9,7 +9,7 @@ import uuid
 from agonist_ros.core import hinge
 from agonist_ros.core.params import config_path, load_parameters
 from agonist_ros.devices.atc3dg import Atc3dgTracker
-from agonist_ros.devices.can_valves import RawCodec, RawLayout
+from agonist_ros.devices.can_codec import RawCodec, RawLayout
 from agonist_ros.nodes.plant_sim import PlantSimNode
 from agonist_ros.sim.tracker_standin import (emulator_from_parameters, ENV_ADDRESS,
                                              ENV_OPTIONS, free_udp_port)

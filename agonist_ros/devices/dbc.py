@@ -14,7 +14,7 @@ import sys
 from typing import List, Optional, Sequence
 
 from agonist_ros.core.params import config_path, load_parameters
-from agonist_ros.devices.can_valves import BYTES_PER_CHANNEL, COUNTS_MAX, RawCodec, RawLayout
+from agonist_ros.devices.can_codec import BYTES_PER_CHANNEL, COUNTS_MAX, RawCodec, RawLayout
 from cantools.database.can import Database, Message, Signal
 from cantools.database.conversion import BaseConversion
 

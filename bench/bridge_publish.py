@@ -43,7 +43,7 @@ print(' '.join(repr(t) for t in times), flush=True)
 
 
 def _floor_source(joints):
-    """Return the bare relay: (node, publisher, send one packet, close)."""
+    """Return the bare relay: (node, send one packet, close)."""
     from agonist_ros.nodes import common
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
@@ -68,11 +68,11 @@ def _floor_source(joints):
     target = sock.getsockname()
     out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     payload = bytes(20 + 4 * n_joints)
-    return node, pub, lambda: out.sendto(payload, target), halt.set
+    return node, lambda: out.sendto(payload, target), halt.set
 
 
 def _bridge_source(case, joints):
-    """Return sensor_bridge publishing from ``case``: (node, publisher, send, close)."""
+    """Return sensor_bridge publishing from ``case``: (node, send, close)."""
     from agonist_ros.nodes.sensor_bridge import SensorBridgeNode
     from agonist_ros.sim.emulators import GloveEmulator
     from rclpy.parameter import Parameter
@@ -87,10 +87,10 @@ def _bridge_source(case, joints):
     def close():
         node.close()
         sender.close()
-    return node, node._pub, lambda: sender.send_angles([0.0] * len(joints)), close
+    return node, lambda: sender.send_angles([0.0] * len(joints)), close
 
 
-def _send_and_receive(pub, send, rate, count):
+def _send_and_receive(node, send, rate, count):
     """Start the subscriber process, wait for it, send; return (send times, receive times)."""
     proc = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, str(count)],
                             stdout=subprocess.PIPE, text=True)
@@ -98,7 +98,7 @@ def _send_and_receive(pub, send, rate, count):
         if proc.stdout.readline().strip() != 'ready':
             raise RuntimeError('subscriber did not start')
         deadline = time.monotonic() + 20.0
-        while pub.get_subscription_count() == 0:
+        while node.count_subscribers('/joint_states') == 0:
             if time.monotonic() > deadline:
                 raise RuntimeError('subscriber not discovered')
             time.sleep(0.01)
@@ -118,13 +118,13 @@ def run_case(case, rate, count, n_joints):
     executor = SingleThreadedExecutor()
     joints = [f'j{i}' for i in range(n_joints)]
     if case == 'floor':
-        node, pub, send, close = _floor_source(joints)
+        node, send, close = _floor_source(joints)
     else:
-        node, pub, send, close = _bridge_source(case, joints)
+        node, send, close = _bridge_source(case, joints)
     executor.add_node(node)
     threading.Thread(target=executor.spin, daemon=True).start()
     try:
-        sends, received = _send_and_receive(pub, send, rate, count)
+        sends, received = _send_and_receive(node, send, rate, count)
     finally:
         executor.shutdown()
         close()

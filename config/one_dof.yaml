@@ -47,7 +47,10 @@ sensor_bridge:
     glove.host: 0.0.0.0             # listen on every interface (127.0.0.1 = this host only)
     glove.port: 50000
     jump_guard.max_step: 0.5        # rad between two samples; larger steps are refused
-    stale_timeout: 0.1              # s without a sample -> diagnostics ERROR
+    stale_timeout: 0.1              # s without a sample -> stale: diagnostics ERROR, and
+                                    # the stream may be taken by another sender
+    startup_grace: 5.0              # s with no sample at all since start -> ERROR (WARN
+                                    # before, nothing logged: a quiet start)
     # angle = sign * scale * channel value (rad) + offset; defaults: channel = joint index,
     # sign 1, scale 1, offset 0. Set sign -1 if the glove counts flexion positive.
     map.hinge.channel: 0
@@ -60,6 +63,8 @@ ar_ac_controller:
     mode: feedback                  # paper section 5: u = PID(e), Ar by eq. 7
     rate_hz: 200.0
     stale_timeout: 0.1              # s without a fresh /joint_states -> stale policy
+    future_tolerance: 0.05          # s: /joint_states stamped further ahead of this node's
+                                    # clock are refused (a clock not in sync)
     joint.hinge.flexor: flexor
     joint.hinge.extensor: extensor
     joint.hinge.theta_min: -1.5707963267948966   # -90 deg (Table 2: 180 deg range)

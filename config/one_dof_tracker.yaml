@@ -49,7 +49,9 @@ sensor_bridge:
     tracker.read: asynchronous
     tracker.quaternion_convention: frame_to_sensor
     jump_guard.max_step: 0.5        # rad between two samples; larger steps are refused
-    stale_timeout: 0.1              # s without a sample -> diagnostics ERROR
+    stale_timeout: 0.1              # s without a sample -> stale: diagnostics ERROR
+    startup_grace: 5.0              # s with no sample at all since start -> ERROR (WARN
+                                    # before, nothing logged: a quiet start)
     # The calibration of the SIMULATED rig (plant_sim block below), as calibrate_tracker
     # measured it against plant_sim. On the lab rig run calibrate_tracker and pass the file it
     # writes after this one (--params-file ... --params-file hinge_calibration.yaml).
@@ -61,6 +63,8 @@ ar_ac_controller:
     mode: feedback                  # paper section 5: u = PID(e), Ar by eq. 7
     rate_hz: 200.0
     stale_timeout: 0.1              # s without a fresh /joint_states -> stale policy
+    future_tolerance: 0.05          # s: /joint_states stamped further ahead of this node's
+                                    # clock are refused (a clock not in sync)
     joint.hinge.flexor: flexor
     joint.hinge.extensor: extensor
     joint.hinge.theta_min: -1.5707963267948966   # -90 deg (Table 2: 180 deg range)

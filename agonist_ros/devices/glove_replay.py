@@ -4,9 +4,9 @@ Recorded glove sessions (CSV or rosbag2) and a backend that replays one (no rclp
 * :func:`read_csv` / :func:`read_bag` / :func:`load_recording` read a session into a
   :class:`Recording` (sample times, channel values, unit); errors name the file, the line
   or message and the rule;
-* :class:`ReplayBackend`, a :class:`~agonist_ros.devices.glove_stream.SensorBackend`, plays a
+* :class:`ReplayBackend`, a :class:`~agonist_ros.devices.sensor_backend.SensorBackend`, plays a
   recording in its own thread at its recorded pace (times ``speed``), delivering
-  :class:`~agonist_ros.devices.glove_stream.GloveSample` objects as the glove receiver does,
+  :class:`~agonist_ros.devices.glove_wire.GloveSample` objects as the glove receiver does,
   so sensor_bridge's channel map, jump guard and staleness apply unchanged.
 
 The CSV format (``docs/sensor_stream.md``, "Recorded sessions"): an optional ``# unit: rad``
@@ -26,8 +26,8 @@ import threading
 import time
 from typing import Callable, List, Optional, Sequence, Tuple
 
-from agonist_ros.devices.glove_stream import (BackendStats, GloveSample, MAX_CHANNELS,
-                                              OnSample, SensorBackend, UNIT_CODES)
+from agonist_ros.devices.glove_wire import GloveSample, MAX_CHANNELS, UNIT_CODES
+from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
 
 
 class RecordingError(ValueError):

@@ -16,7 +16,9 @@ error type (``ProtocolError``, ``PacketError``, a refusing ``Verdict``, ``Contro
   length) and arbitrary Python values, interleaved with output, stop and reset; the valve
   driver's whole policy (``ValveDriverCore``: commands with any age and label, ticks, failed
   sends, stop/reset, deactivate/activate) and its ``DriverConfig`` validation.
-* The controller core: ``ArAcController.step`` with hostile targets, measurements and stamps.
+* The controller core: ``ArAcController.step`` with hostile targets, measurements and stamps,
+  and the controller's target/measurement checks (``ControllerPolicy``: any names, positions
+  and stamps, future ones included); sensor_bridge's per-sample rules (``BridgePolicy``).
 * Parameter validation of the core: ``HandModel.from_parameters`` / ``with_parameters`` on
   mutated shipped configs, ``ControllerConfig.validate``, ``PidGains.validate``.
 
@@ -34,7 +36,9 @@ import struct
 import threading
 import time
 
+from agonist_ros.core.bridge_policy import BridgePolicy, Refusal
 from agonist_ros.core.controller import ArAcController, ControllerConfig
+from agonist_ros.core.controller_policy import ControllerPolicy, Refused
 from agonist_ros.core.hand import HandModel, TopologyError
 from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
 from agonist_ros.core.params import config_path, load_parameters
@@ -42,8 +46,10 @@ from agonist_ros.core.pid import PidGains
 from agonist_ros.devices.atc3dg import RecordFilter, SensorRecord, TrackerSample
 from agonist_ros.devices.can_bus import BusHealth, ValveBus
 from agonist_ros.devices.can_codec import COUNTS_MAX, ProtocolError, RawCodec, RawLayout
-from agonist_ros.devices.glove_stream import (
-    ChannelMap, decode_packet, GloveReceiver, JointChannel, MappingError, PacketError)
+from agonist_ros.devices.channel_map import ChannelMap, JointChannel, MappingError
+from agonist_ros.devices.glove_receiver import GloveReceiver
+from agonist_ros.devices.glove_wire import decode_packet, PacketError
+from agonist_ros.devices.jump_guard import JumpGuard
 from agonist_ros.devices.valve_driver_core import DriverConfig, NOTHING, ValveDriverCore
 from agonist_ros.devices.valve_safety import GateState, SafetyGate
 import can
@@ -250,7 +256,8 @@ class _GloveRig:
 
     def __init__(self):
         self.samples = []
-        self.receiver = GloveReceiver('127.0.0.1', 0, self._on_sample, expected_channels=3)
+        # as sensor_bridge configures it: the channel map reads channels 0..2
+        self.receiver = GloveReceiver('127.0.0.1', 0, self._on_sample, min_channels=3)
         self.receiver.start()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.lock = threading.Lock()
@@ -274,7 +281,7 @@ def glove_rig():
 @FUZZ
 @given(st.lists(glove_datagrams(), min_size=1, max_size=10))
 def test_hostile_datagrams_never_break_the_glove_receiver(glove_rig, datagrams):
-    """Counted as received; what is passed on has the configured count, all finite."""
+    """Counted as received; what is passed on has the channels the map reads, all finite."""
     rx = glove_rig.receiver
     before = rx.stats().received
     for d in datagrams:
@@ -287,7 +294,7 @@ def test_hostile_datagrams_never_break_the_glove_receiver(glove_rig, datagrams):
     assert st_.callback_errors == 0
     with glove_rig.lock:
         passed, glove_rig.samples[:] = list(glove_rig.samples), []
-    assert all(len(s.values) == 3 and all(map(math.isfinite, s.values)) for s in passed)
+    assert all(len(s.values) >= 3 and all(map(math.isfinite, s.values)) for s in passed)
 
 
 # -- tracker records ---------------------------------------------------------------------------
@@ -634,3 +641,84 @@ def test_the_valve_driver_configuration_is_valid_or_refused(values):
     assert 0.0 <= config.safe_pressure <= config.p_max
     assert config.command_timeout > 0.0 and config.rate_hz > 0.0
     ValveDriverCore(config)
+
+
+@st.composite
+def policy_runs(draw):
+    name = draw(st.sampled_from(sorted(CONFIGS)))
+    model = HandModel.from_parameters(CONFIGS[name])
+    joints = list(model.joints)
+    names = st.one_of(st.just(joints), st.permutations(joints),
+                      st.lists(st.one_of(st.sampled_from(joints), st.text(max_size=4)),
+                               max_size=len(joints) + 1))
+    positions = st.lists(st.one_of(st.floats(-4.0, 4.0), any_float), max_size=len(joints) + 1)
+    ops = draw(st.lists(st.one_of(
+        st.tuples(st.just('measurement'), st.floats(0.0, 0.05), names, positions,
+                  st.one_of(st.just(0.0), st.floats(-0.5, 0.5), any_float)),
+        st.tuples(st.just('target'), st.floats(0.0, 0.05), names, positions),
+        st.tuples(st.just('tick'), st.floats(0.0, 0.05))), max_size=25))
+    mode = draw(st.sampled_from(['feedforward', 'feedback', 'feedforward_feedback']))
+    return model, mode, ops
+
+
+@FUZZ
+@given(policy_runs())
+def test_the_controller_policy_parses_anything_and_commands_within_0_and_p_max(run):
+    """
+    The controller's target/measurement checks (ControllerPolicy): any names, positions, stamps.
+
+    Each message is refused (counted, with a reason) or runs a cycle whose pressures are
+    finite and within [0, p_max]; a stamp more than future_tolerance ahead is never taken.
+    """
+    model, mode, ops = run
+    policy = ControllerPolicy(ArAcController(model, ControllerConfig(mode=mode)),
+                              rate_hz=200.0, state_rate_hz=100.0)
+    now = 1.0
+    for op in ops:
+        now += op[1]
+        if op[0] == 'measurement':
+            stamp = op[4] if op[4] == 0.0 or not math.isfinite(op[4]) else now + op[4]
+            note(f'on_measurement({now}, {op[2]!r}, {op[3]!r}, {stamp!r})')
+            out = policy.on_measurement(now, op[2], op[3], stamp)
+            if math.isfinite(stamp) and stamp - now > policy.future_tolerance:
+                assert type(out) is Refused
+        elif op[0] == 'target':
+            out = policy.on_target(now, op[2], op[3])
+        else:
+            out = policy.on_tick(now)
+        if type(out) is Refused:
+            assert out.kind and out.reason
+        elif out is not None:
+            p = out.result.pressure_values
+            assert len(p) == len(model.actuators)
+            assert all(math.isfinite(x) and 0.0 <= x <= model.p_max for x in p), p
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.floats(0.0, 0.05), glove_datagrams()), max_size=20),
+       st.sampled_from([0.0, 0.5]))
+def test_the_bridge_policy_publishes_only_finite_angles_of_the_map(datagrams, max_step):
+    """
+    The bridge's per-sample rules (BridgePolicy: channel map, jump guard, counts).
+
+    Every sample that decodes is published as one finite angle per joint, or refused
+    (``mapping`` for too few channels, ``jump`` for a step the guard refuses).
+    """
+    cmap = ChannelMap(['a', 'b'], {'a': JointChannel(0), 'b': JointChannel(2, -1.0, 0.1)})
+    policy = BridgePolicy(['a', 'b'], cmap.apply_list,
+                          JumpGuard(max_step) if max_step > 0 else None,
+                          stale_timeout=0.1, startup_grace=5.0)
+    now = 1.0
+    policy.activate(now)
+    for dt, datagram in datagrams:
+        now += dt
+        try:
+            sample = decode_packet(datagram)
+        except PacketError:
+            continue
+        out = policy.on_sample(now, sample)
+        if isinstance(out, Refusal):
+            assert out.kind in ('mapping', 'jump') and out.reason
+            continue
+        assert len(out) == 2 and all(type(a) is float and math.isfinite(a) for a in out)
+        policy.on_tick(now)

@@ -502,9 +502,10 @@ def test_a_future_stamped_measurement_does_not_revive_feedback(rig):
         moved = [(t - t_pub, v) for t, v in rig.listener.since(t_pub) if not is_feedforward(v)]
         assert not moved, ('the controller left feedforward on a measurement stamped 30 s in '
                            f'the future (s after it, MPa): {moved[:5]}')
-        status = rig.latest('ar_ac_controller', t_pub + 0.5)
-        assert status is not None and status.level >= DiagnosticStatus.WARN \
-            and status.message != 'running', Rig._describe(status)
+        # the controller's next 1 Hz report after the message
+        status = rig.wait_status('ar_ac_controller', lambda s: True, t_pub + 0.05, 3.0)
+        assert status.level >= DiagnosticStatus.WARN and status.message != 'running', \
+            Rig._describe(status)
     finally:
         rig.obs.node.destroy_publisher(pub)
     rig.procs.restart('sensor_bridge')

@@ -356,6 +356,8 @@ class Processes:
         self.starts: Dict[str, int] = {}
         #: names this rig killed with SIGKILL and has not restarted since
         self.killed = set()
+        #: name -> time.monotonic() of each restart()
+        self.restart_times: Dict[str, List[float]] = {}
 
     def overrides(self, name):
         """Return the rig's parameters of node ``name`` (the bus, the glove port)."""
@@ -406,6 +408,7 @@ class Processes:
         proc, log = self.procs[name]
         if proc.poll() is None:
             raise AssertionError(f'{name} is still running (pid {proc.pid})')
+        self.restart_times.setdefault(name, []).append(time.monotonic())
         self.start(name, extra=extra)
 
     def wait_up(self, obs, names, timeout=30.0):

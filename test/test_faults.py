@@ -33,6 +33,7 @@ import collections
 import json
 import math
 import os
+import re
 import socket
 import struct
 import threading
@@ -234,6 +235,25 @@ class Rig:
             self.change(node, Transition.TRANSITION_ACTIVATE)
         return state == State.PRIMARY_STATE_ACTIVE
 
+    def measure_false_publisher_warnings(self):
+        """
+        Measure how long the controller reports 2 publishers on /joint_states after a restart.
+
+        After a kill -9 and restart of sensor_bridge the dead bridge's publisher stays in the
+        graph until its DDS participant's lease expires, and the controller reports it beside
+        the new one; kept as ``two_publishers_warn_after_bridge_restart_s`` (from the
+        restart to the first report without it), not asserted (docs/safety.md, not protected).
+        """
+        for t_restart in self.procs.restart_times.get('sensor_bridge', []):
+            entries = self.obs.statuses('ar_ac_controller', t_restart)
+            warned = [tn for _, s, tn in entries if 'publishers on /joint_states' in s.message]
+            if not warned:
+                continue
+            clear = next((tn for _, s, tn in entries if tn > warned[0]
+                          and 'publishers on /joint_states' not in s.message), None)
+            if clear is not None:
+                self.measure('two_publishers_warn_after_bridge_restart_s', clear - t_restart)
+
     def log_sizes(self):
         """Return {node: characters logged so far}."""
         return {name: len(self.procs.log_text(name)) for name in NODES}
@@ -255,6 +275,7 @@ def rig(colcon_install, installed_env, tmp_path_factory):
     try:
         yield rig
     finally:
+        rig.measure_false_publisher_warnings()
         obs.close()
         procs.stop()
         listener.close()
@@ -763,24 +784,39 @@ def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(r
     """
     Defect 5: the regulators vent on their own when no command frame comes.
 
-    Seen on the wire: the regulators' feedback (the measured muscle pressure) starts falling
-    below the last setpoint the driver sent within device_timeout + 50 ms of that frame.
+    Their setpoints go to 0 within device_timeout + 50 ms of the last command frame on the
+    wire (plant_sim's own log stamp of that moment against the frame's kernel stamp), and the
+    wire shows it: their feedback (the measured muscle pressure) then falls below the last
+    setpoint with the valve's lag, and the muscles empty.
     """
     t_kill = rig.procs.kill('valve_driver')
     t_last, setpoint = rig.listener.commands[-1]
     assert t_last < t_kill + 0.05
     loaded = [k for k, p in enumerate(setpoint) if p > 0.02]
     assert loaded, f'no muscle was loaded at the kill: {setpoint}'
+    pattern = re.compile(r'\[WARN\] \[(\d+\.\d+)\] \[plant_sim\]: regulators: no command frame '
+                         r'for device_timeout')
+
+    def vent_logged():
+        stamps = [float(m[1]) - rig.listener.wall_minus_monotonic
+                  for m in pattern.finditer(rig.procs.log('plant_sim'))]
+        return next((t for t in stamps if t > t_last), None)
 
     def falling(values):
         return any(values[k] < setpoint[k] - 0.002 for k in loaded)
 
-    assert wait_for(lambda: first(rig.listener.feedback_since(t_last), falling), 3.0), (
+    assert wait_for(vent_logged, 3.0), (
         f'the regulators hold {setpoint} MPa after the driver died\n' + rig.procs.logs())
+    t_vent = vent_logged()
+    rig.measure('regulators_vent_after_driver_death_s', t_vent - t_last)
+    assert t_vent - t_last <= DEVICE_TIMEOUT + SLACK, \
+        f'the regulators vented {t_vent - t_last:.3f} s after the last command frame'
+    assert wait_for(lambda: first(rig.listener.feedback_since(t_last), falling), 3.0), \
+        'no fall of the fed-back pressure after the vent'
     t_fall, _ = first(rig.listener.feedback_since(t_last), falling)
-    rig.measure('regulators_vent_after_driver_death_s', t_fall - t_last)
-    assert t_fall - t_last <= DEVICE_TIMEOUT + SLACK, \
-        f'the regulators vented {t_fall - t_last:.3f} s after the last command frame'
+    rig.measure('feedback_falls_after_driver_death_s', t_fall - t_last)
+    assert t_fall >= t_vent - 0.01, \
+        f'the pressure fell {t_vent - t_fall:.3f} s before the logged vent'
     assert wait_for(lambda: any(max(v) < 0.01 for _, v in rig.listener.feedback_since(t_fall)),
                     3.0), 'the muscles do not empty'
     t_restart = time.monotonic()

@@ -200,10 +200,16 @@ class Rig:
         return f'level {status.level} {status.message!r} {status_values(status)}'
 
     # -- the graph's working state ------------------------------------------------------
-    def settled(self, window=1.0, tolerance=1.5 * DEG) -> bool:
-        """Return True if the joint's true angle averaged ``window`` s is at the target."""
-        recent = [s['hinge'] for t, s in since(self.obs.truth, time.monotonic() - window)]
+    def settled(self, window=1.0, tolerance=1.5 * DEG, after=-math.inf) -> bool:
+        """Return True if the true angle, over ``window`` s (after ``after``) is on target."""
+        t0 = max(time.monotonic() - window, after)
+        recent = [s['hinge'] for t, s in since(self.obs.truth, t0)]
         return len(recent) >= 20 and abs(sum(recent) / len(recent) - TARGET) < tolerance
+
+    def in_feedback(self, window=0.2) -> bool:
+        """Return True if the frames of the last ``window`` s are the PID's (no eq. 5, no vent)."""
+        frames = self.listener.since(time.monotonic() - window)
+        return len(frames) >= 10 and not any(is_feedforward(v) or is_vent(v) for _, v in frames)
 
     def pressurised(self, window=0.3) -> bool:
         """Return True if the driver sent a frame with pressure within ``window`` s."""
@@ -220,9 +226,12 @@ class Rig:
         status = self.latest('valve_driver', time.monotonic() - 1.5)
         if status is not None and status_values(status).get('gate_state') == 'stopped':
             self.obs.trigger(self.obs.reset_cli, attempts=5)
-        assert wait_for(lambda: self.pressurised() and self.settled(), timeout), (
-            'the graph did not return to work (joint at -30 deg, valves pressurised)\n'
+        t0 = time.monotonic()
+        assert wait_for(lambda: self.in_feedback() and self.settled(), timeout), (
+            'the graph did not return to work (joint at -30 deg, the PID commanding)\n'
             + self.procs.logs())
+        # and the controller says so itself: a report after that which is not stale
+        self.wait_status('ar_ac_controller', lambda s: 'stale' not in s.message, t0, 5.0)
 
     def _active_or_activated(self, node) -> bool:
         try:
@@ -717,7 +726,7 @@ def test_kill_9_of_the_controller_vents_within_command_timeout_and_recovers(rig)
     rig.procs.restart('ar_ac_controller')
     assert wait_for(lambda: any(not is_vent(v) for _, v in rig.listener.since(t_restart)),
                     20.0), 'commands of the restarted controller do not reach the valves'
-    assert wait_for(rig.settled, 20.0)
+    assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_restart), 20.0)
     rig.measure('recovery_after_controller_restart_s', time.monotonic() - t_restart)
 
 
@@ -749,7 +758,8 @@ def test_kill_9_of_plant_sim_falls_back_to_feedforward_and_recovers(rig):
         f'feedforward after {t_ff - t_kill:.3f} s: ' + _fallback_report(rig, t_kill, t_ff))
     t_restart = time.monotonic()
     rig.procs.restart('plant_sim')
-    assert wait_for(rig.settled, 30.0), 'the joint does not return to its target\n' + \
+    assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_restart), 30.0), \
+        'the joint does not return to its target\n' + \
         rig.procs.logs()
     rig.measure('recovery_after_plant_sim_restart_s', time.monotonic() - t_restart)
 
@@ -802,8 +812,14 @@ def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(r
                   for m in pattern.finditer(rig.procs.log('plant_sim'))]
         return next((t for t in stamps if t > t_last), None)
 
+    # Before the vent a fed-back pressure only moves towards the last setpoint (first-order
+    # lag), so it never falls below both that setpoint and where it was at the last frame.
+    before = [v for t, v in rig.listener.feedback_since(t_last - 0.1) if t <= t_last]
+    assert before, 'no feedback frame before the kill'
+    floor = [min(setpoint[k], before[-1][k]) - 0.002 for k in range(len(setpoint))]
+
     def falling(values):
-        return any(values[k] < setpoint[k] - 0.002 for k in loaded)
+        return any(values[k] < floor[k] for k in loaded)
 
     assert wait_for(vent_logged, 3.0), (
         f'the regulators hold {setpoint} MPa after the driver died\n' + rig.procs.logs())
@@ -822,7 +838,7 @@ def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(r
     t_restart = time.monotonic()
     rig.procs.restart('valve_driver')
     assert wait_for(rig.pressurised, 20.0), 'the restarted driver does not drive the valves'
-    assert wait_for(rig.settled, 20.0)
+    assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_restart), 20.0)
     rig.measure('recovery_after_driver_restart_s', time.monotonic() - t_restart)
 
 

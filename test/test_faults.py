@@ -800,6 +800,9 @@ def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(r
     setpoint with the valve's lag, and the muscles empty.
     """
     t_kill = rig.procs.kill('valve_driver')
+    # once the listener has read a feedback frame sent after the kill, it has read every
+    # command frame before it (one socket's datagrams come in order)
+    assert wait_for(lambda: rig.listener.feedback_since(t_kill + 0.01), 3.0)
     t_last, setpoint = rig.listener.commands[-1]
     assert t_last < t_kill + 0.05
     loaded = [k for k, p in enumerate(setpoint) if p > 0.02]
@@ -825,8 +828,12 @@ def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(r
         f'the regulators hold {setpoint} MPa after the driver died\n' + rig.procs.logs())
     t_vent = vent_logged()
     rig.measure('regulators_vent_after_driver_death_s', t_vent - t_last)
-    assert t_vent - t_last <= DEVICE_TIMEOUT + SLACK, \
-        f'the regulators vented {t_vent - t_last:.3f} s after the last command frame'
+    fb = [t for t, _ in rig.listener.feedback_since(t_last)]
+    pause = max((b - a for a, b in zip(fb, fb[1:]) if a < t_vent), default=math.nan)
+    assert t_vent - t_last <= DEVICE_TIMEOUT + SLACK, (
+        f'the regulators vented {t_vent - t_last:.3f} s after the last command frame; '
+        f'longest pause of their feedback frames (100 Hz) before it {pause:.3f} s (a longer '
+        'one is plant_sim waiting for a core)')
     assert wait_for(lambda: first(rig.listener.feedback_since(t_last), falling), 3.0), \
         'no fall of the fed-back pressure after the vent'
     t_fall, _ = first(rig.listener.feedback_since(t_last), falling)

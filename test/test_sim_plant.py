@@ -139,3 +139,92 @@ def test_sensor_rate_latency_noise_quantisation():
     for n in noisy:
         n.sample(0.0, [0.0])
     assert noisy[0].reading(1.0)[0][0] == noisy[1].reading(1.0)[0][0] != 0.0
+
+
+NO_DRY_FRICTION = {'coulomb': 0.0, 'muscle_friction': 0.0, 'finger_coulomb': 0.0}
+
+
+def _rest(plant, pressures, seconds=3.0):
+    plant.set_commands(pressures)
+    plant.advance(seconds)
+    return plant.angles[0]
+
+
+def test_external_torque_deflects_by_the_joint_stiffness():
+    plant = Plant.from_config('one_dof', variation=0.0, **NO_DRY_FRICTION)
+    rest = _rest(plant, [0.075, 0.075])
+    k = plant.batch_plant.joint_stiffness()[0, 0]
+    assert 0.04 < k < 0.08                                    # N m/rad at Ac = 0.15 MPa
+    plant.set_external_torque([1e-3])                         # towards extension
+    plant.advance(3.0)
+    assert list(plant.external_torque) == [1e-3]
+    assert plant.angles[0] - rest == pytest.approx(1e-3 / k, rel=0.03)
+    plant.set_external_torque([0.0])
+    plant.advance(3.0)
+    assert plant.angles[0] == pytest.approx(rest, abs=1e-6)   # no friction: it comes back
+    plant.reset()
+    assert list(plant.external_torque) == [0.0]
+
+
+@pytest.mark.parametrize('torque, match', [
+    ([1.0, 2.0], 'expected 1 values'),
+    ([float('nan')], 'hinge = nan N m is not finite'),
+    ([float('inf')], 'not finite'),
+])
+def test_external_torque_refusals_say_why_and_change_nothing(torque, match):
+    plant = Plant.from_config('one_dof')
+    plant.set_external_torque([2e-3])
+    with pytest.raises(ValueError, match=match):
+        plant.set_external_torque(torque)
+    assert list(plant.external_torque) == [2e-3]
+    batch = BatchPlant.from_config('index_finger', seeds=[0, 1])
+    batch.set_external_torque([[0.0, 0.0, 1e-4], [0.0, 1e-4, 0.0]])    # one row per trial
+    assert batch.external_torque[1, 1] == 1e-4
+    with pytest.raises(ValueError, match='joint pip'):
+        batch.set_external_torque([0.0, float('nan'), 0.0])
+
+
+def test_rubber_term_scaled_with_pressure_has_no_threshold():
+    coef = muscle.coefficients(EXTENSOR_1DOF.max_force, EXTENSOR_1DOF.contraction, 0.03)
+    const = [muscle.static_force(p, 0.0, coef) for p in (0.02, 0.2)]
+    scaled = [muscle.static_force(p, 0.0, coef, rubber_term='scaled') for p in (0.02, 0.2)]
+    assert const[0] < 0.0 < scaled[0]                    # 0.02 MPa < threshold: only scaled pulls
+    assert scaled[1] == pytest.approx(const[1])          # equal at the rated pressure
+    free = [float(muscle.max_contraction(p, coef, 'scaled')) for p in (0.05, 0.1, 0.2)]
+    assert free == pytest.approx([EXTENSOR_1DOF.contraction] * 3)
+    assert muscle.max_contraction(0.05, coef) < muscle.max_contraction(0.2, coef)
+    # so in the joint Ac = 0.1 MPa reaches the stops (no P-bar) only with the scaled term
+    for term, reaches in (('constant', False), ('scaled', True)):
+        plant = Plant.from_config('one_dof', variation=0.0, rubber_term=term)
+        assert bool(_rest(plant, [0.1, 0.0], 5.0) <= -math.pi / 2 + 1e-3) is reaches
+
+
+def test_no_pressure_lag_and_slower_venting():
+    plant = Plant.from_config('one_dof', pressure_tau=0.0, transport_delay=0.0)
+    plant.set_commands([0.12, 0.05])
+    plant.advance(0.001)
+    assert list(plant.pressures) == [0.12, 0.05]
+    p = sim_parameters()
+    slow = Plant.from_config('one_dof', vent_tau_ratio=3.0, transport_delay=0.0)
+    slow.set_commands([0.1, 0.1])
+    slow.advance(p.pressure_tau)                          # filling: one time constant
+    assert slow.pressures == pytest.approx([0.1 * (1 - math.exp(-1))] * 2, rel=0.01)
+    slow.advance(2.0)
+    slow.set_commands([0.0, 0.0])
+    slow.advance(p.pressure_tau)                          # venting: a third of one
+    assert slow.pressures == pytest.approx([0.1 * math.exp(-1 / 3)] * 2, rel=0.01)
+
+
+@pytest.mark.parametrize('slope', [0.0, 0.6])
+def test_growing_flexor_arm_balances_the_external_torque(slope):
+    """At rest with one flexor and an opposing torque: torque = tension x arm(theta)."""
+    plant = BatchPlant.from_config('index_finger', variation=0.0, pressure_tau=0.0,
+                                   finger_flexor_arm_slope=slope, **NO_DRY_FRICTION)
+    flexor, pip = plant.model.actuator_index('p2'), plant.model.joint_index('pip')
+    plant.set_commands([0.0, 0.1, 0.0, 0.0])                # PIP flexor only
+    plant.set_external_torque([0.0, 0.03, 0.0])             # opposing it
+    plant.advance(5.0)
+    theta = plant.theta[0, pip]
+    assert -math.pi / 2 < theta < 0.0 and abs(plant.omega[0, pip]) < 1e-9
+    arm = plant.layout.arms[flexor, pip] * (1.0 + slope * (0.0 - theta))
+    assert plant.muscle_tensions()[0, flexor] * arm == pytest.approx(0.03, rel=1e-6)

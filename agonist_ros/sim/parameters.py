@@ -47,6 +47,12 @@ class SimParameters:
     # 'tondu' (eq. 25, with the passive rubber term b) or 'linear' (eq. 26, F = P (alpha -
     # beta eps), the paper's linearisation used in the proof of section 3.6).
     force_law: str = 'tondu'
+    # The rubber term b of eq. 25: 'constant' as the paper prints it (a threshold pressure,
+    # below which the muscle does not pull, and a free contraction that shrinks with the
+    # pressure: what makes P-bar, eq. 2), or 'scaled' with the pressure as in Tondu & Lopez
+    # (2000), F = K P ((1 - beta eps)^2 - b / (K P0)): equal at the rated pressure P0, no
+    # threshold, a free contraction independent of the pressure.
+    rubber_term: str = 'constant'
     # Pressure needed just to inflate the thin rubber tube before the braid pulls: b is set
     # so that F(eps = 0) = 0 at this pressure. The SQUSE tubes are thin and soft, so a few
     # hundredths of an MPa; 0.03 MPa puts P-bar (eq. 2) between 0.1 and 0.15 MPa (paper
@@ -54,7 +60,8 @@ class SimParameters:
     p_threshold: float = 0.03
     # Kelvin-Voigt viscosity (paper eq. 18), proportional to pressure (the braid's
     # friction grows with the pressure pushing the fibres together): N s/m per MPa.
-    # 150 N s/m/MPa damps the 1-DOF joint to a damping ratio of ~0.5 at Ac = 0.15 MPa.
+    # 150 N s/m/MPa gives the 1-DOF joint at Ac = 0.15 MPa a joint damping of 7e-4 N m s/rad
+    # (9e-4 with joint_viscous), a damping ratio of ~0.4 at its stiffness of ~0.058 N m/rad.
     viscosity: float = 150.0
     # Manufacturing spread (paper section 4.4: "the qualities of the actuator properties
     # cannot be identical"): relative std of force gain, beta and threshold per muscle and
@@ -74,8 +81,13 @@ class SimParameters:
     # -- pneumatics (regulator + tube) -------------------------------------------------
     # First-order lag of regulator + tube volume + muscle volume. The paper blames the tube's
     # length and inner diameter for the slow response (section 6.4); 0.15 s for ~1 m of
-    # 2 mm tube (Table 1) filling a 1 cm^3 muscle.
+    # 2 mm tube (Table 1) filling a 1 cm^3 muscle. 0 = no lag (the setpoint, after the
+    # transport delay, is the muscle pressure).
     pressure_tau: float = 0.15
+    # Time constant of venting / that of filling. Filling is driven by the supply, venting
+    # by the muscle's own gauge pressure against the atmosphere, so at these low pressures
+    # venting tends to be the slower; 1.0 (one lag for both) unless a study says otherwise.
+    vent_tau_ratio: float = 1.0
     # Transport delay of the pressure wave along the tube plus the regulator's own loop.
     transport_delay: float = 0.03
 
@@ -86,8 +98,10 @@ class SimParameters:
     # the +-90 deg stops and Ac = 0.1 does not (P-bar, eq. 2).
     pulley_radius: float = 5.2e-3
     # Ratio flexor arm / extensor arm. 1.0 is the ideal pulley of section 3; the real joint's
-    # flexor arm is longer (paper Fig. 12, section 5.4). 1.12 gives the several-degree
-    # feedforward errors of Figs. 10-11 (flexor dominant: the joint ends up too flexed).
+    # flexor arm is longer (paper Fig. 12, section 5.4, the paper's cause of the feedforward
+    # error of Figs. 10-11). 1.15 shifts the feedforward steady states toward flexion by a
+    # few degrees; most of that error is the square-root shape of eq. 25's balance, on both
+    # sides of 0 deg alike (docs/paper_reproduction.md, feedforward error).
     flexor_arm_ratio: float = 1.15
     # Contraction of both muscles when the joint is at mid-range (paper: "connected with a
     # driving pulley at length x-bar"). 0.08 leaves room for the contracting muscle's stroke;
@@ -98,7 +112,10 @@ class SimParameters:
     # Joint viscous friction, N m s/rad (bearing grease).
     joint_viscous: float = 2e-4
     # Joint Coulomb friction, N m. The paper's residual error under PID (section 5.4). The
-    # joint's stiffness at 0.15 MPa is ~0.03 N m/rad, so 3e-4 N m is a +-0.6 deg dead band.
+    # joint's stiffness at Ac = 0.15 MPa is ~0.058 N m/rad (the stiffness experiment), so
+    # these 3e-4 N m alone are a +-0.3 deg dead band; with the braid friction of both
+    # muscles (muscle_friction, ~8e-4 N m at 0.15 MPa) the joint sticks within +-1.1 deg,
+    # +-1.7 deg at breakaway (stiction).
     coulomb: float = 3e-4
     # Static / kinetic friction ratio (stiction) of every Coulomb term: a stuck joint needs
     # this much more torque to break away, so an integrator hunts around the target instead
@@ -130,6 +147,12 @@ class SimParameters:
     finger_extensor_arm_ratio: float = 0.85
     # MP: the flexor's arm is longer than the extensor's (paper section 6.4, Fig. 12).
     mp_flexor_arm_ratio: float = 1.12
+    # Relative growth of every finger flexor's moment arm per rad of flexion, from its value
+    # at full extension: r(theta) = r (1 + s (0 - theta)). A flexor tendon without pulleys
+    # bowstrings away from the joint as it flexes. 0 = constant arms (the pulley of section
+    # 3); the MP-delay study sets it to ask whether a growing arm makes the flexed posture
+    # self-holding (then the activation order would decide the posture without friction).
+    finger_flexor_arm_slope: float = 0.0
     # Link inertias about each joint: distal phalanx (5 g, 25 mm), middle (8 g, 30 mm),
     # proximal incl. the distal links (25 g, 45 mm).
     finger_inertia: tuple = (1.0e-6, 2.5e-6, 1.7e-5)
@@ -143,17 +166,18 @@ class SimParameters:
         """Return self, or raise ValueError naming the bad field."""
         if self.force_law not in ('tondu', 'linear'):
             raise ValueError(f'force_law = {self.force_law!r} must be tondu or linear')
+        if self.rubber_term not in ('constant', 'scaled'):
+            raise ValueError(f'rubber_term = {self.rubber_term!r} must be constant or scaled')
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ('force_law', 'finger_inertia'):
+            if f.name in ('force_law', 'rubber_term', 'finger_inertia'):
                 continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f'{f.name} = {v!r} must be a finite number >= 0')
         if self.dt <= 0.0 or self.dt > 5e-3:
             raise ValueError(f'dt = {self.dt!r} s must be in (0, 5 ms]')
-        if self.pressure_tau <= 0.0:
-            raise ValueError('pressure_tau must be > 0')
-        for name in ('flexor_arm_ratio', 'mp_flexor_arm_ratio', 'inertia', 'pulley_radius'):
+        for name in ('flexor_arm_ratio', 'mp_flexor_arm_ratio', 'inertia', 'pulley_radius',
+                     'vent_tau_ratio'):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f'{name} must be > 0')
         if len(self.finger_inertia) != 3 or min(self.finger_inertia) <= 0.0:

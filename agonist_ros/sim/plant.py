@@ -4,7 +4,8 @@ The pneumatically driven musculoskeletal plant: 1-DOF joint, index finger, whole
 Model (every number in :mod:`agonist_ros.sim.parameters`):
 
 * Regulator + tube per actuator: the setpoint passes a transport delay, then a first-order
-  lag (exact discretisation), giving the actual muscle pressure.
+  lag (exact discretisation; its time constant may differ between filling and venting),
+  giving the actual muscle pressure.
 * Muscles: Tondu force (eq. 25) with the passive rubber term and Kelvin-Voigt viscosity
   (eq. 18), see :mod:`agonist_ros.sim.muscle`.
 * Kinematics: muscle lengths are affine in the joint angles, ``x = x_bar + G (theta -
@@ -12,10 +13,13 @@ Model (every number in :mod:`agonist_ros.sim.parameters`):
   joint j (flexor +r, it lengthens as the joint extends; extensor -r). A 1-DOF pair has one
   flexor and one extensor on a pulley; a finger has one flexor per joint and ONE extensor
   spanning all its joints (paper Fig. 6); the hand is the composition of the tendon groups of
-  its config. Torques are ``tau = -G^T T`` (virtual work).
-* Joints: ``I theta'' = tau - b theta' - tau_c sign(theta')`` (eq. 19 plus friction), each
-  link its own inertia (links are light: inertial coupling between phalanges is neglected;
-  the joints are coupled through the shared extensor). Flat table, no gravity (paper 4.2).
+  its config. Torques are ``tau = -G^T T`` (virtual work). With ``finger_flexor_arm_slope``
+  a finger flexor's arm grows linearly with flexion from its value at full extension,
+  ``G(theta) = G (1 - S (theta - theta_max))``, and its length is the integral of that arm.
+* Joints: ``I theta'' = tau + tau_ext - b theta' - tau_c sign(theta')`` (eq. 19 plus
+  friction and an external torque, N m per joint, positive towards extension), each link its
+  own inertia (links are light: inertial coupling between phalanges is neglected; the joints
+  are coupled through the shared extensor). Flat table, no gravity (paper 4.2).
 * Integration: fixed step, semi-implicit Euler; joint viscosity implicit, Coulomb friction as
   an implicit stick/slip projection (no chattering), hard stops as inelastic constraints
   (angle clamped, inward velocity removed), so the step is stable at the stops.
@@ -41,7 +45,9 @@ import numpy as np
 class Layout:
     """Geometry and per-muscle / per-joint constants of a plant (before trial variation)."""
 
-    arms: np.ndarray          # G, (M, N) signed moment arms, m
+    arms: np.ndarray          # G, (M, N) signed moment arms at mid-range, m
+    arm_slope: np.ndarray     # S, (M, N) relative growth of the arm per rad below arm_ref
+    arm_ref: np.ndarray       # (N,) angle at which every arm equals G (the upper stop)
     length: np.ndarray        # (M,) natural length x0, m
     max_force: np.ndarray     # (M,) N at P_RATED, eps = 0
     contraction: np.ndarray   # (M,) max contraction at P_RATED
@@ -68,6 +74,7 @@ def build_layout(model: HandModel, p: SimParameters) -> Layout:
     """Compose the plant geometry from the tendon groups of ``model``."""
     n, m = len(model.joints), len(model.actuators)
     arms = np.zeros((m, n))
+    arm_slope = np.zeros((m, n))
     length = np.zeros(m)
     max_force = np.zeros(m)
     contraction = np.zeros(m)
@@ -122,9 +129,11 @@ def build_layout(model: HandModel, p: SimParameters) -> Layout:
                 inertia[k] = distal_inertia[distal.index(k)]
             arms[f, k] = r_f
             arms[e, k] = -r_e
+            arm_slope[f, k] = p.finger_flexor_arm_slope
             viscous[k] = p.finger_viscous
             coulomb[k] = p.finger_coulomb
-    return Layout(arms=arms, length=length, max_force=max_force, contraction=contraction,
+    return Layout(arms=arms, arm_slope=arm_slope, arm_ref=upper.copy(), length=length,
+                  max_force=max_force, contraction=contraction,
                   threshold=threshold, pre_contraction=np.full(m, p.pre_contraction),
                   inertia=inertia,
                   viscous=viscous, coulomb=coulomb, lower=lower, upper=upper, mid=mid)
@@ -155,8 +164,12 @@ class BatchPlant:
             rubber=base.rubber * scale[:, 2])
         self._g_t = lay.arms.T.copy()                  # (N, M): x_dev = dtheta @ G^T
         self._g = lay.arms.copy()                      # (M, N): tau = -T @ G
+        # (M, N) G * S for angle-dependent arms (None: constant arms, the common case)
+        self._gs = lay.arms * lay.arm_slope if np.any(lay.arm_slope) else None
+        self._e_mid2 = (lay.mid - lay.arm_ref) ** 2
         self._inv_x0 = 1.0 / lay.length
-        self._lag = 1.0 - math.exp(-p.dt / p.pressure_tau)
+        self._lag_fill = self._lag(p.pressure_tau)
+        self._lag_vent = self._lag(p.pressure_tau * p.vent_tau_ratio)
         self._ndelay = int(round(p.transport_delay / p.dt))
         self._visc = p.viscosity
         self._dt = p.dt
@@ -169,6 +182,10 @@ class BatchPlant:
         self.batch = batch
         self.reset()
 
+    def _lag(self, tau: float) -> float:
+        """Return the exact per-step gain of a first-order lag (1: no lag)."""
+        return 1.0 if tau <= 0.0 else 1.0 - math.exp(-self.params.dt / tau)
+
     # -- state ------------------------------------------------------------------------------
     @property
     def dt(self) -> float:
@@ -180,8 +197,13 @@ class BatchPlant:
         """Return the simulated time, s."""
         return self._steps * self._dt
 
+    @property
+    def external_torque(self) -> np.ndarray:
+        """Return the external torque in force, N m per joint, (B, N) (a copy)."""
+        return self._ext.copy()
+
     def reset(self, angles=None) -> None:
-        """Vent everything, stop the joints and put them at ``angles`` (default: 0 clipped)."""
+        """Vent everything, remove external torques, stop the joints at ``angles`` (0 clipped)."""
         lay = self.layout
         n, m, b = len(self.joints), len(self.actuators), self.batch
         if angles is None:
@@ -195,6 +217,7 @@ class BatchPlant:
         self.omega = np.zeros((b, n))
         self.pressure = np.zeros((b, m))
         self.command = np.zeros((b, m))
+        self._ext = np.zeros((b, n))
         self._line = np.zeros((max(self._ndelay, 1), b, m))
         self._head = 0
         self._steps = 0
@@ -212,6 +235,28 @@ class BatchPlant:
             raise ValueError('set_commands: pressures must be finite')
         self.command[...] = np.clip(arr, 0.0, P_RATED)
 
+    def set_external_torque(self, torques) -> None:
+        """
+        Apply external torques, N m per joint (positive extends), (N,) for all trials or (B, N).
+
+        They act from the next step until changed (``reset`` removes them). Refused with
+        ValueError, changing nothing, when the shape is wrong or a value is not finite.
+        """
+        arr = np.asarray(torques, dtype=float)
+        n = len(self.joints)
+        if arr.shape not in ((n,), (self.batch, n)):
+            raise ValueError(f'external torque: expected {n} values in N m (joints '
+                             f'{list(self.joints)}) or shape ({self.batch}, {n}), got shape '
+                             f'{arr.shape}')
+        bad = np.flatnonzero(~np.isfinite(arr.reshape(-1)))
+        if bad.size:
+            k = int(bad[0]) % n
+            raise ValueError(f'external torque on joint {self.joints[k]} = '
+                             f'{float(arr.reshape(-1)[bad[0]])!r} N m is not finite')
+        # a new array, bound in one assignment: a step running in another thread sees the
+        # old torques or the new ones, never a mix
+        self._ext = np.broadcast_to(arr, (self.batch, n)).copy()
+
     def advance(self, duration: float) -> None:
         """Integrate ``duration`` seconds in fixed steps (a remainder carries to the next call)."""
         duration = float(duration)
@@ -224,41 +269,76 @@ class BatchPlant:
         self._steps += n
 
     # -- internals --------------------------------------------------------------------------
+    def _setpoint(self) -> np.ndarray:
+        """Pass the commands through the transport delay line; return this step's setpoint."""
+        if not self._ndelay:
+            return self.command
+        setpoint = self._line[self._head].copy()
+        self._line[self._head] = self.command
+        self._head = (self._head + 1) % self._ndelay
+        return setpoint
+
+    def _kinematics(self, theta, omega):
+        """Return strain eps and dx/dt (B, M), and theta - arm_ref (B, N; None: constant G)."""
+        lay = self.layout
+        dx = (theta - lay.mid) @ self._g_t
+        xdot = omega @ self._g_t
+        e = None
+        if self._gs is not None:
+            # dx/dtheta = G (1 - S e), e = theta - ref: x - x_bar = G (theta - mid)
+            # - G S (e^2 - (mid - ref)^2) / 2
+            e = theta - lay.arm_ref
+            dx -= 0.5 * (e * e - self._e_mid2) @ self._gs.T
+            xdot -= (e * omega) @ self._gs.T
+        return lay.pre_contraction - dx * self._inv_x0, xdot, e
+
     def _step(self) -> None:
         lay, coef = self.layout, self.coef
-        if self._ndelay:
-            setpoint = self._line[self._head].copy()
-            self._line[self._head] = self.command
-            self._head = (self._head + 1) % self._ndelay
-        else:
-            setpoint = self.command
+        setpoint = self._setpoint()
         p = self.pressure
-        p += (setpoint - p) * self._lag
-        dx = (self.theta - lay.mid) @ self._g_t
-        eps = lay.pre_contraction - dx * self._inv_x0
-        xdot = self.omega @ self._g_t
-        tension = muscle.tension(p, eps, xdot, coef, self._visc, self.params.force_law)
-        tau = -(tension @ self._g)
+        if self._lag_fill == self._lag_vent:
+            p += (setpoint - p) * self._lag_fill
+        else:
+            p += (setpoint - p) * np.where(setpoint > p, self._lag_fill, self._lag_vent)
+        eps, xdot, d = self._kinematics(self.theta, self.omega)
+        tension = muscle.tension(p, eps, xdot, coef, self._visc, self.params.force_law,
+                                 self.params.rubber_term)
+        tau = self._ext - tension @ self._g
+        if self._gs is not None:
+            tau += (tension @ self._gs) * d
         v = (self.omega + self._dt_over_i * tau) * self._damp
         stick = self._stick + p @ self._fric_arms
         stick = np.where(self.omega == 0.0, stick * self._stiction, stick)
-        v = np.sign(v) * np.maximum(np.abs(v) - stick, 0.0)
+        v -= np.clip(v, -stick, stick)          # |v| <= stick: stuck; else slowed by stick
         th = self.theta + self._dt * v
-        low = th < lay.lower
-        high = th > lay.upper
-        if low.any() or high.any():
-            th = np.clip(th, lay.lower, lay.upper)
-            v = np.where(low, np.maximum(v, 0.0), v)
-            v = np.where(high, np.minimum(v, 0.0), v)
+        clipped = np.clip(th, lay.lower, lay.upper)
+        if (clipped != th).any():
+            v = np.where(th < lay.lower, np.maximum(v, 0.0), v)
+            v = np.where(th > lay.upper, np.minimum(v, 0.0), v)
+            th = clipped
         self.theta = th
         self.omega = v
 
     def muscle_tensions(self) -> np.ndarray:
         """Return the current tendon tensions, N, (B, M) (for analysis and plots)."""
-        lay = self.layout
-        eps = lay.pre_contraction - ((self.theta - lay.mid) @ self._g_t) * self._inv_x0
-        return muscle.tension(self.pressure, eps, self.omega @ self._g_t, self.coef,
-                              self._visc, self.params.force_law)
+        eps, xdot, _ = self._kinematics(self.theta, self.omega)
+        return muscle.tension(self.pressure, eps, xdot, self.coef, self._visc,
+                              self.params.force_law, self.params.rubber_term)
+
+    def joint_stiffness(self) -> np.ndarray:
+        """
+        Return the muscles' static joint stiffness at the current state, N m/rad, (B, N).
+
+        ``sum_m G[m, j]^2 dF_m/dx_m`` with the tangent of the force law (eq. 29 generalised to
+        eq. 25: a slack muscle adds nothing); constant arms assumed (``arm_slope`` ignored).
+        """
+        eps, xdot, _ = self._kinematics(self.theta, np.zeros_like(self.omega))
+        taut = muscle.tension(self.pressure, eps, xdot, self.coef, 0.0, self.params.force_law,
+                              self.params.rubber_term) > 0.0
+        if self.params.force_law == 'linear':
+            taut = np.ones_like(taut)
+        k = muscle.stiffness(self.pressure, eps, self.coef, self.params.force_law)
+        return (np.where(taut, k, 0.0) * self._inv_x0) @ (self._g * self._g)
 
     @classmethod
     def from_config(cls, config: Union[str, Mapping], seeds: Sequence[int] = (0,),
@@ -325,7 +405,7 @@ class Plant:
         return self._b.muscle_tensions()[0]
 
     def reset(self, angles=None) -> None:
-        """Vent everything, stop the joints and put them at ``angles`` (default: 0 clipped)."""
+        """Vent everything, remove external torques, stop the joints at ``angles`` (0 clipped)."""
         self._b.reset(angles)
 
     def set_commands(self, pressures) -> None:
@@ -335,6 +415,19 @@ class Plant:
             raise ValueError(f'set_commands: expected {len(self.actuators)} pressures '
                              f'(actuators {list(self.actuators)}), got shape {arr.shape}')
         self._b.set_commands(arr)
+
+    @property
+    def external_torque(self) -> np.ndarray:
+        """External torque in force, N m per joint (positive extends)."""
+        return self._b.external_torque[0]
+
+    def set_external_torque(self, torques) -> None:
+        """Apply external torques, N m per joint; ValueError (nothing changed) if refused."""
+        arr = np.asarray(torques, dtype=float)
+        if arr.shape != (len(self.joints),):
+            raise ValueError(f'external torque: expected {len(self.joints)} values in N m '
+                             f'(joints {list(self.joints)}), got shape {arr.shape}')
+        self._b.set_external_torque(arr)
 
     def advance(self, duration: float) -> None:
         """Integrate ``duration`` seconds with the fixed internal step."""

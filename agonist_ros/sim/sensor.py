@@ -20,6 +20,10 @@ from typing import Optional, Sequence, Tuple
 from agonist_ros.sim.parameters import GLOVE, SensorData, TRACKER
 import numpy as np
 
+#: Noise samples drawn at once per trial (an implementation detail: any value gives the same
+#: noise sequence).
+NOISE_BLOCK = 256
+
 
 class SensorModel:
     """A sampled, noisy, late, quantised joint-angle sensor."""
@@ -43,6 +47,11 @@ class SensorModel:
         self.batched = seeds is not None
         seeds = [seed] if seeds is None else list(seeds)
         self._rngs = [np.random.default_rng(int(s)) for s in seeds]
+        # noise drawn NOISE_BLOCK samples at a time per trial: the same numbers as one draw
+        # per sample (a Generator's stream does not depend on how it is sliced), with one
+        # call per trial and block instead of one per trial and sample
+        self._noise = np.zeros((len(self._rngs), 0, self.n_joints))
+        self._noise_next = 0
         self.reset()
 
     @classmethod
@@ -86,13 +95,23 @@ class SensorModel:
         if true.shape != shape:
             raise ValueError(f'sample: expected angles of shape {shape}, got {true.shape}')
         if self.noise_std > 0.0:
-            noise = np.stack([r.standard_normal(self.n_joints) for r in self._rngs])
+            noise = self._draw_noise()
             true = true + self.noise_std * (noise if self.batched else noise[0])
         if self.quantisation > 0.0:
             true = np.round(true / self.quantisation) * self.quantisation
         stamp = self.next_sample_time
         self._queue.append((stamp + self.latency, stamp, true))
         self._k = max(self._k + 1, int(math.floor(t * self.rate_hz + 1e-9)) + 1)
+
+    def _draw_noise(self) -> np.ndarray:
+        """Return the next standard-normal sample of every trial, (trials, n_joints)."""
+        if self._noise_next >= self._noise.shape[1]:
+            self._noise = np.stack([r.standard_normal((NOISE_BLOCK, self.n_joints))
+                                    for r in self._rngs])
+            self._noise_next = 0
+        k = self._noise_next
+        self._noise_next += 1
+        return self._noise[:, k]
 
     def reading(self, t: float) -> Tuple[Optional[np.ndarray], Optional[float]]:
         """Return ``(angles, sample_time)`` of the latest sample delivered by ``t``."""

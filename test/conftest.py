@@ -55,3 +55,18 @@ def installed_env(colcon_install):
     env['PATH'] = os.pathsep.join([str(pathlib.Path(sys.executable).parent), env['PATH']])
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+@pytest.fixture(scope='session')
+def reproduction(tmp_path_factory):
+    """
+    The whole ``reproduce`` run with its default seeds, once per test session.
+
+    Returns its results (numbers per seed, the claims, the figures); ``results['out']`` is the
+    folder with report.md, the PNGs and the calibrated YAMLs.
+    """
+    from agonist_ros.experiments import reproduce
+    out = tmp_path_factory.mktemp('reproduce')
+    results = reproduce.run(str(out), log=lambda *args, **kwargs: None)
+    results['out'] = out
+    return results

@@ -39,7 +39,7 @@ def test_one_dof_calibration_cuts_feedforward_error(tmp_path):
     assert np.min(np.abs(swept[:, None] - np.array([-30.0, -60.0]))) > 1.0
 
     def errors(cfg):
-        st = protocols.step_response(cfg, acs=(0.15,), modes=('feedforward',), trials=1,
+        st = protocols.step_response(cfg, acs=(0.15,), modes=('feedforward',),
                                      duration=6.0, plant_config='one_dof')
         fin = np.degrees(st.result.final(0.5)[:, 0])
         return np.abs(fin - np.array([lab['target_deg'] for lab in st.labels]))

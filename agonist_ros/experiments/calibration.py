@@ -26,7 +26,7 @@ the inverse of the fitted line).
 """
 
 import math
-from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 from agonist_ros.core.coordination import AR_FLOOR
 from agonist_ros.core.hand import HandModel
@@ -50,15 +50,27 @@ def _ranges(params: Mapping[str, Any]) -> Tuple[HandModel, np.ndarray, np.ndarra
 
 def sweep(params: Mapping[str, Any], ars: Sequence[float], ac: Optional[float] = None,
           duration: float = 8.0, seed: int = 0,
-          sim_overrides: Optional[Mapping[str, Any]] = None, plant_config=None) -> np.ndarray:
-    """Return the steady angles (len(ars), N) for every joint at the same Ar (feedforward)."""
-    _, tmin, tmax = _ranges(params)
+          sim_overrides: Optional[Mapping[str, Any]] = None, plant_config=None,
+          seeds: Optional[Sequence[int]] = None, params_per_seed=None) -> np.ndarray:
+    """
+    Return the steady angles for every joint at the same Ar (feedforward).
+
+    One seed: (len(ars), N). With ``seeds``: (len(seeds), len(ars), N), seed k's controller
+    built from ``params_per_seed[k]`` when given (its own calibrated range).
+    """
+    keys = [seed] if seeds is None else [int(x) for x in seeds]
+    per_seed = params_per_seed or [params] * len(keys)
     ars = np.asarray(ars, dtype=float)
-    targets = tmin + ars[:, None] * (tmax - tmin)
-    ctrls = [controller_for(params, mode='feedforward', ac=ac) for _ in ars]
-    res = run_batch(params, ctrls, targets, [seed] * len(ars), duration, sim_overrides,
+    ctrls, targets, row_seeds = [], [], []
+    for key, prm in zip(keys, per_seed):
+        _, tmin, tmax = _ranges(prm)
+        targets += list(tmin + ars[:, None] * (tmax - tmin))
+        ctrls += [controller_for(prm, mode='feedforward', ac=ac) for _ in ars]
+        row_seeds += [key] * len(ars)
+    res = run_batch(params, ctrls, np.array(targets), row_seeds, duration, sim_overrides,
                     record_every=50, plant_config=plant_config)
-    return res.final(0.2)
+    out = res.final(0.2).reshape(len(keys), len(ars), -1)
+    return out[0] if seeds is None else out
 
 
 def fit_ranges(ars, theta, lower, upper, stop_margin: float = math.radians(3.0),
@@ -103,31 +115,46 @@ def calibrate(config: Union[str, Mapping[str, Any]] = 'one_dof', ac: Optional[fl
               sim_overrides: Optional[Mapping[str, Any]] = None,
               window=None) -> Dict[str, float]:
     """Return the corrected ``joint.<j>.theta_min`` / ``theta_max`` of an Ar sweep."""
+    return calibrate_seeds(config, [seed], ac, ars, passes, duration, sim_overrides, window)[0]
+
+
+def calibrate_seeds(config: Union[str, Mapping[str, Any]], seeds: Sequence[int],
+                    ac: Optional[float] = None,
+                    ars: Sequence[float] = tuple(np.linspace(0.05, 0.95, 13)),
+                    passes: int = 1, duration: float = 8.0,
+                    sim_overrides: Optional[Mapping[str, Any]] = None,
+                    window=None) -> List[Dict[str, float]]:
+    """:func:`calibrate` of every seed (each robot on itself), all sweeps in one batch."""
     params = load_config(config)
     model, lower, upper = _ranges(params)
-    current = dict(params)
+    current = [dict(params) for _ in seeds]
     ars = np.asarray(ars, dtype=float)
     for _ in range(max(1, passes)):
         # the sweep commands Ar = ars through the current range: that Ar is what the fit needs
-        theta = sweep(current, ars, ac, duration, seed, sim_overrides, plant_config=params)
-        new_min, new_max = fit_ranges(ars, theta, lower, upper, window=window)
-        current.update(_range_changes(model, new_min, new_max))
-    return _range_changes(model, *_ranges(current)[1:])
+        theta = sweep(params, ars, ac, duration, sim_overrides=sim_overrides,
+                      plant_config=params, seeds=seeds, params_per_seed=current)
+        for k, cur in enumerate(current):
+            new_min, new_max = fit_ranges(ars, theta[k], lower, upper, window=window)
+            cur.update(_range_changes(model, new_min, new_max))
+    return [_range_changes(model, *_ranges(cur)[1:]) for cur in current]
 
 
 def steady_angles(params: Mapping[str, Any], ars, ac: Optional[float] = None,
                   delay: Optional[float] = None, duration: float = 8.0, seed: int = 0,
-                  sim_overrides: Optional[Mapping[str, Any]] = None) -> np.ndarray:
+                  sim_overrides: Optional[Mapping[str, Any]] = None,
+                  seeds: Optional[Sequence[int]] = None) -> np.ndarray:
     """
     Return the steady angles (P, N) when the controller commands the Ar rows ``ars`` (P, N).
 
     Feedforward from full extension: the real controller of ``params`` gets the target
     ``theta_min + Ar (theta_max - theta_min)`` (eq. 5 inverted), so it commands that Ar.
+    Row p runs on ``seeds[p]`` (default: every row on ``seed``).
     """
     _, tmin, tmax = _ranges(params)
     ars = np.atleast_2d(np.asarray(ars, dtype=float))
+    rows = [seed] * len(ars) if seeds is None else [int(x) for x in seeds]
     ctrls = [controller_for(params, mode='feedforward', ac=ac, delay=delay) for _ in ars]
-    res = run_batch(params, ctrls, tmin + ars * (tmax - tmin), [seed] * len(ars), duration,
+    res = run_batch(params, ctrls, tmin + ars * (tmax - tmin), rows, duration,
                     sim_overrides, record_every=50)
     return res.final(0.2)
 
@@ -136,7 +163,8 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
                    delay: Optional[float] = None, duration: float = 6.0, seed: int = 0,
                    iterations: int = 10, tolerance: float = math.radians(0.2),
                    step: float = 0.05, max_change: float = 0.15,
-                   sim_overrides: Optional[Mapping[str, Any]] = None):
+                   sim_overrides: Optional[Mapping[str, Any]] = None,
+                   seeds: Optional[Sequence[int]] = None):
     """
     Find per posture the Ar vector that holds ``goals`` (P, N, rad) in feedforward.
 
@@ -147,12 +175,14 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
     limited to ``max_change`` in Ar, and a step that made the posture worse is taken back and
     halved. Stops when every joint of every posture is within ``tolerance`` or after
     ``iterations`` batches. Return ``(ar, theta, iterations_run)``: the best Ar found (P, N)
-    and the steady angles it gave.
+    and the steady angles it gave. Posture p is held on robot ``seeds[p]`` (default: all on
+    ``seed``).
     """
     _, tmin, tmax = _ranges(params)
     span = tmax - tmin
     goals = np.atleast_2d(np.asarray(goals, dtype=float))
     p, n = goals.shape
+    row_seeds = np.array([seed] * p if seeds is None else [int(x) for x in seeds])
     ar = np.clip((goals - tmin) / span, AR_FLOOR, 1.0)
     best_ar, best_theta = ar.copy(), np.full_like(goals, np.nan)
     best_err = np.full(p, np.inf)
@@ -168,7 +198,8 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
             probe[:, j] = np.where(up, probe[:, j] + step, probe[:, j] - step)
             probes.append(probe)
         th = steady_angles(params, np.concatenate([ar[todo], *probes]), ac, delay, duration,
-                           seed, sim_overrides)
+                           sim_overrides=sim_overrides,
+                           seeds=np.tile(row_seeds[todo], n + 1).tolist())
         for r, i in enumerate(todo):
             theta = th[r]
             err = float(np.abs(goals[i] - theta).max())
@@ -216,28 +247,51 @@ def calibrate_synergy(config: Union[str, Mapping[str, Any]] = 'index_finger',
     schedule it ran with). ``info``, if given, receives the Ar found, the steady angles, the
     iterations and the fit residual per point and joint (rad).
     """
+    (changes, found), = calibrate_synergy_seeds(config, [seed], direction_deg, scales, ac,
+                                                delay, duration, tolerance, iterations,
+                                                sim_overrides)
+    if info is not None:
+        info.update(found)
+    return changes
+
+
+def calibrate_synergy_seeds(config: Union[str, Mapping[str, Any]], seeds: Sequence[int],
+                            direction_deg: Sequence[float] = FINGER_TARGETS_DEG,
+                            scales: Sequence[float] = SYNERGY_SCALES,
+                            ac: Optional[float] = None, delay: Optional[float] = None,
+                            duration: float = 6.0, tolerance: float = math.radians(0.2),
+                            iterations: int = 10,
+                            sim_overrides: Optional[Mapping[str, Any]] = None):
+    """:func:`calibrate_synergy` of every seed in one Newton batch: [(changes, info)]."""
     params = load_config(config)
     model, _, _ = _ranges(params)
     goals = synergy_postures(direction_deg, scales)
-    ar, theta, its = solve_postures(params, goals, ac, delay, duration, seed, iterations,
-                                    tolerance, sim_overrides=sim_overrides)
-    miss = np.abs(goals - theta)
-    if np.any(miss > 5.0 * tolerance):
-        raise ValueError(f'no Ar holds the postures within {math.degrees(5 * tolerance):.2f} '
-                         f'deg after {its} iterations (worst '
-                         f'{math.degrees(float(miss.max())):.2f} deg)')
-    new_min, new_max = fit_ranges(ar, goals, np.full(len(model.joints), -np.inf),
-                                  np.full(len(model.joints), np.inf), stop_margin=0.0)
-    changes = _range_changes(model, new_min, new_max)
-    if delay is not None:
-        for g in model.groups:
-            name = model.joints[g.master_joint]
-            if model.specs[g.master_joint].delay > 0.0 or delay == 0.0:
-                changes[f'joint.{name}.delay'] = float(delay)
-    if info is not None:
-        info.update(ar=ar, theta=theta, goals=goals, iterations=its,
-                    residual=goals - (new_min + ar * (new_max - new_min)))
-    return changes
+    q = len(goals)
+    ar, theta, its = solve_postures(params, np.tile(goals, (len(seeds), 1)), ac, delay,
+                                    duration, iterations=iterations, tolerance=tolerance,
+                                    sim_overrides=sim_overrides,
+                                    seeds=np.repeat(np.asarray(seeds), q).tolist())
+    out = []
+    for k, key in enumerate(seeds):
+        rows = slice(k * q, (k + 1) * q)
+        miss = np.abs(goals - theta[rows])
+        if np.any(miss > 5.0 * tolerance):
+            raise ValueError(f'seed {key}: no Ar holds the postures within '
+                             f'{math.degrees(5 * tolerance):.2f} deg after {its} iterations '
+                             f'(worst {math.degrees(float(miss.max())):.2f} deg)')
+        n = len(model.joints)
+        new_min, new_max = fit_ranges(ar[rows], goals, np.full(n, -np.inf), np.full(n, np.inf),
+                                      stop_margin=0.0)
+        changes = _range_changes(model, new_min, new_max)
+        if delay is not None:
+            for g in model.groups:
+                name = model.joints[g.master_joint]
+                if model.specs[g.master_joint].delay > 0.0 or delay == 0.0:
+                    changes[f'joint.{name}.delay'] = float(delay)
+        out.append((changes, {'ar': ar[rows], 'theta': theta[rows], 'goals': goals,
+                              'iterations': its,
+                              'residual': goals - (new_min + ar[rows] * (new_max - new_min))}))
+    return out
 
 
 def write_params_file(config: str, changes: Mapping[str, float], path: str,

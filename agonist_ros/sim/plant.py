@@ -231,9 +231,9 @@ class BatchPlant:
             raise ValueError(f'set_commands: expected {m} pressures (actuators '
                              f'{list(self.actuators)}) or shape ({self.batch}, {m}), '
                              f'got shape {arr.shape}')
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise ValueError('set_commands: pressures must be finite')
-        self.command[...] = np.clip(arr, 0.0, P_RATED)
+        np.minimum(np.maximum(arr, 0.0), P_RATED, out=self.command)
 
     def set_external_torque(self, torques) -> None:
         """
@@ -309,9 +309,10 @@ class BatchPlant:
         v = (self.omega + self._dt_over_i * tau) * self._damp
         stick = self._stick + p @ self._fric_arms
         stick = np.where(self.omega == 0.0, stick * self._stiction, stick)
-        v -= np.clip(v, -stick, stick)          # |v| <= stick: stuck; else slowed by stick
+        # |v| <= stick: stuck; else slowed by stick (ufuncs: np.clip costs more per call)
+        v -= np.minimum(np.maximum(v, -stick), stick)
         th = self.theta + self._dt * v
-        clipped = np.clip(th, lay.lower, lay.upper)
+        clipped = np.minimum(np.maximum(th, lay.lower), lay.upper)
         if (clipped != th).any():
             v = np.where(th < lay.lower, np.maximum(v, 0.0), v)
             v = np.where(th > lay.upper, np.minimum(v, 0.0), v)

@@ -205,3 +205,29 @@ def test_udp_multicast_never_leaves_the_host():
     kw = bus_kwargs('udp_multicast', '239.74.163.2', 40000)
     assert kw['hop_limit'] == 0 and kw['port'] == 40000
     assert bus_kwargs('virtual', 'x', 40000) == {'interface': 'virtual', 'channel': 'x'}
+
+
+def test_external_torque_topic_moves_the_joint_and_refusals_are_reported(one_dof):
+    from std_msgs.msg import Float64MultiArray
+    rig = one_dof
+    pub = rig.peer.create_publisher(Float64MultiArray, '/plant_sim/external_torque', 10)
+    assert wait_for(lambda: rig.truth and pub.get_subscription_count() > 0, 2.0)
+    # vented muscles: a torque towards extension turns the joint until the upper stop
+    pub.publish(Float64MultiArray(data=[0.01]))
+    assert wait_for(lambda: rig.truth[-1].position[0] > 1.0, 3.0), rig.truth[-1].position
+    pub.publish(Float64MultiArray(data=[-0.01]))
+    assert wait_for(lambda: rig.truth[-1].position[0] < -1.0, 3.0), rig.truth[-1].position
+    # a wrong length and a NaN are refused: the torque in force stays, diagnostics say why
+    n = len(rig.diags)
+    pub.publish(Float64MultiArray(data=[0.01, 0.01]))
+    pub.publish(Float64MultiArray(data=[float('nan')]))
+
+    def values():
+        return {kv.key: kv.value for kv in rig.diags[-1].values}
+    assert wait_for(lambda: len(rig.diags) > n and values()['torque_errors'] == '2', 3.0)
+    assert rig.diags[-1].level == DiagnosticStatus.WARN
+    # (the message may be an overrun's on a loaded machine; last_error keeps the reason)
+    assert values()['last_error'] == ('external torque refused: external torque on joint '
+                                      'hinge = nan N m is not finite')
+    assert list(rig.node.plant.external_torque) == [-0.01]
+    assert rig.truth[-1].position[0] < -1.0

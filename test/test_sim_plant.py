@@ -170,6 +170,7 @@ def test_external_torque_deflects_by_the_joint_stiffness():
     ([1.0, 2.0], 'expected 1 values'),
     ([float('nan')], 'hinge = nan N m is not finite'),
     ([float('inf')], 'not finite'),
+    ([-50.0], 'hinge = -50.0 N m is outside \\+-10 N m'),
 ])
 def test_external_torque_refusals_say_why_and_change_nothing(torque, match):
     plant = Plant.from_config('one_dof')

@@ -20,7 +20,10 @@ config/<name>.yaml`` picks the matching plant. The plant's joints and actuators 
 the shared ``joints`` / ``actuators`` parameters when those are given.
 
 Publishes ``~/ground_truth`` (sensor_msgs/JointState: true angles and velocities, stamp =
-node clock) and ``/diagnostics``. The integration thread never falls behind silently:
+node clock) and ``/diagnostics``. Subscribes ``~/external_torque`` (std_msgs/Float64MultiArray,
+N m per joint in ``joints`` order, positive towards extension): the torque acts on the plant
+until the next message; a message the plant refuses (wrong length, not finite, beyond
++-10 N m) changes nothing, is counted (``torque_errors``) and reported with its reason. The integration thread never falls behind silently:
 a chunk started more than two steps late is an overrun, and a lag beyond ``max_lag`` is
 dropped (the simulation slows down) and reported; both are counted in diagnostics (WARN).
 """
@@ -46,6 +49,7 @@ import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
 #: Live parameters (everything else is read-only: it shapes the plant or the devices).
 LIVE = ('real_time_factor',)
@@ -82,7 +86,7 @@ class PlantSimNode(Node):
         self._stop = threading.Event()
         self._counts: Dict[str, float] = dict.fromkeys((
             'steps', 'overruns', 'resyncs', 'glove_packets', 'glove_errors',
-            'feedback_frames', 'feedback_errors', 'command_errors'), 0)
+            'feedback_frames', 'feedback_errors', 'command_errors', 'torque_errors'), 0)
         self._dropped = 0.0          # simulated seconds skipped to catch up with the clock
         self._max_lag = 0.0          # largest lag at the start of a chunk since last report
         self._cost = 0.0             # wall seconds spent integrating since last report
@@ -94,6 +98,8 @@ class PlantSimNode(Node):
         self._pub_truth = self.create_publisher(JointState, '~/ground_truth',
                                                 common.COMMAND_QOS)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(Float64MultiArray, '~/external_torque', self._on_torque,
+                                 common.COMMAND_QOS)
         self._open_devices()
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -292,6 +298,14 @@ class PlantSimNode(Node):
             wake = wall0 + (sim + step - sim0) / rtf
             self._stop.wait(max(0.0, wake - time.monotonic()))
 
+    def _on_torque(self, msg: Float64MultiArray) -> None:
+        try:
+            self.plant.set_external_torque(list(msg.data))
+        except ValueError as exc:
+            self._error('torque_errors', f'external torque refused: {exc}')
+            self.get_logger().warning(f'external torque refused: {exc}',
+                                      throttle_duration_sec=1.0)
+
     def _error(self, counter: str, text: str) -> None:
         with self._lock:
             self._counts[counter] += 1
@@ -340,7 +354,8 @@ class PlantSimNode(Node):
         new_overruns = c['overruns'] - self._reported_overruns
         self._reported_overruns = c['overruns']
         level, message = common.OK, f'running at x{achieved:.3g} real time'
-        if c['glove_errors'] or c['feedback_errors'] or c['command_errors']:
+        if c['glove_errors'] or c['feedback_errors'] or c['command_errors'] or \
+                c['torque_errors']:
             level, message = common.WARN, last_error
         if new_overruns:
             level, message = common.WARN, (
@@ -352,7 +367,8 @@ class PlantSimNode(Node):
                  ('load', load), ('max_lag_ms', max_lag * 1e3), ('dropped_sim_time', dropped),
                  ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
                  ('foreign_frames', reg['foreign']),
-                 ('receive_filter', reg['receive_filter'])] + list(c.items())
+                 ('receive_filter', reg['receive_filter']),
+                 ('last_error', last_error)] + list(c.items())
         self._pub_diag.publish(common.diagnostic_array(
             self, [common.status(self, level, message, pairs)]))
 
@@ -363,7 +379,9 @@ def main(args=None) -> int:
         'Parameters: config (one_dof | index_finger | squse_hand | YAML path; set by the '
         'shipped configs), seed, real_time_factor, step, max_lag, ground_truth_rate_hz, '
         'initial_angles, can.{interface, channel, port}, layout.*, feedback_rate_hz, '
-        'glove.{host, port, rate_hz}, sensor.{noise_std, latency, quantisation}, sim.<field>.'),
+        'glove.{host, port, rate_hz}, sensor.{noise_std, latency, quantisation}, sim.<field>.\n'
+        'Topics: ~/ground_truth (out, sensor_msgs/JointState); ~/external_torque (in, '
+        'std_msgs/Float64MultiArray, N m per joint, positive extends).'),
         epilog=common.PARAMS_EPILOG)
     common.init(args)
     try:

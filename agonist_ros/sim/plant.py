@@ -41,6 +41,12 @@ from agonist_ros.sim.parameters import (EXTENSOR_1DOF, FLEXOR_1DOF, P_RATED, sim
 import numpy as np
 
 
+#: Largest external torque accepted, N m: some 60 times what a 1-DOF muscle holds at 0.2 MPa
+#: (29 N on a 5.2 mm arm, 0.15 N m), so any test load passes and a unit mistake (N mm, say)
+#: is refused.
+MAX_EXTERNAL_TORQUE = 10.0
+
+
 @dataclass(frozen=True)
 class Layout:
     """Geometry and per-muscle / per-joint constants of a plant (before trial variation)."""
@@ -240,7 +246,8 @@ class BatchPlant:
         Apply external torques, N m per joint (positive extends), (N,) for all trials or (B, N).
 
         They act from the next step until changed (``reset`` removes them). Refused with
-        ValueError, changing nothing, when the shape is wrong or a value is not finite.
+        ValueError, changing nothing, when the shape is wrong or a value is not finite or
+        beyond :data:`MAX_EXTERNAL_TORQUE`.
         """
         arr = np.asarray(torques, dtype=float)
         n = len(self.joints)
@@ -248,11 +255,13 @@ class BatchPlant:
             raise ValueError(f'external torque: expected {n} values in N m (joints '
                              f'{list(self.joints)}) or shape ({self.batch}, {n}), got shape '
                              f'{arr.shape}')
-        bad = np.flatnonzero(~np.isfinite(arr.reshape(-1)))
+        flat = arr.reshape(-1)
+        bad = np.flatnonzero(~(np.abs(flat) <= MAX_EXTERNAL_TORQUE))       # NaN is bad too
         if bad.size:
-            k = int(bad[0]) % n
-            raise ValueError(f'external torque on joint {self.joints[k]} = '
-                             f'{float(arr.reshape(-1)[bad[0]])!r} N m is not finite')
+            k, value = int(bad[0]) % n, float(flat[bad[0]])
+            why = 'is not finite' if not math.isfinite(value) else \
+                f'is outside +-{MAX_EXTERNAL_TORQUE:g} N m'
+            raise ValueError(f'external torque on joint {self.joints[k]} = {value!r} N m {why}')
         # a new array, bound in one assignment: a step running in another thread sees the
         # old torques or the new ones, never a mix
         self._ext = np.broadcast_to(arr, (self.batch, n)).copy()

@@ -156,6 +156,7 @@ def torque_figure(steps, path: str, seed: int = 0) -> str:
             continue
         ax.plot(res.t, np.degrees(res.theta[i, :, 0] - pre[i]), styles.get(lab['mode'], '--'),
                 label=f"{lab['mode']}, Ac = {lab['ac']:g}")
+    ax.set_xlim(2.5, res.t[-1])
     ax.set_xlabel('time (s)')
     ax.set_ylabel('deflection from rest (deg)')
     ax.set_title(f"Torque step {lab['torque'] * 1e3:g} mN m at 3 s (seed {seed})", fontsize=9)

@@ -60,7 +60,7 @@ def installed_env(colcon_install):
 @pytest.fixture(scope='session')
 def reproduction(tmp_path_factory):
     """
-    The whole ``reproduce`` run with its default seeds, once per test session.
+    Run ``reproduce`` with its default seeds, once per test session.
 
     Returns its results (numbers per seed, the claims, the figures); ``results['out']`` is the
     folder with report.md, the PNGs and the calibrated YAMLs.

@@ -273,7 +273,7 @@ def _section_feedforward(r) -> str:
         d = m['decomposition']
         err.append([v.name] + [fmt_spread(m['ff_error'][(tg, 0.15)])
                                for tg in (-60.0, -30.0, 30.0, 60.0)] +
-                   [f"{fmt_spread(d[30.0][k])} / {fmt_spread(d[60.0][k])}"
+                   [f'{fmt_spread(d[30.0][k])} / {fmt_spread(d[60.0][k])}'
                     for k in ('outward', 'shift')])
     return ('### Ar sweep (deg unless noted), per ablation variant\n\n' + table(rows) +
             '\n\n### Feedforward error theta - desired at Ac 0.15 MPa (deg), per variant\n\n'
@@ -301,8 +301,8 @@ def _section_stiffness(r, angles, acs) -> str:
         rows.append([f'{ac:g} measured'] + [fmt_spread(r['k'][a, j], 4)
                                             for j in range(len(angles))])
         rows.append([f'{ac:g} eq. 29, tangent at eps_bar'] +
-                    [f"{x:.4f}" for x in r['eq29_tangent'][a]])
-        rows.append([f'{ac:g} eq. 29, Taylor at eps = 0'] + [f"{x:.4f}" for x in r['eq29'][a]])
+                    [f'{x:.4f}' for x in r['eq29_tangent'][a]])
+        rows.append([f'{ac:g} eq. 29, Taylor at eps = 0'] + [f'{x:.4f}' for x in r['eq29'][a]])
     tq = [['Ac, mode', 'peak deflection (deg)', 'final deflection (deg)']]
     for (ac, mode), v in r['torque_step'].items():
         tq.append([f'{ac:g}, {mode}', fmt_spread(v['peak'], 2), fmt_spread(v['final'], 2)])
@@ -363,8 +363,8 @@ def _section_delay(r) -> str:
 def _section_calibration(r) -> str:
     rows = [['case', 'before', 'after']]
     for tg in (-30.0, -60.0):
-        rows.append([f'1-DOF feedforward |error| {tg:g} deg', fmt_spread(r['one_dof_before'][tg],
-                                                                        2),
+        rows.append([f'1-DOF feedforward |error| {tg:g} deg',
+                     fmt_spread(r['one_dof_before'][tg], 2),
                      fmt_spread(r['one_dof_after'][tg], 2)])
     for key, label in (('finger_no_delay', 'no delay'), ('finger_delay', 'MP delay 0.5 s')):
         rows.append([f'finger, calibrated for {label}', _joints(r[key]['before']),

@@ -23,9 +23,10 @@ Publishes ``~/ground_truth`` (sensor_msgs/JointState: true angles and velocities
 node clock) and ``/diagnostics``. Subscribes ``~/external_torque`` (std_msgs/Float64MultiArray,
 N m per joint in ``joints`` order, positive towards extension): the torque acts on the plant
 until the next message; a message the plant refuses (wrong length, not finite, beyond
-+-10 N m) changes nothing, is counted (``torque_errors``) and reported with its reason. The integration thread never falls behind silently:
-a chunk started more than two steps late is an overrun, and a lag beyond ``max_lag`` is
-dropped (the simulation slows down) and reported; both are counted in diagnostics (WARN).
++-10 N m) changes nothing, is counted (``torque_errors``) and reported with its reason.
+The integration thread never falls behind silently: a chunk started more than two steps
+late is an overrun, and a lag beyond ``max_lag`` is dropped (the simulation slows down) and
+reported; both are counted in diagnostics (WARN).
 """
 
 from dataclasses import fields

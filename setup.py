@@ -16,12 +16,16 @@ EXECUTABLES = {
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
+    'calibrate_tracker': 'agonist_ros.tools.calibrate_tracker:main',
+    'glove_exporter': 'agonist_ros.tools.glove_exporter:main',
 }
 
 setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
+    # the ATC3DG stand-in's source, compiled where a simulation needs it (sim/tracker_standin)
+    package_data={'agonist_ros.sim': ['atc3dg_standin.c']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

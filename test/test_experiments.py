@@ -24,7 +24,7 @@ def test_every_claim_of_the_report_holds_on_every_seed(reproduction):
     assert not failing, failing
     report = (reproduction['out'] / 'report.md').read_text()
     for c in claims:
-        assert c.text in report
+        assert c.text.replace('|', '\\|') in report
     assert report.count(f'| {seeds} / {seeds} |') == sum(len(c.holds) == seeds for c in claims)
 
 

@@ -249,10 +249,11 @@ def evaluate(res: Mapping) -> List[Claim]:
 
 # -- rendering -------------------------------------------------------------------------------
 def table(rows: Sequence[Sequence[str]]) -> str:
-    """Return a markdown table; the first row is the header."""
-    out = ['| ' + ' | '.join(rows[0]) + ' |', '|' + '---|' * len(rows[0])]
-    out += ['| ' + ' | '.join(str(c) for c in r) + ' |' for r in rows[1:]]
-    return '\n'.join(out)
+    """Return a markdown table; the first row is the header; ``|`` in a cell is escaped."""
+    def line(cells):
+        return '| ' + ' | '.join(str(c).replace('|', '\\|') for c in cells) + ' |'
+    return '\n'.join([line(rows[0]), '|' + '---|' * len(rows[0])] +
+                     [line(r) for r in rows[1:]])
 
 
 def _joints(errors, digits: int = 1) -> str:

@@ -159,6 +159,27 @@ def steady_angles(params: Mapping[str, Any], ars, ac: Optional[float] = None,
     return res.final(0.2)
 
 
+def _newton_step(goal, theta, probed, moved, span, max_change):
+    """
+    Return one Newton step in Ar from finite differences, limited to ``max_change``.
+
+    ``probed[j]``: the steady angles with joint j's Ar moved by ``moved[j]``. A joint that
+    did not move with its own Ar (at a stop) gets eq. 5's slope instead.
+    """
+    n = len(goal)
+    jac = np.empty((n, n))
+    for j in range(n):
+        jac[:, j] = (probed[j] - theta) / moved[j]
+        if jac[j, j] < 0.3 * span[j]:
+            jac[:, j] = 0.0
+            jac[j, j] = span[j]
+    try:
+        delta = np.linalg.solve(jac, goal - theta)
+    except np.linalg.LinAlgError:
+        delta = (goal - theta) / span
+    return np.clip(delta, -max_change, max_change)
+
+
 def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
                    delay: Optional[float] = None, duration: float = 6.0, seed: int = 0,
                    iterations: int = 10, tolerance: float = math.radians(0.2),
@@ -205,17 +226,10 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
             err = float(np.abs(goals[i] - theta).max())
             if err < best_err[i]:
                 best_ar[i], best_theta[i], best_err[i] = ar[i], theta, err
-                jac = np.empty((n, n))
-                for j in range(n):
-                    jac[:, j] = (th[(1 + j) * q + r] - theta) / (probes[j][r, j] - ar[i, j])
-                    if jac[j, j] < 0.3 * span[j]:   # the joint did not move: eq. 5's slope
-                        jac[:, j] = 0.0
-                        jac[j, j] = span[j]
-                try:
-                    delta = np.linalg.solve(jac, goals[i] - theta)
-                except np.linalg.LinAlgError:
-                    delta = (goals[i] - theta) / span
-                newton[i] = np.clip(delta, -max_change, max_change)
+                newton[i] = _newton_step(goals[i], theta,
+                                         [th[(1 + j) * q + r] for j in range(n)],
+                                         [probes[j][r, j] - ar[i, j] for j in range(n)],
+                                         span, max_change)
                 gain[i] = 1.0
             else:                                   # worse: back to the best, half the step
                 gain[i] *= 0.5

@@ -184,48 +184,64 @@ def run_batch(params: Mapping[str, Any], controllers: Sequence[Any], targets,
     runners, b = _trials(controllers, hold_feedforward)
     if len(seeds) != b:
         raise ValueError(f'{len(seeds)} seeds for {b} trials')
-    fixed_targets = not callable(targets)
-    target_at = _as_function(targets, b, n)
-    torque_at = None if torque is None else _as_function(torque, b, n)
     plant_params = params if plant_config is None else load_config(plant_config)
     plant = BatchPlant.from_config(dict(plant_params), seeds=seeds,
                                    **dict(sim_overrides or {}))
     plant.reset(initial)
     sensor = SensorModel.for_joints(n, seeds=[s + SENSOR_SEED_OFFSET for s in seeds])
+    loop = _Loop(plant, sensor, runners, targets, torque, m)
     period = 1.0 / float(params.get('rate_hz', 200.0))
     ticks = int(round(duration / period))
     rec = _Recorder(ticks // record_every + 1, b, n, m)
-    commands = np.zeros((b, m))
-    command_rows = [(0.0,) * m] * b          # the ArAc trials' pressures, one tuple per trial
-    rows = target_at(0.0).tolist()
     for k in range(ticks + 1):
         t = k * period
-        while sensor.due(t):                 # sensor samples up to (and at) this tick
+        meas, target = loop.tick(t)
+        if k % record_every == 0:
+            rec.add(t, plant, meas, loop.commands, target)
+    return rec.result(model, info)
+
+
+class _Loop:
+    """One control tick of a batch: sample, step the controllers, command, disturb."""
+
+    def __init__(self, plant: BatchPlant, sensor: SensorModel, runners, targets, torque,
+                 m: int) -> None:
+        b, n = plant.batch, len(plant.joints)
+        self.plant, self.sensor, self.runners = plant, sensor, runners
+        self.fixed_targets = not callable(targets)
+        self.target_at = _as_function(targets, b, n)
+        self.torque_at = None if torque is None else _as_function(torque, b, n)
+        self.commands = np.zeros((b, m))
+        self.command_rows = [(0.0,) * m] * b     # the ArAc trials' pressures, per trial
+        self.rows = self.target_at(0.0).tolist()
+
+    def tick(self, t: float):
+        """Advance to ``t`` and run the controllers; return (reading or None, targets)."""
+        plant, sensor = self.plant, self.sensor
+        while sensor.due(t):                     # sensor samples up to (and at) this tick
             ts = sensor.next_sample_time
             plant.advance(ts - plant.t)
             sensor.sample(ts, plant.theta)
         plant.advance(t - plant.t)
         meas, stamp = sensor.reading(t)
-        target = target_at(t)
-        if not fixed_targets:
-            rows = target.tolist()
+        target = self.target_at(t)
+        if not self.fixed_targets:
+            self.rows = target.tolist()
         measured = None if meas is None else _Rows(meas)
         blocks: List = []
         changed = False
-        for r in runners:
-            changed |= r.step(t, rows, measured, stamp, command_rows, blocks)
-        if fixed_targets:                    # a held trial stays held: drop it
-            runners = [r for r in runners if not r.held]
+        for r in self.runners:
+            changed |= r.step(t, self.rows, measured, stamp, self.command_rows, blocks)
+        if self.fixed_targets:                   # a held trial stays held: drop it
+            self.runners = [r for r in self.runners if not r.held]
         if changed:
-            commands = np.array(command_rows, dtype=float)
+            self.commands = np.array(self.command_rows, dtype=float)
             for sl, block in blocks:
-                commands[sl] = block
-            plant.set_commands(commands)
-        if torque_at is not None:
-            plant.set_external_torque(torque_at(t))
-        if k % record_every == 0:
-            rec.add(t, plant, meas, commands, target)
-    return rec.result(model, info)
+                self.commands[sl] = block
+            plant.set_commands(self.commands)
+        if self.torque_at is not None:
+            plant.set_external_torque(self.torque_at(t))
+        return meas, target
 
 
 class _Rows:

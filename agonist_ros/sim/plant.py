@@ -79,70 +79,70 @@ def model_from_config(config: Union[str, Mapping]) -> HandModel:
 def build_layout(model: HandModel, p: SimParameters) -> Layout:
     """Compose the plant geometry from the tendon groups of ``model``."""
     n, m = len(model.joints), len(model.actuators)
-    arms = np.zeros((m, n))
-    arm_slope = np.zeros((m, n))
-    length = np.zeros(m)
-    max_force = np.zeros(m)
-    contraction = np.zeros(m)
-    threshold = np.full(m, p.p_threshold)
-    inertia = np.zeros(n)
-    viscous = np.zeros(n)
-    coulomb = np.zeros(n)
     lower = np.array([s.theta_min for s in model.specs]) - p.stop_margin
     upper = np.array([s.theta_max for s in model.specs]) + p.stop_margin
-    mid = 0.5 * (lower + upper)
+    a = {'arms': np.zeros((m, n)), 'arm_slope': np.zeros((m, n)), 'length': np.zeros(m),
+         'max_force': np.zeros(m), 'contraction': np.zeros(m),
+         'threshold': np.full(m, p.p_threshold), 'inertia': np.zeros(n),
+         'viscous': np.zeros(n), 'coulomb': np.zeros(n)}
+    for g in model.groups:
+        if len(g.joints) == 1:
+            _pair(a, g, p, 0.5 * (upper - lower), n)
+        else:
+            _finger(a, g, p, 0.5 * (upper - lower))
+    return Layout(**a, arm_ref=upper.copy(), pre_contraction=np.full(m, p.pre_contraction),
+                  lower=lower, upper=upper, mid=0.5 * (lower + upper))
+
+
+def _pair(a, g, p: SimParameters, half, n: int) -> None:
+    """Fill the arrays ``a`` for a lone antagonistic pair on a pulley (section 2.2)."""
     ext_data, flex_data = EXTENSOR_1DOF, FLEXOR_1DOF
     if p.identical_muscles:
         ext_data = flex_data = type(EXTENSOR_1DOF)(
-            *(0.5 * (a + b) for a, b in zip(
+            *(0.5 * (x + y) for x, y in zip(
                 (EXTENSOR_1DOF.length, EXTENSOR_1DOF.contraction, EXTENSOR_1DOF.max_force),
                 (FLEXOR_1DOF.length, FLEXOR_1DOF.contraction, FLEXOR_1DOF.max_force))))
     # strain swing of the 1-DOF muscles between mid-range and a stop
     pair_stroke = p.pulley_radius * (math.pi / 2.0) / FLEXOR_1DOF.length
-    for g in model.groups:
-        if len(g.joints) == 1:
-            k, e, f = g.joints[0], g.extensor, g.flexors[0]
-            half = 0.5 * (upper[k] - lower[k])
-            r_e = pair_stroke * flex_data.length / half
-            arms[e, k] = -r_e
-            arms[f, k] = r_e * p.flexor_arm_ratio
-            for a, d in ((e, ext_data), (f, flex_data)):
-                length[a], max_force[a], contraction[a] = d.length, d.max_force, d.contraction
-            inertia[k] = p.inertia if n == 1 else p.wrist_inertia
-            viscous[k] = p.joint_viscous if n == 1 else p.joint_viscous * 10.0
-            coulomb[k] = p.coulomb if n == 1 else p.coulomb * 10.0
-            continue
-        e = g.extensor
-        threshold[[e, *g.flexors]] = p.finger_p_threshold
-        length[e] = p.finger_extensor_length
-        max_force[e], contraction[e] = p.finger_max_force, p.finger_contraction
-        distal = [k for i, k in enumerate(g.joints) if i != g.master]
-        distal_inertia = list(p.finger_inertia[:2])[-len(distal):] if distal else []
-        while len(distal_inertia) < len(distal):       # groups longer than a finger
-            distal_inertia.insert(0, p.finger_inertia[0])
-        for i, (k, f) in enumerate(zip(g.joints, g.flexors)):
-            half = 0.5 * (upper[k] - lower[k])
-            max_force[f], contraction[f] = p.finger_max_force, p.finger_contraction
-            if i == g.master:
-                length[f] = p.finger_mp_flexor_length
-                r_e = p.finger_stroke * length[f] / half
-                r_f = r_e * p.mp_flexor_arm_ratio
-                inertia[k] = p.finger_inertia[2]
-            else:
-                length[f] = p.finger_flexor_length
-                r_f = p.finger_stroke * length[f] / half
-                r_e = r_f * p.finger_extensor_arm_ratio
-                inertia[k] = distal_inertia[distal.index(k)]
-            arms[f, k] = r_f
-            arms[e, k] = -r_e
-            arm_slope[f, k] = p.finger_flexor_arm_slope
-            viscous[k] = p.finger_viscous
-            coulomb[k] = p.finger_coulomb
-    return Layout(arms=arms, arm_slope=arm_slope, arm_ref=upper.copy(), length=length,
-                  max_force=max_force, contraction=contraction,
-                  threshold=threshold, pre_contraction=np.full(m, p.pre_contraction),
-                  inertia=inertia,
-                  viscous=viscous, coulomb=coulomb, lower=lower, upper=upper, mid=mid)
+    k, e, f = g.joints[0], g.extensor, g.flexors[0]
+    r_e = pair_stroke * flex_data.length / half[k]
+    a['arms'][e, k] = -r_e
+    a['arms'][f, k] = r_e * p.flexor_arm_ratio
+    for i, d in ((e, ext_data), (f, flex_data)):
+        a['length'][i], a['max_force'][i], a['contraction'][i] = \
+            d.length, d.max_force, d.contraction
+    a['inertia'][k] = p.inertia if n == 1 else p.wrist_inertia
+    a['viscous'][k] = p.joint_viscous if n == 1 else p.joint_viscous * 10.0
+    a['coulomb'][k] = p.coulomb if n == 1 else p.coulomb * 10.0
+
+
+def _finger(a, g, p: SimParameters, half) -> None:
+    """Fill the arrays ``a`` for a tendon group: one flexor per joint, one extensor."""
+    e = g.extensor
+    a['threshold'][[e, *g.flexors]] = p.finger_p_threshold
+    a['length'][e] = p.finger_extensor_length
+    a['max_force'][e], a['contraction'][e] = p.finger_max_force, p.finger_contraction
+    distal = [k for i, k in enumerate(g.joints) if i != g.master]
+    distal_inertia = list(p.finger_inertia[:2])[-len(distal):] if distal else []
+    while len(distal_inertia) < len(distal):       # groups longer than a finger
+        distal_inertia.insert(0, p.finger_inertia[0])
+    for i, (k, f) in enumerate(zip(g.joints, g.flexors)):
+        a['max_force'][f], a['contraction'][f] = p.finger_max_force, p.finger_contraction
+        if i == g.master:
+            a['length'][f] = p.finger_mp_flexor_length
+            r_e = p.finger_stroke * a['length'][f] / half[k]
+            r_f = r_e * p.mp_flexor_arm_ratio
+            a['inertia'][k] = p.finger_inertia[2]
+        else:
+            a['length'][f] = p.finger_flexor_length
+            r_f = p.finger_stroke * a['length'][f] / half[k]
+            r_e = r_f * p.finger_extensor_arm_ratio
+            a['inertia'][k] = distal_inertia[distal.index(k)]
+        a['arms'][f, k] = r_f
+        a['arms'][e, k] = -r_e
+        a['arm_slope'][f, k] = p.finger_flexor_arm_slope
+        a['viscous'][k] = p.finger_viscous
+        a['coulomb'][k] = p.finger_coulomb
 
 
 class BatchPlant:

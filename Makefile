@@ -34,7 +34,8 @@ demo: $(STAMP)
 	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
 	  $(PY) -m agonist_ros.nodes.trial_runner --launch-sim one_dof --out trials
 
-# The paper's experiments reproduced offline on the simulator (report + plots).
+# The paper's experiments reproduced offline on the simulator, on 10 seeds in two worker
+# processes: report.md (every claim over the seeds), figures and calibrated YAMLs.
 reproduce: $(STAMP)
 	$(PY) -m agonist_ros.experiments.reproduce --out reproduce_out
 

@@ -9,7 +9,8 @@ Speed of the simulator and of ``reproduce``, for docs/benchmarks.md (section sim
   feedforward trials held while their output cannot change (how reproduce runs them) and,
   the baseline measured in the same run, every trial stepped on every tick; 20 feedback
   trials (10 s);
-* ``--reproduce``: one whole ``reproduce`` run on ``--seeds`` seeds, time per experiment.
+* ``--reproduce``: one whole ``reproduce`` run on ``--seeds`` seeds with ``--jobs`` worker
+  processes (its default), and its time per experiment.
 
 Every row gives wall and CPU seconds of this process and the 1-minute load average after it:
 on a shared machine the wall time under load is not the code's, the CPU time is closer.
@@ -77,6 +78,8 @@ def main(argv=None) -> int:
                         help='also time one whole reproduce run (about a minute when idle)')
     parser.add_argument('--seeds', type=int, default=reproduce.DEFAULT_SEEDS,
                         help='seeds of that run (default: %(default)s)')
+    parser.add_argument('--jobs', type=int, default=reproduce.DEFAULT_JOBS,
+                        help='worker processes of that run (default: %(default)s)')
     args = parser.parse_args(argv)
     print('\n'.join(benchlib.machine()) + '\n')
     print('| plant alone | trials | plant-s per wall-s | plant-s per cpu-s | load |')
@@ -99,11 +102,11 @@ def main(argv=None) -> int:
         print(f'| {name} | {n} | {wall:.1f} | {cpu:.1f} | {load:.1f} |')
     if args.reproduce:
         with tempfile.TemporaryDirectory() as out:
-            res, wall, cpu, load = _timed(lambda: reproduce.run(out, args.seeds,
-                                                                log=lambda *a, **k: None))
+            res, wall, _, load = _timed(lambda: reproduce.run(
+                out, args.seeds, log=lambda *a, **k: None, jobs=args.jobs))
         parts = ', '.join(f'{k} {v:.1f}' for k, v in res['elapsed'].items() if k != 'total')
-        print(f'\nreproduce --seeds {args.seeds}: wall {wall:.1f} s, cpu {cpu:.1f} s, load '
-              f'{load:.1f} after; per experiment (wall s): {parts}')
+        print(f'\nreproduce --seeds {args.seeds} --jobs {args.jobs}: wall {wall:.1f} s, load '
+              f'{load:.1f} after; per experiment (wall s, in its worker): {parts}')
     return 0
 
 

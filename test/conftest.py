@@ -67,7 +67,8 @@ def reproduction(tmp_path_factory):
     """
     from agonist_ros.experiments import reproduce
     out = tmp_path_factory.mktemp('reproduce')
-    results = reproduce.run(str(out), log=lambda *args, **kwargs: None)
+    results = reproduce.run(str(out), log=lambda *args, **kwargs: None,
+                            jobs=reproduce.DEFAULT_JOBS)
     results['out'] = out
     return results
 

@@ -261,7 +261,7 @@ def test_reproduce_help_and_refusals(capsys, tmp_path):
     with pytest.raises(SystemExit):
         reproduce.main(['--help'])
     text = capsys.readouterr().out
-    for word in ('--seeds', '--first-seed', '--quick', '--only', '--out', 'Ar sweep'):
+    for word in ('--seeds', '--first-seed', '--quick', '--only', '--jobs', '--out', 'Ar sweep'):
         assert word in text
     with pytest.raises(SystemExit):
         reproduce.main(['--out', str(tmp_path), '--only', 'nonsense'])
@@ -269,6 +269,17 @@ def test_reproduce_help_and_refusals(capsys, tmp_path):
     with pytest.raises(SystemExit):
         reproduce.main(['--out', str(tmp_path), '--seeds', '0'])
     assert 'seeds = 0 must be >= 1' in capsys.readouterr().err
+
+
+def test_worker_processes_do_not_change_the_results(tmp_path):
+    quiet = {'log': lambda *a, **k: None, 'only': ['proposition', 'delay'], 'seeds': 1}
+    one = reproduce.run(str(tmp_path / 'one'), jobs=1, **quiet)
+    two = reproduce.run(str(tmp_path / 'two'), jobs=2, **quiet)
+    assert one['proposition'] == two['proposition']
+    for name, v in one['delay'].items():
+        for d in (0.0, 0.5):
+            assert np.array_equal(v['error'][d], two['delay'][name]['error'][d]), name
+    assert (tmp_path / 'two' / 'mp_delay_mechanism.png').exists()
 
 
 def test_reproduce_runs_one_experiment(tmp_path):

@@ -8,10 +8,11 @@ states every claim over the seeds and renders ``report.md``.
 """
 
 import argparse
+import multiprocessing
 import os
 import sys
 import time
-from typing import Callable, List, NamedTuple, Optional, Sequence
+from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
 
 from agonist_ros.experiments import paper_report, studies_finger, studies_joint
 import numpy as np
@@ -59,44 +60,73 @@ EXPERIMENTS = (
     Experiment('calibration', 'calibration per robot (future research 1)',
                studies_finger.calibration),
 )
-#: Seeds of a full run, and of ``--quick``.
+#: Seeds of a full run, and of ``--quick``; worker processes by default.
 DEFAULT_SEEDS = 10
 QUICK_SEEDS = 2
+DEFAULT_JOBS = 2
+#: Relative cost of each experiment (CPU s at 10 seeds, rounded), so that a pool starts the
+#: long ones first.
+COST = {'feedforward': 9, 'calibration': 8, 'tracking': 8, 'pid_steps': 8, 'finger': 6,
+        'stiffness': 3, 'delay': 2, 'proposition': 1}
+
+
+def _run_experiment(key: str, out: str, seeds: Tuple[int, ...], t_start: float,
+                    verbose: bool):
+    """Run one experiment; return (key, results, wall s, figures). Also a worker's job."""
+    exp = next(e for e in EXPERIMENTS if e.key == key)
+
+    def progress(msg):
+        if verbose:
+            print(f'[{time.perf_counter() - t_start:5.1f} s] {key}: {msg}', flush=True)
+
+    ctx = studies_joint.Context(out, seeds, progress)
+    progress(exp.title)
+    t0 = time.perf_counter()
+    res = exp.run(ctx)
+    return key, res, time.perf_counter() - t0, dict(ctx.figures)
+
+
+def _job(args):
+    return _run_experiment(*args)
 
 
 def run(out: str, seeds: int = DEFAULT_SEEDS, first_seed: int = 0,
-        only: Optional[Sequence[str]] = None, log=print) -> dict:
-    """Run the experiments (all, or the keys in ``only``) on ``seeds`` seeds; return results."""
+        only: Optional[Sequence[str]] = None, log=print, jobs: int = 1) -> dict:
+    """
+    Run the experiments (all, or the keys in ``only``) on ``seeds`` seeds; return results.
+
+    ``jobs > 1`` runs the experiments in that many worker processes (spawned, so a caller
+    holding threads, rclpy's for one, is never forked); the results do not depend on it.
+    Progress goes to stdout when ``log`` is ``print``, the report's summary to ``log``.
+    """
     keys = [e.key for e in EXPERIMENTS]
     unknown = sorted(set(only or ()) - set(keys))
     if unknown:
         raise ValueError(f'unknown experiment(s) {unknown}; known: {keys}')
     if seeds < 1:
         raise ValueError(f'seeds = {seeds} must be >= 1')
+    if jobs < 1:
+        raise ValueError(f'jobs = {jobs} must be >= 1')
     os.makedirs(out, exist_ok=True)
     t_start = time.perf_counter()
-
-    def progress(msg):
-        log(f'[{time.perf_counter() - t_start:5.1f} s] {msg}', flush=True)
-
-    ctx = studies_joint.Context(out, tuple(range(first_seed, first_seed + seeds)), progress)
-    res: dict = {'seeds': ctx.seeds, 'elapsed': {}}
-    for exp in EXPERIMENTS:
-        if only and exp.key not in only:
-            continue
-        progress(f'{exp.key}: {exp.title}')
-        t0 = time.perf_counter()
-        res[exp.key] = exp.run(ctx)
-        res['elapsed'][exp.key] = time.perf_counter() - t0
+    seed_list = tuple(range(first_seed, first_seed + seeds))
+    todo = [(k, out, seed_list, t_start, log is print) for k in keys if not only or k in only]
+    if jobs > 1 and len(todo) > 1:
+        with multiprocessing.get_context('spawn').Pool(min(jobs, len(todo))) as pool:
+            done = pool.map(_job, sorted(todo, key=lambda a: -COST.get(a[0], 1)), chunksize=1)
+    else:
+        done = [_job(a) for a in todo]
+    res: dict = {'seeds': seed_list, 'elapsed': {}, 'figures': {}}
+    for key, r, wall, figures in sorted(done, key=lambda d: keys.index(d[0])):
+        res[key], res['elapsed'][key] = r, wall
+        res['figures'].update(figures)
     res['elapsed']['total'] = time.perf_counter() - t_start
     res['claims'] = paper_report.evaluate(res)
-    res['figures'] = dict(ctx.figures)
-    report = paper_report.render(res)
     with open(os.path.join(out, 'report.md'), 'w', encoding='utf-8') as f:
-        f.write(report)
+        f.write(paper_report.render(res))
     held = sum(bool(np.all(c.holds)) for c in res['claims'])
-    progress(f'{held} of {len(res["claims"])} claims hold on every seed; '
-             f'wrote {out}/report.md')
+    log(f'[{res["elapsed"]["total"]:5.1f} s] {held} of {len(res["claims"])} claims hold on '
+        f'every seed; wrote {out}/report.md', flush=True)
     return res
 
 
@@ -113,13 +143,17 @@ def main(argv: Optional[List[str]] = None) -> int:
                              '(default: %(default)s)')
     parser.add_argument('--quick', action='store_true',
                         help=f'reduced run: {QUICK_SEEDS} seeds (overrides --seeds)')
+    parser.add_argument('--jobs', type=int, default=DEFAULT_JOBS,
+                        help='worker processes for the experiments (default: %(default)s; '
+                             'the results do not depend on it)')
     parser.add_argument('--only', default='',
                         help='comma-separated experiments to run (default: all): '
                              + ', '.join(e.key for e in EXPERIMENTS))
     args = parser.parse_args(argv)
     only = [k for k in args.only.split(',') if k] or None
     try:
-        res = run(args.out, QUICK_SEEDS if args.quick else args.seeds, args.first_seed, only)
+        res = run(args.out, QUICK_SEEDS if args.quick else args.seeds, args.first_seed, only,
+                  jobs=args.jobs)
     except ValueError as exc:
         parser.error(str(exc))
     failed = [c.key for c in res['claims'] if not np.all(c.holds)]

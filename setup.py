@@ -6,16 +6,21 @@ from setuptools import find_packages, setup
 
 package_name = 'agonist_ros'
 
-# One console script per executable (docs/architecture.md, section 2).
+# One console script per executable (docs/architecture.md, section Executables).
 EXECUTABLES = {
-    'valve_driver': 'agonist_ros.nodes.valve_driver:main',
-    'sensor_bridge': 'agonist_ros.nodes.sensor_bridge:main',
-    'ar_ac_controller': 'agonist_ros.nodes.ar_ac_controller:main',
-    'plant_sim': 'agonist_ros.nodes.plant_sim:main',
+    # the node executables start through agonist_ros.nodes.entry (a signal during start-up
+    # ends them cleanly); each runs the main() of agonist_ros.nodes.<name>
+    'valve_driver': 'agonist_ros.nodes.entry:valve_driver',
+    'sensor_bridge': 'agonist_ros.nodes.entry:sensor_bridge',
+    'ar_ac_controller': 'agonist_ros.nodes.entry:ar_ac_controller',
+    'plant_sim': 'agonist_ros.nodes.entry:plant_sim',
     'bringup': 'agonist_ros.nodes.bringup:main',
     'trial_runner': 'agonist_ros.nodes.trial_runner:main',
+    'send_targets': 'agonist_ros.nodes.send_targets:main',
+    'calibrate_live': 'agonist_ros.nodes.calibrate_live:main',
     'reproduce': 'agonist_ros.experiments.reproduce:main',
     'analyze': 'agonist_ros.experiments.analyze:main',
+    'raw_dbc': 'agonist_ros.devices.dbc:main',
     'calibrate_tracker': 'agonist_ros.tools.calibrate_tracker:main',
     'glove_exporter': 'agonist_ros.tools.glove_exporter:main',
 }
@@ -29,7 +34,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.eds')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools'],

@@ -14,6 +14,9 @@ Speed of the simulator and of ``reproduce``, for docs/benchmarks.md (section sim
 
 Every row gives wall and CPU seconds of this process and the 1-minute load average after it:
 on a shared machine the wall time under load is not the code's, the CPU time is closer.
+
+Run from the repository root: ``.venv/bin/python bench/sim_speed.py [--seconds 3]
+[--loop-seconds 10] [--reproduce]``.
 """
 
 import argparse
@@ -51,21 +54,21 @@ def plant_seconds(config: str, batch: int, seconds: float, chunk: float) -> floa
     return max(batch, 1) * plant.t
 
 
-def sweep(hold: bool):
-    """Run the 570-trial Ar sweep of one variant (10 seeds, 10 s)."""
+def sweep(hold: bool, seconds: float = 10.0):
+    """Run the 570-trial Ar sweep of one variant (10 seeds, ``seconds`` of simulated time)."""
     params = protocols.load_config('one_dof')
     cases = protocols.sweep_cases()
     ctrls = [protocols.controller_for(params, mode='feedforward', ac=c['ac'])
              for c in cases for _ in range(10)]
     targets = np.radians([[c['target_deg']] for c in cases for _ in range(10)])
-    return protocols.run_batch(params, ctrls, targets, list(range(10)) * len(cases), 10.0,
+    return protocols.run_batch(params, ctrls, targets, list(range(10)) * len(cases), seconds,
                                record_every=20, hold_feedforward=hold)
 
 
-def feedback():
-    """Run 20 feedback steps (-30/-60 deg, Ac 0.15, 10 seeds, 10 s)."""
+def feedback(seconds: float = 10.0):
+    """Run 20 feedback steps (-30/-60 deg, Ac 0.15, 10 seeds, ``seconds`` simulated)."""
     return protocols.step_response(targets_deg=(-30.0, -60.0), acs=(0.15,),
-                                   modes=('feedback',), seeds=range(10))
+                                   modes=('feedback',), seeds=range(10), duration=seconds)
 
 
 def main(argv=None) -> int:
@@ -74,6 +77,9 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--seconds', type=float, default=3.0,
                         help='plant seconds per plant-alone row (default: %(default)s)')
+    parser.add_argument('--loop-seconds', type=float, default=10.0,
+                        help='simulated seconds of each closed-loop row (default: %(default)s, '
+                             'as in reproduce)')
     parser.add_argument('--reproduce', action='store_true',
                         help='also time one whole reproduce run (about a minute when idle)')
     parser.add_argument('--seeds', type=int, default=reproduce.DEFAULT_SEEDS,
@@ -95,9 +101,12 @@ def main(argv=None) -> int:
                   f'{load:.1f} |')
     print('\n| closed loop (real controllers) | trials | wall s | cpu s | load |')
     print('|---|---:|---:|---:|---:|')
-    for name, fn, n in (('Ar sweep, feedforward held (reproduce)', lambda: sweep(True), 570),
-                        ('Ar sweep, every trial stepped (baseline)', lambda: sweep(False), 570),
-                        ('PID steps, feedback', feedback, 20)):
+    loop = args.loop_seconds
+    for name, fn, n in (('Ar sweep, feedforward held (reproduce)', lambda: sweep(True, loop),
+                         570),
+                        ('Ar sweep, every trial stepped (baseline)',
+                         lambda: sweep(False, loop), 570),
+                        ('PID steps, feedback', lambda: feedback(loop), 20)):
         _, wall, cpu, load = _timed(fn)
         print(f'| {name} | {n} | {wall:.1f} | {cpu:.1f} | {load:.1f} |')
     if args.reproduce:

@@ -23,10 +23,23 @@ valve_driver:
     layout.full_scale_mpa: 0.2
     layout.byte_order: little
     layout.is_extended_id: false
+    # Regulator protocol: raw (the layout above) or canopen (CiA 401 analogue-output
+    # modules, docs/hardware.md). plant_sim needs the same layout.protocol/canopen.*.
+    layout.protocol: raw
+    # canopen.node_ids: [2]          # module node IDs (8 outputs each in the generic EDS)
+    # canopen.eds: ['']                  # '' = config/cia401_analog_io.eds, or a vendor's
+    # canopen.channel_map: ['2:1', '2:2', '2:3', '2:4']  # actuator -> "<node>:<0x6411 sub-index>"
+    # canopen.counts_per_mpa: 163835.0   # 0-10 V = 32767 counts = 0-0.2 MPa
+    # canopen.consumer_timeout: 0.1      # s: the modules vent by themselves after this
     safe_pressure: 0.0              # MPa on watchdog / ~/stop / deactivate / exit (vent)
     command_timeout: 0.1            # s without a valid /pressure_commands -> safe pressure
     reject_stale_commands: true     # refuse a command published >= command_timeout ago
     rate_hz: 100.0                  # setpoints resent at this rate (a command goes out at once)
+    feedback_timeout: 0.2           # s: older regulator feedback is NaN on /pressure_states;
+                                    #   while commanding WARN, after 5x ERROR
+    feedback_tolerance: 0.01        # MPa: feedback above p_max + this is counted and WARNed
+    stop_latch_file: ''             # '' = $ROS_HOME/agonist_ros/valve_driver.stop_latch: a
+                                    #   ~/stop survives a crash and a restart until ~/reset
 
 sensor_bridge:
   ros__parameters:
@@ -81,3 +94,32 @@ plant_sim:
     real_time_factor: 1.0           # simulated s per wall s
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
+    layout.protocol: raw            # as valve_driver's (canopen: emulated CiA 401 modules)
+    device_timeout: 0.25            # raw: s without a command frame -> the boards vent (0 = hold)
+
+# Named postures (rad), each sent as one command, confirmed from /ar_ac_controller/state:
+#   ros2 run agonist_ros send_targets --config index_finger --posture power_grasp
+# trial_runner --protocol finger_posture --posture NAME steps to one of them.
+send_targets:
+  ros__parameters:
+    posture:
+      open:                         # full extension
+        dip: 0.0
+        pip: 0.0
+        mp: 0.0
+      paper_6_2:                    # section 6.2: DIP -25, PIP -30, MP -40 deg
+        dip: -0.4363323129985824
+        pip: -0.5235987755982988
+        mp: -0.6981317007977318
+      power_grasp:                  # DIP -50, PIP -70, MP -60 deg
+        dip: -0.8726646259971648
+        pip: -1.2217304763960306
+        mp: -1.0471975511965976
+      hook:                         # DIP -60, PIP -75, MP 0 deg (carrying a handle)
+        dip: -1.0471975511965976
+        pip: -1.3089969389957472
+        mp: 0.0
+      pinch:                        # DIP -15, PIP -35, MP -30 deg (tip against the thumb)
+        dip: -0.2617993877991494
+        pip: -0.6108652381980153
+        mp: -0.5235987755982988

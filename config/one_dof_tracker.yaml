@@ -27,10 +27,16 @@ valve_driver:
     layout.full_scale_mpa: 0.2
     layout.byte_order: little
     layout.is_extended_id: false
+    layout.protocol: raw            # or canopen (CiA 401 modules: canopen.*, docs/hardware.md)
     safe_pressure: 0.0              # MPa on watchdog / ~/stop / deactivate / exit (vent)
     command_timeout: 0.1            # s without a valid /pressure_commands -> safe pressure
     reject_stale_commands: true     # refuse a command published >= command_timeout ago
     rate_hz: 100.0                  # setpoints resent at this rate (a command goes out at once)
+    feedback_timeout: 0.2           # s: older regulator feedback is NaN on /pressure_states;
+                                    #   while commanding WARN, after 5x ERROR
+    feedback_tolerance: 0.01        # MPa: feedback above p_max + this is counted and WARNed
+    stop_latch_file: ''             # '' = $ROS_HOME/agonist_ros/valve_driver.stop_latch: a
+                                    #   ~/stop survives a crash and a restart until ~/reset
 
 sensor_bridge:
   ros__parameters:
@@ -73,6 +79,8 @@ plant_sim:
     real_time_factor: 1.0           # simulated s per wall s
     step: 0.002                     # s of simulated time between clock checks
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
+    layout.protocol: raw            # as valve_driver's (canopen: emulated CiA 401 modules)
+    device_timeout: 0.25            # raw: s without a command frame -> the boards vent (0 = hold)
     # The simulated tracker: sensor poses to the ATC3DG stand-in (sim/tracker_standin.py).
     sensor.output: atc3dg
     tracker.rate_hz: 80.0

@@ -15,6 +15,7 @@ def _all(values):
 
 
 # -- the claims, on every seed -----------------------------------------------------------------
+@pytest.mark.slow
 def test_every_claim_of_the_report_holds_on_every_seed(reproduction):
     claims = reproduction['claims']
     assert len(claims) >= 30
@@ -28,6 +29,7 @@ def test_every_claim_of_the_report_holds_on_every_seed(reproduction):
     assert report.count(f'| {seeds} / {seeds} |') == sum(len(c.holds) == seeds for c in claims)
 
 
+@pytest.mark.slow
 def test_sweep_is_linear_and_independent_of_ac_above_p_bar(reproduction):
     m = reproduction['feedforward']['variants']['model']
     assert len(m['r2']) == len(reproduction['seeds'])
@@ -37,6 +39,7 @@ def test_sweep_is_linear_and_independent_of_ac_above_p_bar(reproduction):
     assert _all(m['p_bar'] > 0.1)
 
 
+@pytest.mark.slow
 def test_p_bar_is_the_rubber_threshold(reproduction):
     v = reproduction['feedforward']['variants']
     # without the threshold (b scaled with P, or eq. 26) Ac 0.1 behaves like Ac 0.15
@@ -45,6 +48,7 @@ def test_p_bar_is_the_rubber_threshold(reproduction):
         assert _all(v[name]['dev_01_015'] < 2.0), name
 
 
+@pytest.mark.slow
 def test_feedforward_error_is_outward_on_both_sides(reproduction):
     v = reproduction['feedforward']['variants']
     ff = v['model']['ff_error']
@@ -59,6 +63,7 @@ def test_feedforward_error_is_outward_on_both_sides(reproduction):
     assert _all(np.abs(v['b scaled with P']['decomposition'][60.0]['outward']) < 5.0)
 
 
+@pytest.mark.slow
 def test_square_root_balance_explains_the_symmetric_joint(reproduction):
     p = reproduction['proposition']
     assert p['linearity_residual'] < 1e-9 and p['ac_spread'] < 1e-9
@@ -70,6 +75,7 @@ def test_square_root_balance_explains_the_symmetric_joint(reproduction):
         assert err * tg > 0                              # outward, on both sides
 
 
+@pytest.mark.slow
 def test_pid_removes_the_error_and_friction_leaves_the_residual(reproduction):
     r = reproduction['pid_steps']
     for tg in (-60.0, -30.0, 30.0, 60.0):
@@ -81,6 +87,7 @@ def test_pid_removes_the_error_and_friction_leaves_the_residual(reproduction):
         assert _all(res['model'][tg] > 2.0 * res['no friction'][tg])
 
 
+@pytest.mark.slow
 def test_stiffness_is_set_by_ac_and_feedback_rejects_a_torque(reproduction):
     s = reproduction['stiffness']
     k0 = s['k'][:, s['angles'].index(0.0)]               # (Ac, seed) at 0 deg
@@ -93,6 +100,7 @@ def test_stiffness_is_set_by_ac_and_feedback_rejects_a_torque(reproduction):
         assert _all(s['torque_step'][(ac, 'feedforward')]['final'] > 5.0)
 
 
+@pytest.mark.slow
 def test_tracking_and_baselines(reproduction):
     t = reproduction['tracking']
     s = t['sines']
@@ -108,6 +116,7 @@ def test_tracking_and_baselines(reproduction):
                 2.0 * st[('Ar/Ac feedback', 'torque')]['peak'])
 
 
+@pytest.mark.slow
 def test_finger_claims_on_every_seed(reproduction):
     f = reproduction['finger']
     ff = f['ff']
@@ -122,6 +131,7 @@ def test_finger_claims_on_every_seed(reproduction):
     assert _all(long[:, :2] > short[:, :2])             # longer extensor: less flexed
 
 
+@pytest.mark.slow
 def test_the_delay_benefit_is_friction_and_the_interruption_a_transient(reproduction):
     d = reproduction['delay']
     for name in ('no friction', 'growing flexor arms, no friction'):
@@ -131,6 +141,7 @@ def test_the_delay_benefit_is_friction_and_the_interruption_a_transient(reproduc
     assert np.array_equal(d['venting 3x slower']['error'][0.5], d['model']['error'][0.5])
 
 
+@pytest.mark.slow
 def test_calibration_on_every_robot(reproduction):
     c = reproduction['calibration']
     for tg in (-30.0, -60.0):
@@ -139,6 +150,7 @@ def test_calibration_on_every_robot(reproduction):
         assert _all(np.abs(c[key]['after']) <= 1.5), key
 
 
+@pytest.mark.slow
 def test_reproduce_writes_every_figure_and_the_calibrated_files(reproduction):
     out = reproduction['out']
     names = {'fig8_ar_vs_angle', 'fig9_ac_curves', 'fig10_step_30', 'fig11_step_60',
@@ -271,6 +283,7 @@ def test_reproduce_help_and_refusals(capsys, tmp_path):
     assert 'seeds = 0 must be >= 1' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_worker_processes_do_not_change_the_results(tmp_path):
     quiet = {'log': lambda *a, **k: None, 'only': ['proposition', 'delay'], 'seeds': 1}
     one = reproduce.run(str(tmp_path / 'one'), jobs=1, **quiet)

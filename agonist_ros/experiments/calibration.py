@@ -26,7 +26,7 @@ the inverse of the fitted line).
 """
 
 import math
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 from agonist_ros.core.coordination import AR_FLOOR
 from agonist_ros.core.hand import HandModel
@@ -185,9 +185,14 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
                    iterations: int = 10, tolerance: float = math.radians(0.2),
                    step: float = 0.05, max_change: float = 0.15,
                    sim_overrides: Optional[Mapping[str, Any]] = None,
-                   seeds: Optional[Sequence[int]] = None):
+                   seeds: Optional[Sequence[int]] = None,
+                   measure: Optional[Callable[[np.ndarray], np.ndarray]] = None):
     """
     Find per posture the Ar vector that holds ``goals`` (P, N, rad) in feedforward.
+
+    ``measure(ar_rows) -> angles`` (both (R, N)) gives the steady angles of commanded Ar
+    rows; by default :func:`steady_angles` on the simulator, on the live rig a function that
+    holds each row and reads the joints (``calibrate_live``).
 
     Damped Newton iterations from eq. 5, all postures in one batch: each iteration runs the
     current Ar rows and, per joint, the rows with that joint's Ar moved by ``step`` (a
@@ -218,9 +223,10 @@ def solve_postures(params: Mapping[str, Any], goals, ac: Optional[float] = None,
             up = probe[:, j] + step <= 1.0
             probe[:, j] = np.where(up, probe[:, j] + step, probe[:, j] - step)
             probes.append(probe)
-        th = steady_angles(params, np.concatenate([ar[todo], *probes]), ac, delay, duration,
-                           sim_overrides=sim_overrides,
-                           seeds=np.tile(row_seeds[todo], n + 1).tolist())
+        rows = np.concatenate([ar[todo], *probes])
+        th = (steady_angles(params, rows, ac, delay, duration, sim_overrides=sim_overrides,
+                            seeds=np.tile(row_seeds[todo], n + 1).tolist())
+              if measure is None else np.asarray(measure(rows), dtype=float))
         for r, i in enumerate(todo):
             theta = th[r]
             err = float(np.abs(goals[i] - theta).max())
@@ -251,7 +257,9 @@ def calibrate_synergy(config: Union[str, Mapping[str, Any]] = 'index_finger',
                       delay: Optional[float] = None, duration: float = 6.0, seed: int = 0,
                       tolerance: float = math.radians(0.2), iterations: int = 10,
                       sim_overrides: Optional[Mapping[str, Any]] = None,
-                      info: Optional[Dict[str, Any]] = None) -> Dict[str, float]:
+                      info: Optional[Dict[str, Any]] = None,
+                      measure: Optional[Callable[[np.ndarray], np.ndarray]] = None
+                      ) -> Dict[str, float]:
     """
     Return the effective ``theta_min`` / ``theta_max`` per joint along a posture family.
 
@@ -259,11 +267,12 @@ def calibrate_synergy(config: Union[str, Mapping[str, Any]] = 'index_finger',
     activation delay of the master joints as in the config unless ``ac`` / ``delay`` are
     given (a given ``delay`` is written into the result, since the calibration holds for the
     schedule it ran with). ``info``, if given, receives the Ar found, the steady angles, the
-    iterations and the fit residual per point and joint (rad).
+    iterations and the fit residual per point and joint (rad). ``measure``: as for
+    :func:`solve_postures` (the live rig instead of the simulator).
     """
     (changes, found), = calibrate_synergy_seeds(config, [seed], direction_deg, scales, ac,
                                                 delay, duration, tolerance, iterations,
-                                                sim_overrides)
+                                                sim_overrides, measure)
     if info is not None:
         info.update(found)
     return changes
@@ -275,8 +284,16 @@ def calibrate_synergy_seeds(config: Union[str, Mapping[str, Any]], seeds: Sequen
                             ac: Optional[float] = None, delay: Optional[float] = None,
                             duration: float = 6.0, tolerance: float = math.radians(0.2),
                             iterations: int = 10,
-                            sim_overrides: Optional[Mapping[str, Any]] = None):
-    """:func:`calibrate_synergy` of every seed in one Newton batch: [(changes, info)]."""
+                            sim_overrides: Optional[Mapping[str, Any]] = None,
+                            measure: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+    """
+    :func:`calibrate_synergy` of every seed in one Newton batch: [(changes, info)].
+
+    ``measure`` (the live rig, :func:`solve_postures`) takes the place of the simulator; it
+    measures one robot, so it goes with one seed.
+    """
+    if measure is not None and len(seeds) != 1:
+        raise ValueError(f'measure reads one robot: give one seed, not {len(seeds)}')
     params = load_config(config)
     model, _, _ = _ranges(params)
     goals = synergy_postures(direction_deg, scales)
@@ -284,7 +301,8 @@ def calibrate_synergy_seeds(config: Union[str, Mapping[str, Any]], seeds: Sequen
     ar, theta, its = solve_postures(params, np.tile(goals, (len(seeds), 1)), ac, delay,
                                     duration, iterations=iterations, tolerance=tolerance,
                                     sim_overrides=sim_overrides,
-                                    seeds=np.repeat(np.asarray(seeds), q).tolist())
+                                    seeds=np.repeat(np.asarray(seeds), q).tolist(),
+                                    measure=measure)
     out = []
     for k, key in enumerate(seeds):
         rows = slice(k * q, (k + 1) * q)

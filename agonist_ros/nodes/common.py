@@ -49,7 +49,7 @@ def publisher_events() -> PublisherEventCallbacks:
 
     rclpy gives every publisher and subscription two default QoS-event handlers (incompatible
     QoS, incompatible type), each a waitable that the SingleThreadedExecutor adds to its wait
-    set again on every wake, about 3 us each per wake here (bench: docs/benchmarks.md,
+    set again on every wake, about 3 us each per wake here (bench: docs/benchmarks_log.md,
     latency). The controller and the valve driver wake for every measurement, and sensor
     bridge's executor thread shares the GIL with its receive thread, so their publishers and
     subscriptions go without; a peer with incompatible QoS is still reported by the peer's own
@@ -94,6 +94,33 @@ def declare(node, name: str, default, description: str, lo=None, hi=None,
     integer = isinstance(default, int) and not isinstance(default, bool)
     desc = describe(description, lo, hi, read_only, integer, constraints)
     return node.declare_parameter(name, default, desc).value
+
+
+_ARRAY_TYPES = {'integer_array': Parameter.Type.INTEGER_ARRAY,
+                'string_array': Parameter.Type.STRING_ARRAY,
+                'double_array': Parameter.Type.DOUBLE_ARRAY}
+
+
+def declare_table(node, specs: Iterable) -> Dict[str, object]:
+    """
+    Declare every :class:`~agonist_ros.core.params.ParamSpec` of ``specs``; return the values.
+
+    A parameter declared without a default and not given is returned as None.
+    """
+    values: Dict[str, object] = {}
+    for spec in specs:
+        if spec.default is None:
+            node.declare_parameter(spec.name, _ARRAY_TYPES[spec.array], describe(
+                spec.description, spec.lo, spec.hi, spec.read_only))
+            try:
+                value = node.get_parameter(spec.name).value
+            except ParameterUninitializedException:
+                value = None
+            values[spec.name] = None if value is None else list(value)
+        else:
+            values[spec.name] = declare(node, spec.name, spec.default, spec.description,
+                                        spec.lo, spec.hi, spec.read_only)
+    return values
 
 
 def multiarray(values: Sequence[float], label: str) -> Float64MultiArray:

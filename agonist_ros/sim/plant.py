@@ -35,8 +35,9 @@ from typing import Mapping, Optional, Sequence, Union
 
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.params import config_path, load_parameters
+from agonist_ros.core.ratings import RATED_PRESSURE
 from agonist_ros.sim import muscle
-from agonist_ros.sim.parameters import (EXTENSOR_1DOF, FLEXOR_1DOF, P_RATED, sim_parameters,
+from agonist_ros.sim.parameters import (EXTENSOR_1DOF, FLEXOR_1DOF, sim_parameters,
                                         SimParameters)
 import numpy as np
 
@@ -55,8 +56,8 @@ class Layout:
     arm_slope: np.ndarray     # S, (M, N) relative growth of the arm per rad below arm_ref
     arm_ref: np.ndarray       # (N,) angle at which every arm equals G (the upper stop)
     length: np.ndarray        # (M,) natural length x0, m
-    max_force: np.ndarray     # (M,) N at P_RATED, eps = 0
-    contraction: np.ndarray   # (M,) max contraction at P_RATED
+    max_force: np.ndarray     # (M,) N at RATED_PRESSURE, eps = 0
+    contraction: np.ndarray   # (M,) max contraction at RATED_PRESSURE
     threshold: np.ndarray     # (M,) pressure at which the passive rubber term is overcome
     pre_contraction: np.ndarray  # (M,) contraction at theta_mid
     inertia: np.ndarray       # (N,) kg m^2
@@ -239,7 +240,7 @@ class BatchPlant:
                              f'got shape {arr.shape}')
         if not np.isfinite(arr).all():
             raise ValueError('set_commands: pressures must be finite')
-        np.minimum(np.maximum(arr, 0.0), P_RATED, out=self.command)
+        np.minimum(np.maximum(arr, 0.0), RATED_PRESSURE, out=self.command)
 
     def set_external_torque(self, torques) -> None:
         """

@@ -1,36 +1,29 @@
 """
-Pressure regulators on CAN: the ``raw`` frame layout and the bus that carries it (no rclpy).
+Pressure regulators on CAN: the ``raw`` frame layout and its codec (pure; no rclpy, no I/O).
 
-Two layers, so a ROS node stays a thin shell:
-
-* :class:`RawLayout` + :class:`RawCodec` are pure: setpoints (MPa) -> ``can.Message`` list,
-  feedback frames -> :class:`DecodedFrame`. Malformed frames raise :class:`ProtocolError`
-  with a ``kind`` the caller counts. The wire format is specified in ``docs/can_protocol.md``.
-* :class:`ValveBus` owns one python-can bus: ``send()`` from the caller's thread, feedback
-  decoded in python-can's :class:`can.Notifier` thread, health (OK / ERROR + reason) and a
-  reconnect with exponential backoff that the caller drives by passing its clock's time
-  (``maybe_reconnect(now)``).
+:class:`RawLayout` + :class:`RawCodec`: setpoints (MPa) -> ``can.Message`` list, feedback
+frames -> :class:`DecodedFrame`. Malformed frames raise :class:`ProtocolError` with a ``kind``
+the caller counts. The wire format is specified in ``docs/can_protocol.md``; the bus that
+carries it is :mod:`agonist_ros.devices.can_bus`.
 
 Nothing here clamps: encoding refuses values outside ``[0, full_scale_mpa]``. Clamping and the
 watchdog belong to :mod:`agonist_ros.devices.valve_safety`, which runs before encoding.
 """
 
-from dataclasses import dataclass, field
-import enum
+from dataclasses import dataclass
 import math
 from operator import itemgetter
 import struct
-import threading
-import time
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core.floats import plain_floats
-from agonist_ros.devices.receive_filter import apply_receive_filter
+from agonist_ros.core.ratings import RATED_PRESSURE
 import can
 import numpy as np
 
-#: Default full scale of the 16-bit setpoint: the muscles' rated maximum (docs/can_protocol.md).
-DEFAULT_FULL_SCALE_MPA = 0.2
+#: Default full scale of the 16-bit setpoint, the encoder's range (docs/can_protocol.md): the
+#: muscles' rating, so the counts span exactly the pressures that may be commanded.
+DEFAULT_FULL_SCALE_MPA = RATED_PRESSURE
 #: Largest count of a 16-bit channel; counts 0..COUNTS_MAX map linearly to 0..full scale.
 COUNTS_MAX = 0xFFFF
 #: Bytes per channel on the wire (unsigned 16 bit).
@@ -59,10 +52,6 @@ class ProtocolError(ValueError):
         super().__init__(f'{kind}: {detail}')
         self.kind = kind
         self.detail = detail
-
-
-class ValveBusError(RuntimeError):
-    """The CAN bus could not be opened (the message names interface, channel and cause)."""
 
 
 def _require_int(name: str, value: Any, lo: int, hi: int) -> int:
@@ -368,345 +357,3 @@ class RawCodec:
         if self.layout.feedback_base_id is None:
             raise ProtocolError(KIND_UNKNOWN_ID, 'feedback is disabled in this layout')
         return self._decode(msg, self.layout.feedback_base_id, 'feedback')
-
-
-class BusHealth(enum.Enum):
-    """Health of a :class:`ValveBus`."""
-
-    CLOSED = 'closed'
-    OK = 'ok'
-    ERROR = 'error'
-
-
-@dataclass(frozen=True)
-class BusStatus:
-    """A consistent snapshot of a :class:`ValveBus`'s health and counters."""
-
-    health: BusHealth
-    last_error: str
-    frames_sent: int
-    send_failures: int
-    feedback_frames: int
-    malformed_frames: int
-    foreign_frames: int
-    malformed_by_kind: Dict[str, int] = field(default_factory=dict)
-    receive_errors: int = 0
-    reconnects: int = 0
-    reconnect_attempts: int = 0
-    next_retry: Optional[float] = None
-    #: where the bus drops frames other than feedback (receive_filter.apply_receive_filter)
-    receive_filter: str = ''
-
-
-@dataclass(frozen=True)
-class FeedbackSnapshot:
-    """Latest regulator-reported pressures (copies; NaN where a channel never reported)."""
-
-    pressures: np.ndarray
-    #: per-channel receive time (the ValveBus clock), NaN if never received
-    stamps: np.ndarray
-    latest_stamp: float
-    #: oldest per-channel stamp; NaN while some channel has never reported
-    oldest_stamp: float
-
-
-class _Listener(can.Listener):
-
-    def __init__(self, owner: 'ValveBus', generation: int, wake: threading.Event) -> None:
-        self._owner = owner
-        self._generation = generation
-        self._wake = wake
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._owner._on_frame(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        # Handled here (so the Notifier thread does not die with a traceback); throttled so a
-        # dead bus does not spin the thread; close()/reconnect set ``wake`` to end it at once.
-        self._owner._on_receive_error(self._generation, exc)
-        self._wake.wait(self._owner.notifier_timeout)
-
-
-class ValveBus:
-    """
-    One python-can bus to the regulators: send setpoints, collect feedback, track health.
-
-    ``interface``/``channel``/``bitrate``/``bus_kwargs`` go to :func:`can.Bus` (``socketcan``
-    ``can0`` on the lab PC; ``virtual`` or ``udp_multicast`` here). ``clock`` stamps received
-    feedback; pass the node clock's seconds to compare with ``now`` values given to
-    :meth:`maybe_reconnect`. All public methods are thread-safe.
-    """
-
-    def __init__(self, layout: RawLayout, n_channels: int, interface: str, channel: Any,
-                 bitrate: Optional[int] = None, bus_kwargs: Optional[Mapping[str, Any]] = None,
-                 *, send_timeout: float = 0.01, backoff_initial: float = 0.5,
-                 backoff_max: float = 8.0, notifier_timeout: float = 0.1,
-                 clock: Callable[[], float] = time.monotonic,
-                 bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
-        self.codec = RawCodec(layout, n_channels)
-        self.layout = layout
-        self.n_channels = self.codec.n_channels
-        if not isinstance(interface, str) or not interface:
-            raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
-        if bitrate is not None:
-            _require_int('bitrate', bitrate, 1, 8_000_000)
-        for name, value in (('send_timeout', send_timeout), ('backoff_initial', backoff_initial),
-                            ('backoff_max', backoff_max), ('notifier_timeout', notifier_timeout)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f'{name} must be a finite number > 0 s, got {value!r}')
-        if backoff_max < backoff_initial:
-            raise ValueError(f'backoff_max = {backoff_max} s must be >= backoff_initial = '
-                             f'{backoff_initial} s')
-        self.interface = interface
-        self.channel = channel
-        self.bitrate = bitrate
-        self.bus_kwargs = dict(bus_kwargs or {})
-        self.send_timeout = float(send_timeout)
-        self.backoff_initial = float(backoff_initial)
-        self.backoff_max = float(backoff_max)
-        self.notifier_timeout = float(notifier_timeout)
-        self._clock = clock
-        self._bus_factory = bus_factory or can.Bus
-
-        self._lock = threading.Lock()       # state and counters
-        self._io_lock = threading.RLock()   # bus object lifetime vs send
-        self._bus: Optional[can.BusABC] = None
-        self._notifier: Optional[can.Notifier] = None
-        self._wake: Optional[threading.Event] = None
-        self._generation = 0
-        self._health = BusHealth.CLOSED
-        self._last_error = ''
-        self._frames_sent = 0
-        self._send_failures = 0
-        self._feedback_frames = 0
-        self._malformed = 0
-        self._foreign = 0
-        self._receive_filter = ''
-        fb0 = self.codec.layout.feedback_base_id
-        #: arbitration IDs the feedback decoder accepts (empty: feedback disabled)
-        self._feedback_ids = frozenset(() if fb0 is None else
-                                       range(fb0, fb0 + self.codec.n_frames))
-        self._malformed_by_kind: Dict[str, int] = {}
-        self._receive_errors = 0
-        self._reconnects = 0
-        self._reconnect_attempts = 0
-        self._next_retry: Optional[float] = None
-        self._interval = self.backoff_initial
-        self._fb_pressures = np.full(self.n_channels, np.nan)
-        self._fb_stamps = np.full(self.n_channels, np.nan)
-
-    # -- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> None:  # noqa: A003
-        """
-        Open the bus and start the feedback Notifier; raise :class:`ValveBusError` on failure.
-
-        On failure the health is ERROR with the reason, so :meth:`maybe_reconnect` can retry.
-        """
-        with self._io_lock:
-            self._teardown()
-            try:
-                self._start()
-            except ValveBusError as exc:
-                self._set_error(str(exc))
-                raise
-            with self._lock:
-                self._health = BusHealth.OK
-                self._last_error = ''
-
-    def close(self) -> None:
-        """Stop the Notifier and shut the bus down (idempotent)."""
-        with self._io_lock:
-            self._teardown()
-            with self._lock:
-                self._health = BusHealth.CLOSED
-                self._next_retry = None
-
-    def __enter__(self) -> 'ValveBus':
-        self.open()
-        return self
-
-    def __exit__(self, *exc_info: Any) -> None:
-        self.close()
-
-    def _start(self) -> None:
-        kwargs = dict(self.bus_kwargs)
-        if self.bitrate is not None:
-            kwargs['bitrate'] = self.bitrate
-        try:
-            bus = self._bus_factory(interface=self.interface, channel=self.channel, **kwargs)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
-                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
-        try:
-            receive_filter = apply_receive_filter(bus, self._feedback_ids)
-        except (can.CanError, OSError, ValueError) as exc:
-            bus.shutdown()
-            raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
-                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
-        with self._lock:
-            self._generation += 1
-            generation = self._generation
-            self._receive_filter = receive_filter
-        wake = threading.Event()
-        try:
-            notifier = can.Notifier(bus, [_Listener(self, generation, wake)],
-                                    timeout=self.notifier_timeout)
-        except (ValueError, RuntimeError) as exc:
-            bus.shutdown()
-            raise ValveBusError(f'cannot start the CAN receive thread on {self.interface!r} '
-                                f'{self.channel!r}: {exc}') from exc
-        self._bus, self._notifier, self._wake = bus, notifier, wake
-
-    def _teardown(self) -> None:
-        bus, notifier, wake = self._bus, self._notifier, self._wake
-        self._bus = self._notifier = self._wake = None
-        with self._lock:
-            self._generation += 1  # late errors from the old thread are ignored
-        if wake is not None:
-            wake.set()
-        if notifier is not None:
-            notifier.stop(timeout=self.notifier_timeout * 5 + 1.0)
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except (can.CanError, OSError) as exc:
-                with self._lock:
-                    self._last_error = self._last_error or f'shutdown: {exc}'
-
-    # -- commands ----------------------------------------------------------------------------
-    def send(self, pressures: Sequence[float]) -> bool:
-        """
-        Send one command frame set; True if every frame went out.
-
-        Raises ``ValueError`` for pressures the layout cannot encode (non-finite, outside
-        ``[0, full_scale_mpa]``, wrong length): the safety gate must clamp first. Returns False
-        without sending when the bus is CLOSED or in ERROR, and False (health -> ERROR, reason
-        in :meth:`status`) when python-can raises ``CanError`` / ``CanOperationError``.
-        """
-        frames = self.codec.iter_commands(pressures)   # raises here if it cannot encode
-        with self._io_lock:
-            bus = self._bus
-            with self._lock:
-                if self._health is not BusHealth.OK or bus is None:
-                    return False
-            for i, msg in enumerate(frames):
-                try:
-                    bus.send(msg, timeout=self.send_timeout)
-                except (can.CanError, OSError) as exc:
-                    with self._lock:
-                        self._frames_sent += i
-                        self._send_failures += 1
-                    self._set_error(f'send of frame 0x{msg.arbitration_id:X} failed: '
-                                    f'{type(exc).__name__}: {exc}')
-                    return False
-            with self._lock:
-                self._frames_sent += self.codec.n_frames
-            return True
-
-    # -- recovery ----------------------------------------------------------------------------
-    def maybe_reconnect(self, now: float) -> bool:
-        """
-        If in ERROR and the backoff has elapsed at time ``now``, reopen; True on success.
-
-        The first attempt after an error is immediate; after each failed attempt the next one
-        waits ``backoff_initial``, then twice that, ... up to ``backoff_max``. After a success
-        the next attempt waits ``backoff_initial`` again (a flapping bus cannot spin).
-        """
-        with self._io_lock:
-            with self._lock:
-                if self._health is not BusHealth.ERROR:
-                    return False
-                if self._next_retry is not None and now < self._next_retry:
-                    return False
-                self._reconnect_attempts += 1
-                reason = self._last_error
-            self._teardown()
-            try:
-                self._start()
-            except ValveBusError as exc:
-                with self._lock:
-                    self._last_error = f'{exc} (after: {reason})'
-                    self._next_retry = now + self._interval
-                    self._interval = min(self._interval * 2.0, self.backoff_max)
-                return False
-            with self._lock:
-                self._health = BusHealth.OK
-                self._last_error = ''
-                self._reconnects += 1
-                self._next_retry = now + self.backoff_initial
-                self._interval = self.backoff_initial
-            return True
-
-    # -- state -------------------------------------------------------------------------------
-    @property
-    def health(self) -> BusHealth:
-        """Return the current health."""
-        with self._lock:
-            return self._health
-
-    @property
-    def bus(self) -> Optional[can.BusABC]:
-        """Return the python-can BusABC in use (None while closed); for tests, diagnostics."""
-        return self._bus
-
-    def status(self) -> BusStatus:
-        """Snapshot of health, last error and counters."""
-        with self._lock:
-            return BusStatus(
-                health=self._health, last_error=self._last_error,
-                frames_sent=self._frames_sent, send_failures=self._send_failures,
-                feedback_frames=self._feedback_frames, malformed_frames=self._malformed,
-                foreign_frames=self._foreign, malformed_by_kind=dict(self._malformed_by_kind),
-                receive_errors=self._receive_errors, reconnects=self._reconnects,
-                reconnect_attempts=self._reconnect_attempts, next_retry=self._next_retry,
-                receive_filter=self._receive_filter)
-
-    def latest_feedback(self) -> Optional[FeedbackSnapshot]:
-        """Latest reported pressures, or None if no feedback frame was ever decoded."""
-        with self._lock:
-            if self._feedback_frames == 0:
-                return None
-            stamps = self._fb_stamps.copy()
-            pressures = self._fb_pressures.copy()
-        oldest = float('nan') if np.isnan(stamps).any() else float(stamps.min())
-        return FeedbackSnapshot(pressures=pressures, stamps=stamps,
-                                latest_stamp=float(np.nanmax(stamps)), oldest_stamp=oldest)
-
-    def _set_error(self, reason: str) -> None:
-        with self._lock:
-            self._health = BusHealth.ERROR
-            self._last_error = reason
-
-    # -- Notifier thread ---------------------------------------------------------------------
-    def _on_frame(self, msg: can.Message) -> None:
-        # The receive filter passes feedback IDs only; what else arrives (a bus that cannot
-        # filter) is counted without building a ProtocolError.
-        if not msg.is_error_frame and msg.arbitration_id not in self._feedback_ids:
-            with self._lock:
-                self._foreign += 1
-            return
-        try:
-            frame = self.codec.decode_feedback(msg)
-        except ProtocolError as exc:
-            with self._lock:
-                if exc.kind == KIND_UNKNOWN_ID:
-                    self._foreign += 1
-                else:
-                    self._malformed += 1
-                    kinds = self._malformed_by_kind
-                    kinds[exc.kind] = kinds.get(exc.kind, 0) + 1
-            return
-        stamp = self._clock()
-        with self._lock:
-            for actuator, value in frame.channels:
-                self._fb_pressures[actuator] = value
-                self._fb_stamps[actuator] = stamp
-            self._feedback_frames += 1
-
-    def _on_receive_error(self, generation: int, exc: Exception) -> None:
-        with self._lock:
-            if generation != self._generation:
-                return
-            self._receive_errors += 1
-            self._health = BusHealth.ERROR
-            self._last_error = f'receive failed: {type(exc).__name__}: {exc}'

@@ -48,7 +48,10 @@ sensor_bridge:
     glove.host: 0.0.0.0             # listen on every interface (127.0.0.1 = this host only)
     glove.port: 50000
     jump_guard.max_step: 0.5        # rad between two samples; larger steps are refused
-    stale_timeout: 0.1              # s without a sample -> diagnostics ERROR
+    stale_timeout: 0.1              # s without a sample -> stale: diagnostics ERROR, and
+                                    # the stream may be taken by another sender
+    startup_grace: 5.0              # s with no sample at all since start -> ERROR (WARN
+                                    # before, nothing logged: a quiet start)
     # angle = sign * scale * channel value (rad) + offset, per joint (map.<joint>.channel,
     # .sign, .offset, .scale); defaults: channel = joint index, sign 1, scale 1, offset 0.
     map.dip.channel: 0
@@ -60,6 +63,8 @@ ar_ac_controller:
     mode: feedforward               # the paper's section 6 experiment (eq. 8-17 only)
     rate_hz: 200.0
     stale_timeout: 0.1
+    future_tolerance: 0.05          # s: /joint_states stamped further ahead of this node's
+                                    # clock are refused (a clock not in sync)
     joint.dip.flexor: p1
     joint.dip.extensor: pe
     joint.dip.theta_min: -1.5707963267948966

@@ -6,7 +6,7 @@ import time
 
 import can
 from lifecycle_msgs.msg import Transition
-from lifecycle_msgs.srv import ChangeState
+from lifecycle_msgs.srv import ChangeState, GetState
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -66,6 +66,14 @@ class Graph:
         finally:
             self.helper.destroy_client(client)
 
+    def state(self, node_name, timeout=3.0):
+        """Return the lifecycle state label of ``node_name`` (as `ros2 lifecycle get`)."""
+        client = self.helper.create_client(GetState, f'/{node_name}/get_state')
+        try:
+            return self.call(client, GetState.Request(), timeout).current_state.label
+        finally:
+            self.helper.destroy_client(client)
+
     def close(self):
         """Stop spinning and destroy every node."""
         self._stop.set()
@@ -83,6 +91,18 @@ def diagnostics_of(messages, hardware_id):
 def values_of(status):
     """Return a DiagnosticStatus's key/values as a dict."""
     return {kv.key: kv.value for kv in status.values}
+
+
+def wait_for_status(statuses, predicate, timeout=3.0):
+    """
+    Wait for a DiagnosticStatus of ``statuses()`` with ``predicate(status, values)``; return it.
+
+    ``values`` is the status's key/values as a dict; the last matching status is returned, and
+    the assertion message lists the last three statuses seen.
+    """
+    found = wait_until(lambda: [s for s in statuses() if predicate(s, values_of(s))], timeout)
+    assert found, [(s.message, values_of(s)) for s in statuses()[-3:]]
+    return found[-1]
 
 
 # -- CAN observation and load discrimination (valve driver tests) ----------------------------

@@ -7,8 +7,9 @@ import sys
 import threading
 
 from agonist_ros.devices import glove_replay
+from agonist_ros.devices.glove_receiver import GloveReceiver
 from agonist_ros.devices.glove_replay import read_csv, RecordingError, ReplayBackend
-from agonist_ros.devices.glove_stream import GloveReceiver, GloveSender
+from agonist_ros.devices.glove_sender import GloveSender
 from agonist_ros.tools import glove_exporter
 from conftest import REPO
 import pytest

@@ -2,7 +2,7 @@
 Ascension / NDI 3D Guidance trackers (trakSTAR, driveBAY) through the vendor's ATC3DG C API.
 
 ``ctypes`` bindings of the functions this package uses, the record check and a
-:class:`~agonist_ros.devices.glove_stream.SensorBackend` that reads every sensor in its own
+:class:`~agonist_ros.devices.sensor_backend.SensorBackend` that reads every sensor in its own
 thread (no rclpy). The same code loads the vendor's library (``libATC3DG.so`` /
 ``ATC3DG64.DLL``) and the project's compiled stand-in (``agonist_ros/sim/atc3dg_standin.c``).
 
@@ -54,7 +54,7 @@ import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
-from agonist_ros.devices.glove_stream import BackendStats, OnSample, SensorBackend
+from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
 
 # -- ATC3DG.h: enumerated constants -------------------------------------------------------
 #: enum BIRD_ERROR_CODES (the "Code" field, bits 0-15, of every return value); the codes this

@@ -18,7 +18,8 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Unio
 
 from agonist_ros.devices.can_bus import RECEIVE_ERROR_RATE_LIMIT, set_receive_filter
 from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
-from agonist_ros.devices.glove_stream import GloveSender, SEQ_MOD, UNIT_CODES
+from agonist_ros.devices.glove_sender import GloveSender
+from agonist_ros.devices.glove_wire import SEQ_MOD, UNIT_CODES
 import can
 import numpy as np
 

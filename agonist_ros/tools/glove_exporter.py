@@ -25,7 +25,8 @@ import time
 from typing import Dict, Iterator, Optional, Sequence, Tuple
 
 from agonist_ros.devices.glove_replay import load_recording, Recording, RecordingError
-from agonist_ros.devices.glove_stream import GloveSender, SEQ_MOD, UNIT_CODES
+from agonist_ros.devices.glove_sender import GloveSender
+from agonist_ros.devices.glove_wire import SEQ_MOD, UNIT_CODES
 
 Sample = Tuple[float, Sequence[float]]
 

@@ -69,8 +69,10 @@ def test_make_bench_quick(tmp_path):
     assert '| squse_hand | 17 | feedback | PidBank |' in out
     assert '| squse_hand | 17 | feedback | scalar loop |' in out
     assert 'goal squse_hand step <= 50 us median' in out
-    out = _run([sys.executable, 'bench/sim_speed.py', '--seconds', '0.1'], cwd=REPO)
-    assert '| squse_hand (17 DOF), one plant, 2 ms chunks |' in out
+    out = _run([sys.executable, 'bench/sim_speed.py', '--seconds', '0.1', '--loop-seconds',
+                '0.1'], cwd=REPO)
+    assert '| squse_hand, one Plant, 2 ms chunks | 1 |' in out
+    assert '| Ar sweep, every trial stepped (baseline) | 570 |' in out
 
 
 @pytest.mark.parametrize('script', ['core_step', 'sim_speed', 'executors', 'bridge_publish',

@@ -34,9 +34,13 @@ config/<name>.yaml`` picks the matching plant. The plant's joints and actuators 
 the shared ``joints`` / ``actuators`` parameters when those are given.
 
 Publishes ``~/ground_truth`` (sensor_msgs/JointState: true angles and velocities, stamp =
-node clock) and ``/diagnostics``. The integration thread never falls behind silently:
-a chunk started more than two steps late is an overrun, and a lag beyond ``max_lag`` is
-dropped (the simulation slows down) and reported; both are counted in diagnostics (WARN).
+node clock) and ``/diagnostics``. Subscribes ``~/external_torque`` (std_msgs/Float64MultiArray,
+N m per joint in ``joints`` order, positive towards extension): the torque acts on the plant
+until the next message; a message the plant refuses (wrong length, not finite, beyond
++-10 N m) changes nothing, is counted (``torque_errors``) and reported with its reason.
+The integration thread never falls behind silently: a chunk started more than two steps
+late is an overrun, and a lag beyond ``max_lag`` is dropped (the simulation slows down) and
+reported; both are counted in diagnostics (WARN).
 """
 
 from dataclasses import fields
@@ -62,6 +66,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
 #: Live parameters (everything else is read-only: it shapes the plant or the devices).
 LIVE = ('real_time_factor',)
@@ -152,7 +157,7 @@ class PlantSimNode(Node):
         self._stop = threading.Event()
         self._counts: Dict[str, float] = dict.fromkeys((
             'steps', 'overruns', 'resyncs', 'glove_packets', 'glove_errors',
-            'feedback_frames', 'feedback_errors', 'command_errors'), 0)
+            'feedback_frames', 'feedback_errors', 'command_errors', 'torque_errors'), 0)
         self._dropped = 0.0          # simulated seconds skipped to catch up with the clock
         self._max_lag = 0.0          # largest lag at the start of a chunk since last report
         self._cost = 0.0             # wall seconds spent integrating since last report
@@ -164,6 +169,8 @@ class PlantSimNode(Node):
         self._pub_truth = self.create_publisher(JointState, '~/ground_truth',
                                                 common.COMMAND_QOS)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(Float64MultiArray, '~/external_torque', self._on_torque,
+                                 common.COMMAND_QOS)
         self._open_devices()
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -346,6 +353,14 @@ class PlantSimNode(Node):
             wake = wall0 + (sim + step - sim0) / rtf
             self._stop.wait(max(0.0, wake - time.monotonic()))
 
+    def _on_torque(self, msg: Float64MultiArray) -> None:
+        try:
+            self.plant.set_external_torque(list(msg.data))
+        except ValueError as exc:
+            self._error('torque_errors', f'external torque refused: {exc}')
+            self.get_logger().warning(f'external torque refused: {exc}',
+                                      throttle_duration_sec=1.0)
+
     def _report_timeouts(self, timeouts: int, vented: int):
         now_timeouts, now_vented = self.regulators.timeout_state()
         if now_timeouts > timeouts:
@@ -409,7 +424,8 @@ class PlantSimNode(Node):
         new_overruns = c['overruns'] - self._reported_overruns
         self._reported_overruns = c['overruns']
         warnings = []
-        if c['glove_errors'] or c['feedback_errors'] or c['command_errors']:
+        if c['glove_errors'] or c['feedback_errors'] or c['command_errors'] or \
+                c['torque_errors']:
             warnings.append(last_error)
         reg = self.regulators.stats()
         if reg.get('boards_vented'):
@@ -427,7 +443,7 @@ class PlantSimNode(Node):
                  ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
                  ('foreign_frames', reg['foreign']),
                  ('receive_filter', reg['receive_filter']),
-                 ('protocol', self._protocol)] + list(c.items())
+                 ('last_error', last_error), ('protocol', self._protocol)] + list(c.items())
         if 'nmt' in reg:   # canopen: the emulated modules' side
             pairs += [(f'module.{n}.nmt', state) for n, state in reg['nmt'].items()]
             pairs += [('vent_events', reg['vent_events']), ('emcy_sent', reg['emcy_sent'])]
@@ -451,7 +467,9 @@ def main(args=None) -> int:
         'sensor.{output, noise_std, latency, quantisation}, glove.{host, port, rate_hz} '
         '(glove_stream), tracker.{' + ', '.join(p[0] for p in tracker_standin.SIM_PARAMETERS)
         + '}, tracker.<joint>.{' + ', '.join(p[0] for p in tracker_standin.SIM_JOINT_PARAMETERS)
-        + '} (atc3dg), sim.<field>.'),
+        + '} (atc3dg), sim.<field>.\n'
+        'Topics: ~/ground_truth (out, sensor_msgs/JointState); ~/external_torque (in, '
+        'std_msgs/Float64MultiArray, N m per joint, positive extends).'),
         epilog=common.PARAMS_EPILOG)
     common.init_or_exit('plant_sim', args)
     node = common.build_or_exit('plant_sim', PlantSimNode)

@@ -326,3 +326,18 @@ def test_a_bad_configuration_names_the_parameter_the_value_and_the_rule(override
         assert str(err.value).startswith(message), str(err.value)
     finally:
         rclpy.shutdown(context=ctx)
+
+
+def test_an_integer_for_a_double_is_judged_by_the_range_not_refused_as_a_type(one_dof):
+    """`ros2 param set /ar_ac_controller gains.hinge.p -1` sends an INTEGER."""
+    (res,) = one_dof.set_params(gains__hinge__p=-1)
+    assert not res.successful and 'out of range' in res.reason, res.reason
+    assert 'type' not in res.reason.lower(), res.reason
+    (res,) = one_dof.set_params(gains__hinge__p=1)
+    assert res.successful, res.reason
+    (value,) = one_dof.call(one_dof.params.get_parameters(['gains.hinge.p'])).values
+    assert value.type == Parameter.Type.DOUBLE.value and value.double_value == 1.0
+    assert one_dof.set_atomically(joint__hinge__theta_min=-1, joint__hinge__theta_max=1)\
+        .successful
+    (res,) = one_dof.set_params(gains__hinge__p='fast')
+    assert not res.successful and 'Wrong parameter type' in res.reason

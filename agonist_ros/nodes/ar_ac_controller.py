@@ -73,6 +73,7 @@ class ArAcControllerNode(Node):
         self._now = common.clock_seconds(self)   # node clock, s
         self._lock = threading.Lock()
         model, config = self._declare_parameters()
+        common.warn_shadowed_overrides(self, local=common.local_names(kwargs))
         self._policy = ControllerPolicy(
             ArAcController(model, config), rate_hz=self.get_parameter('rate_hz').value,
             state_rate_hz=self.get_parameter('state_rate_hz').value,
@@ -159,8 +160,8 @@ class ArAcControllerNode(Node):
 
     def _optional(self, name: str, description: str, lo: float, hi: float) -> Optional[float]:
         """Declare a double that exists only where the configuration gives it; its value."""
-        value = self.declare_parameter(name, Parameter.Type.DOUBLE, common.describe(
-            description, lo, hi)).value
+        value = common.declare_double_tolerant(self, name, Parameter.Type.DOUBLE,
+                                               common.describe(description, lo, hi))
         if value is None:
             self.undeclare_parameter(name)
         return value
@@ -293,7 +294,7 @@ def main(args=None) -> int:
         'd_filter_tau, safe_pressure, joint.<j>.{flexor, extensor, theta_min, theta_max, ac, '
         'delay, target}, gains.<j>.{p, i, d}. A configuration error ends it with one line '
         'and exit status 2.'),
-        epilog=common.PARAMS_EPILOG)
+        epilog=common.params_epilog('ar_ac_controller', 'rate_hz:=500.0'))
     common.init_or_exit('ar_ac_controller', args)
     node = common.build_or_exit('ar_ac_controller', ArAcControllerNode)
     return common.spin_nodes([node], on_shutdown=node.publish_safe_output)

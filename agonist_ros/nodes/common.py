@@ -16,10 +16,11 @@ import threading
 import time
 from typing import Callable, Dict, Iterable, List, NoReturn, Optional, Sequence
 
+from agonist_ros.core.param_precedence import Overrides
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.srv import GetAvailableTransitions, GetState
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+                                ParameterType, SetParametersResult)
 import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
@@ -90,10 +91,34 @@ def describe(description: str, lo: Optional[float] = None, hi: Optional[float] =
 
 def declare(node, name: str, default, description: str, lo=None, hi=None,
             read_only: bool = False, constraints: str = ''):
-    """Declare one parameter with a descriptor and return its value."""
+    """
+    Declare one parameter with a descriptor and return its value.
+
+    A double parameter takes an integer override too (``-p node:rate_hz:=500`` gives 500.0),
+    as :func:`accept_integers_for_doubles` makes ``ros2 param set`` do.
+    """
     integer = isinstance(default, int) and not isinstance(default, bool)
     desc = describe(description, lo, hi, read_only, integer, constraints)
-    return node.declare_parameter(name, default, desc).value
+    return declare_double_tolerant(node, name, default, desc)
+
+
+def declare_double_tolerant(node, name: str, default, descriptor: ParameterDescriptor):
+    """
+    Return ``node.declare_parameter(name, default, descriptor).value``, integers as doubles.
+
+    ``default`` is a value or ``Parameter.Type.DOUBLE``. rclpy refuses an integer override
+    of a double parameter at declaration (the pre-set callback does not run there); the
+    override is then taken as the double of the same value, still checked against the range.
+    """
+    double = default is Parameter.Type.DOUBLE or type(default) is float
+    try:
+        return node.declare_parameter(name, default, descriptor).value
+    except InvalidParameterTypeException as exc:
+        m = _TYPE_RE.search(str(exc))
+        if not (double and m and m['got'] == 'INTEGER'):
+            raise
+        value = float(int(m['value']))
+    return node.declare_parameter(name, value, descriptor, ignore_override=True).value
 
 
 _ARRAY_TYPES = {'integer_array': Parameter.Type.INTEGER_ARRAY,
@@ -194,12 +219,23 @@ def parse_cli(argv: Optional[Sequence[str]], description: str,
     return parser.parse_args(own[1:])
 
 
-PARAMS_EPILOG = (
-    'ROS arguments follow --ros-args, e.g.\n'
-    '  --ros-args --params-file $(ros2 pkg prefix agonist_ros)/share/agonist_ros/config/'
-    'one_dof.yaml\n'
-    '  --ros-args -p rate_hz:=500.0\n'
-    'Parameters are listed with `ros2 param list` / `ros2 param describe <node> <name>`.')
+def params_epilog(node: str, override: str) -> str:
+    """
+    Return the ``--help`` epilog of a node executable: ROS arguments with a working override.
+
+    ``override`` is ``name:=value``; the example gives it as ``-p <node>:name:=value`` after
+    the ``--params-file``, the one form that beats the file's own ``<node>:`` block
+    (:mod:`agonist_ros.core.param_precedence`; test/test_commands.py runs the example).
+    """
+    return (
+        'ROS arguments follow --ros-args, e.g. a shipped config and one value of it changed:\n'
+        f'  ros2 run agonist_ros {node} --ros-args --params-file \\\n'
+        f'      $(ros2 pkg prefix agonist_ros)/share/agonist_ros/config/one_dof.yaml '
+        f'-p {node}:{override}\n'
+        f'A plain -p name:=value loses against the file\'s "{node}:" block (the node says so '
+        'in a WARN line with the form that works).\n'
+        'Parameters are listed with `ros2 param list` / `ros2 param describe <node> <name>`; '
+        'README, Parameters, says which are live.')
 
 
 #: Set by SIGINT/SIGTERM once :func:`init` ran; :func:`spin_nodes` stops on it.
@@ -222,7 +258,45 @@ def init(args: Optional[Sequence[str]] = None) -> None:
     """
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _request_stop)
+    global _INIT_ARGS
+    _INIT_ARGS = list(sys.argv if args is None else args)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+
+
+#: The arguments :func:`init` initialised rclpy with (None before it ran).
+_INIT_ARGS: Optional[List[str]] = None
+
+
+def init_args() -> List[str]:
+    """Return the arguments rclpy was initialised with by :func:`init` (else ``sys.argv``)."""
+    return list(sys.argv if _INIT_ARGS is None else _INIT_ARGS)
+
+
+def local_names(kwargs) -> List[str]:
+    """Return the names a node constructor's ``parameter_overrides`` set (bringup's wiring)."""
+    return [p.name for p in kwargs.get('parameter_overrides') or ()]
+
+
+def warn_shadowed_overrides(node, argv: Optional[Sequence[str]] = None,
+                            local: Iterable[str] = ()) -> List[str]:
+    """
+    Log one WARN line per ``-p`` of the command line that does not set this node's value.
+
+    A ``-p`` that the node's ``--params-file`` shadows (rcl's precedence,
+    :mod:`agonist_ros.core.param_precedence`) or that names a parameter the node does not
+    declare would otherwise do nothing, silently; each line names the value in force, where
+    it came from, why, and a form of the override that works. ``argv``: the command line
+    (default :func:`init_args`); ``local``: names the process sets through the node's
+    constructor (bringup's wiring). Returns the lines.
+    """
+    overrides = Overrides.from_argv(init_args() if argv is None else argv)
+    fqn = node.get_fully_qualified_name()
+    declared = {r.name: node.get_parameter(r.name).value for r in overrides.rules_for(fqn)
+                if node.has_parameter(r.name)}
+    lines = overrides.shadowed(fqn, declared, local)
+    for line in lines:
+        node.get_logger().warning(line)
+    return lines
 
 
 def events_executor(context=None):
@@ -534,10 +608,38 @@ def harden_parameter_services(node) -> None:
         atomic.callback = on_set_atomically
 
 
+def accept_integers_for_doubles(node) -> None:
+    """
+    Let a set of a double parameter take an integer (``ros2 param set ... gains.hinge.p -1``).
+
+    ``ros2 param set`` types ``-1`` as an INTEGER, which rclpy refuses as a type error before
+    any range or rule is checked. rclpy's pre-set callback runs before that check: there an
+    INTEGER (INTEGER_ARRAY) for a parameter declared DOUBLE (DOUBLE_ARRAY) becomes the double
+    of the same value, which the range and the node's rules then judge. Other types pass
+    unchanged (and a string for a double is still a type error).
+    """
+    def convert(parameters: List[Parameter]) -> List[Parameter]:
+        out = []
+        for p in parameters:
+            declared = None
+            if node.has_parameter(p.name):
+                declared = node.describe_parameter(p.name).type
+            if p.type_ == Parameter.Type.INTEGER and \
+                    declared == ParameterType.PARAMETER_DOUBLE:
+                p = Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+            elif p.type_ == Parameter.Type.INTEGER_ARRAY and \
+                    declared == ParameterType.PARAMETER_DOUBLE_ARRAY:
+                p = Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
+            out.append(p)
+        return out
+    node.add_pre_set_parameters_callback(convert)
+
+
 def harden(node) -> None:
-    """Apply :func:`harden_lifecycle` and :func:`harden_parameter_services` to ``node``."""
+    """Apply harden_lifecycle, harden_parameter_services, accept_integers_for_doubles."""
     harden_lifecycle(node)
     harden_parameter_services(node)
+    accept_integers_for_doubles(node)
 
 
 # -- parent death ----------------------------------------------------------------------------

@@ -153,6 +153,7 @@ class PlantSimNode(Node):
         super().__init__('plant_sim', **kwargs)
         common.harden(self)   # undeclared/batch parameter sets refused with the reason
         self._declare_parameters()
+        common.warn_shadowed_overrides(self, local=common.local_names(kwargs))
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._counts: Dict[str, float] = dict.fromkeys((
@@ -470,7 +471,7 @@ def main(args=None) -> int:
         + '} (atc3dg), sim.<field>.\n'
         'Topics: ~/ground_truth (out, sensor_msgs/JointState); ~/external_torque (in, '
         'std_msgs/Float64MultiArray, N m per joint, positive extends).'),
-        epilog=common.PARAMS_EPILOG)
+        epilog=common.params_epilog('plant_sim', 'seed:=3'))
     common.init_or_exit('plant_sim', args)
     node = common.build_or_exit('plant_sim', PlantSimNode)
     return common.spin_nodes([node])

@@ -251,6 +251,7 @@ class SensorBridgeNode(Node):
         common.harden(self)   # invalid lifecycle/parameter requests are refused
         self._now = common.clock_seconds(self)   # node clock, s
         self._joints = self._declare_parameters()
+        common.warn_shadowed_overrides(self, local=common.local_names(kwargs))
         self._policy: Optional[BridgePolicy] = None   # built with the device, at configure
         self._backend: Optional[Backend] = None
         self._pub = None
@@ -504,7 +505,7 @@ def main(args=None) -> int:
         'axis and zero). Publishes /joint_states and /diagnostics. A configuration error '
         '(also a device that cannot be opened at start) ends it with one line and exit '
         'status 2.'),
-        epilog=common.PARAMS_EPILOG)
+        epilog=common.params_epilog('sensor_bridge', 'stale_timeout:=0.2'))
     common.init_or_exit('sensor_bridge', args)
     node = common.build_or_exit('sensor_bridge', SensorBridgeNode)
     try:

@@ -79,6 +79,7 @@ class ValveDriverNode(Node):
         self._clock = self.get_clock()
         self._now = common.clock_seconds(self)   # node clock, s: the core's one clock
         self._params = self._declare_parameters()
+        common.warn_shadowed_overrides(self, local=common.local_names(kwargs))
         self._latch = LatchFile(self._params['stop_latch_file']
                                 or default_latch_path(self.get_fully_qualified_name()))
         self._core: Optional[ValveDriverCore] = None
@@ -480,7 +481,8 @@ def main(args=None) -> int:
         '(std_srvs/Trigger). A ~/stop latch is kept in stop_latch_file across a crash or a '
         'restart until ~/reset. A configuration error ends the node with one line (exit '
         'status 2); a CAN interface that cannot be opened does not: the driver reports ERROR '
-        'and reopens it with backoff.'), epilog=common.PARAMS_EPILOG)
+        'and reopens it with backoff.'),
+        epilog=common.params_epilog('valve_driver', 'command_timeout:=0.2'))
     common.init_or_exit('valve_driver', args)
     node = common.build_or_exit('valve_driver', lambda: ValveDriverNode(
         message_info=common.PASSES_MESSAGE_INFO[common.executor_name_from_env()]))

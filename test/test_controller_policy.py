@@ -212,3 +212,116 @@ def test_construction_is_validated(kwargs, words):
     with pytest.raises(ValueError) as err:
         ControllerPolicy(ArAcController(model), **values)
     assert all(w in str(err.value) for w in words)
+
+
+# -- trajectories (~/joint_trajectory) and the activation delay's re-arm -----------------------
+def _finger(mode='feedforward'):
+    return _policy('index_finger', mode=mode)
+
+
+def _targets(out):
+    assert type(out) is Cycle, out
+    return list(out.result.target)
+
+
+def test_a_trajectory_is_interpolated_every_cycle_and_its_progress_is_reported():
+    from agonist_ros.core.trajectory import Point
+    p = _policy(mode='feedforward')      # one_dof starts at its configured -30 deg
+    out = p.on_trajectory(T0, ['hinge'], [Point(1.0, (-60 * DEG,)), Point(2.0, (0.0,))])
+    assert type(out) is Cycle and _targets(out) == pytest.approx([-30 * DEG])
+    assert p.trajectory_columns == ([1.0], [0.0])
+    assert _targets(p.on_tick(T0 + 0.5)) == pytest.approx([-45 * DEG])   # halfway to point 0
+    assert p.trajectory_columns[1] == pytest.approx([0.25])
+    assert _targets(p.on_tick(T0 + 1.5)) == pytest.approx([-30 * DEG])   # halfway 0 -> 1
+    assert _targets(p.on_tick(T0 + 3.0)) == pytest.approx([0.0])         # holds the last
+    assert p.trajectory_columns == ([0.0], [1.0])
+    assert _report(p, T0 + 3.0)[2]['trajectories'] == 1
+
+
+def test_a_header_stamp_starts_it_later_and_a_new_one_replaces_it_from_where_it_is():
+    from agonist_ros.core.trajectory import Point
+    p = _policy(mode='feedforward')
+    p.on_trajectory(T0, ['hinge'], [Point(1.0, (-90 * DEG,))], stamp=T0 + 1.0)
+    assert _targets(p.on_tick(T0 + 0.5)) == pytest.approx([-30 * DEG])   # not started yet
+    assert p.trajectory_columns[0] == [0.0] and math.isnan(p.trajectory_columns[1][0])
+    assert _targets(p.on_tick(T0 + 1.5)) == pytest.approx([-60 * DEG])
+    p.on_trajectory(T0 + 1.5, ['hinge'], [Point(1.0, (0.0,))])           # replaces it
+    assert _targets(p.on_tick(T0 + 2.0)) == pytest.approx([-30 * DEG])   # from -60 to 0
+    assert p.trajectory_columns[1] == pytest.approx([0.5])
+
+
+def test_a_partial_trajectory_keeps_the_other_joints_and_a_target_cancels_it():
+    from agonist_ros.core.trajectory import Point
+    p = _finger()
+    start = _targets(p.on_tick(T0))
+    p.on_trajectory(T0, ['mp'], [Point(2.0, (-80 * DEG,))])
+    mid = _targets(p.on_tick(T0 + 1.0))
+    assert mid[:2] == pytest.approx(start[:2])
+    assert mid[2] == pytest.approx((start[2] - 80 * DEG) / 2)
+    assert p.trajectory_columns[0] == [0.0, 0.0, 1.0]
+    p.on_target(T0 + 1.0, ['dip'], [-10 * DEG])       # by hand: the trajectory stops here
+    after = _targets(p.on_tick(T0 + 1.5))
+    assert after == pytest.approx([-10 * DEG, start[1], mid[2]])
+    active, progress = p.trajectory_columns
+    assert active == [0.0, 0.0, 0.0] and math.isnan(progress[0])
+    assert progress[2] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize('names, points, reason', [
+    (['elbow'], [(1.0, (0.1,))], "unknown joint names ['elbow']"),
+    (['hinge'], [(1.0, (math.nan,))], 'is not finite'),
+    (['hinge'], [(1.0, (0.1,)), (1.0, (0.2,))], 'must be after points[0]'),
+    (['hinge'], [(2.0, (0.1,)), (1.0, (0.2,))], 'must be after points[0]'),
+    (['hinge'], [], 'has no points'),
+    (['hinge'], [(1.0, (0.1, 0.2))], 'has 2 positions for 1 joints'),
+    ([], [(1.0, ())], 'joint_names is empty'),
+])
+def test_a_refused_trajectory_says_why_is_counted_and_changes_nothing(names, points, reason):
+    from agonist_ros.core.trajectory import Point
+    p = _policy(mode='feedforward')
+    p.on_trajectory(T0, ['hinge'], [Point(1.0, (-60 * DEG,))])
+    before = _targets(p.on_tick(T0 + 0.5))
+    out = p.on_trajectory(T0 + 0.5, names, [Point(t, pos) for t, pos in points])
+    assert type(out) is Refused and out.kind == 'refused_trajectories' and out.log
+    assert reason in out.reason and 'refused ~/joint_trajectory' in out.reason, out.reason
+    assert _targets(p.on_tick(T0 + 1.0)) == pytest.approx([-60 * DEG])   # the old one runs on
+    assert before == pytest.approx([-45 * DEG])
+    assert _report(p, T0 + 1.0)[2]['refused_trajectories'] == 1
+
+
+def _mp_pair(out):
+    """Return (flexor p3f, extensor pe) of the index finger's MP pair."""
+    pressures = _pressures(out)
+    return pressures[2], pressures[3]
+
+
+def test_rearm_delays_makes_the_next_target_start_a_new_motion():
+    """Section 6.2: the MP pair starts 0.5 s after DIP/PIP at the start of a motion."""
+    p = _finger()
+    p.apply({'joint.mp.delay': 0.5})
+    p.on_target(T0, ['dip', 'pip', 'mp'], [0.0, 0.0, 0.0])
+    assert _mp_pair(p.on_tick(T0 + 1.0)) != (0.0, 0.0)       # the first motion's delay ran
+    text = p.rearm_delays(T0 + 2.0)
+    assert 'mp 0.5 s' in text
+    assert _mp_pair(p.on_tick(T0 + 2.5)) != (0.0, 0.0)       # nothing until the next target
+    p.on_target(T0 + 3.0, ['dip', 'pip', 'mp'], [-25 * DEG, -30 * DEG, -40 * DEG])
+    out = p.on_tick(T0 + 3.2)
+    assert _mp_pair(out) == (0.0, 0.0) and list(out.result.active) == [True, True, False]
+    assert _pressures(out)[:2] != [0.0, 0.0]                 # DIP/PIP move at once
+    out = p.on_tick(T0 + 3.5)
+    assert _mp_pair(out) != (0.0, 0.0) and all(out.result.active)
+    p.on_target(T0 + 4.0, ['mp'], [-20 * DEG])               # not re-armed: no new delay
+    assert all(p.on_tick(T0 + 4.1).result.active)
+    assert _report(p, T0 + 4.1)[2]['delay_rearms'] == 1
+
+
+def test_rearm_delays_also_restarts_at_a_trajectory():
+    from agonist_ros.core.trajectory import Point
+    p = _finger()
+    p.apply({'joint.mp.delay': 0.5})
+    p.on_target(T0, ['mp'], [0.0])
+    p.on_tick(T0 + 1.0)
+    p.rearm_delays(T0 + 1.0)
+    p.on_trajectory(T0 + 2.0, ['mp'], [Point(1.0, (-40 * DEG,))])
+    assert list(p.on_tick(T0 + 2.2).result.active) == [True, True, False]
+    assert all(p.on_tick(T0 + 2.6).result.active)

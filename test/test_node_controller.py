@@ -341,3 +341,67 @@ def test_an_integer_for_a_double_is_judged_by_the_range_not_refused_as_a_type(on
         .successful
     (res,) = one_dof.set_params(gains__hinge__p='fast')
     assert not res.successful and 'Wrong parameter type' in res.reason
+
+
+def _trajectory(names, points, stamp=None):
+    from builtin_interfaces.msg import Duration as DurationMsg
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    msg = JointTrajectory(joint_names=list(names))
+    if stamp is not None:
+        msg.header.stamp = stamp
+    for t, positions in points:
+        sec = int(t)
+        msg.points.append(JointTrajectoryPoint(
+            positions=[float(v) for v in positions],
+            time_from_start=DurationMsg(sec=sec, nanosec=int(round((t - sec) * 1e9)))))
+    return msg
+
+
+def _rows(state):
+    from agonist_ros.core.targets import state_rows
+    return state_rows(state.data, [(d.label, d.size) for d in state.layout.dim])
+
+
+def test_a_joint_trajectory_moves_the_target_and_its_progress_is_in_state(one_dof):
+    """`~/joint_trajectory` as joint_trajectory_controller's topic: -30 -> -60 deg in 1 s."""
+    assert one_dof.set_params(mode='feedforward')[0].successful
+    pub = one_dof.peer.create_publisher(_trajectory([], []).__class__,
+                                        '/ar_ac_controller/joint_trajectory', 10)
+    assert one_dof.wait(lambda: pub.get_subscription_count() == 1)
+    pub.publish(_trajectory(['hinge'], [(1.0, [-60 * DEG])]))
+    assert one_dof.wait(lambda: one_dof.states and
+                        _rows(one_dof.states[-1])[0]['trajectory_active'] == 1.0)
+    seen = []
+    assert one_dof.wait(lambda: seen.append(_rows(one_dof.states[-1])[0]) or
+                        seen[-1]['trajectory_progress'] == 1.0, timeout=5.0)
+    row = seen[-1]
+    assert row['target'] == pytest.approx(-60 * DEG) and row['trajectory_active'] == 0.0
+    between = [r['target'] for r in seen if 0.2 < r['trajectory_progress'] < 0.8]
+    assert between and all(-60 * DEG < t < -30 * DEG for t in between), between
+    # -60 deg feedforward at Ac 0.15: Pf = (5/6) 0.15, Pe = (1/6) 0.15
+    assert one_dof.wait(lambda: one_dof.commands[-1] == pytest.approx([0.125, 0.025]))
+    # a refused one: the reason in the log, the count in /diagnostics, the target stays
+    pub.publish(_trajectory(['hinge'], [(1.0, [-0.1]), (0.5, [-0.2])]))
+    one_dof.report(lambda s, v: v['refused_trajectories'] == '1')
+    assert _rows(one_dof.states[-1])[0]['target'] == pytest.approx(-60 * DEG)
+    # a target by hand takes over
+    one_dof.target(hinge=-10 * DEG)
+    assert one_dof.wait(lambda: _rows(one_dof.states[-1])[0]['target'] ==
+                        pytest.approx(-10 * DEG))
+    assert math.isnan(_rows(one_dof.states[-1])[0]['trajectory_progress'])
+
+
+def test_rearm_delays_service_restarts_the_mp_delay_at_the_next_target(finger):
+    """The section 6.2 delay on a controller that has had targets: ~/rearm_delays."""
+    from std_srvs.srv import Trigger
+    assert finger.set_params(joint__mp__delay=0.5)[0].successful
+    assert finger.wait(lambda: finger.commands and finger.commands[-1][3] > 0.0, timeout=3.0)
+    client = finger.peer.create_client(Trigger, '/ar_ac_controller/rearm_delays')
+    response = finger.graph.call(client, Trigger.Request())
+    assert response.success and 'mp 0.5 s' in response.message, response.message
+    n = len(finger.commands)
+    finger.target(dip=-25 * DEG, pip=-30 * DEG, mp=-40 * DEG)
+    assert finger.wait(lambda: any(c[2] == 0.0 and c[3] == 0.0 and c[0] > 0.0
+                                   for c in finger.commands[n:]), timeout=2.0)
+    assert finger.wait(lambda: finger.commands[-1][3] > 0.0, timeout=3.0)   # after 0.5 s
+    finger.report(lambda s, v: v['delay_rearms'] == '1')

@@ -17,7 +17,7 @@ def test_package_xml_declares_runtime_and_test_dependencies():
     assert root.findtext('name') == 'agonist_ros'
     exec_deps = {e.text for e in root.findall('exec_depend')}
     assert {'rclpy', 'sensor_msgs', 'std_msgs', 'diagnostic_msgs', 'std_srvs',
-            'python3-numpy', 'python3-can'} <= exec_deps
+            'trajectory_msgs', 'python3-numpy', 'python3-can'} <= exec_deps
     test_deps = {e.text for e in root.findall('test_depend')}
     assert {'ament_flake8', 'ament_pep257', 'python3-pytest'} <= test_deps
     assert root.find('export/build_type').text == 'ament_python'

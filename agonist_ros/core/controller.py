@@ -15,7 +15,8 @@ One call of :meth:`ArAcController.step` is one control cycle:
    with Ac given on the group's master joint.
 3. Activation delay: a joint's pair (its flexor, and for a master also the shared extensor)
    stays vented until ``delay`` seconds after the first target (the paper delays P3f and Pe of
-   MP by 0.5 s). The clock starts at the first step that has targets; :meth:`reset` restarts it.
+   MP by 0.5 s). The clock starts at the first step that has targets; :meth:`restart_delays`
+   restarts it at a given time (a new motion), :meth:`reset` at the next step.
 4. Saturation into ``[0, p_max]``, flagged per actuator and per joint.
 
 Measurement policy in the feedback modes: a measurement is *stale* when none was given or its
@@ -246,6 +247,18 @@ class ArAcController:
         return self._pid_bank.states
 
     # -- run -----------------------------------------------------------------------------
+    def restart_delays(self, t: float) -> None:
+        """
+        Restart the activation-delay clock at ``t`` (s): the start of a new motion.
+
+        Every joint with a ``delay`` keeps its pair vented until ``delay`` s after ``t``, as
+        after the first target (the paper's MP pair starting 0.5 s after DIP/PIP).
+        """
+        t = float(t)
+        if not math.isfinite(t):
+            raise ControllerError(f't = {t!r} is not finite')
+        self._t0 = t
+
     def reset(self) -> None:
         """Forget time, targets and PID state: the next target restarts the delay clock."""
         self._t0: Optional[float] = None

@@ -5,7 +5,7 @@ ar_ac_controller's node rules, without ROS: ``ControllerPolicy``.
 node does around it, each method taking ``now`` (the node clock, s) and returning what to do:
 
 * :meth:`ControllerPolicy.on_measurement` (``/joint_states``), :meth:`on_target`
-  (``/joint_targets``): check the message (names, lengths, finiteness; the name list of the
+  (``/joint_targets``), :meth:`on_trajectory` (``~/joint_trajectory``): check the message (names, lengths, finiteness; the name list of the
   last valid message is cached with its index, so a message naming the same joints only needs
   its length and finiteness checked), store it, and run a cycle: every valid measurement runs
   one (lowest latency), a target runs one in ``feedforward`` mode. A measurement stamped more
@@ -13,6 +13,16 @@ node does around it, each method taking ``now`` (the node clock, s) and returnin
   both sides (``-future_tolerance <= now - stamp <= stale_timeout``), so a message stamped in
   the future cannot keep a frozen measurement fresh. An unstamped message (stamp 0) counts as
   received at ``now``.
+* Trajectories (``trajectory_msgs/JointTrajectory``, joint_trajectory_controller's topic
+  semantics, :class:`~agonist_ros.core.trajectory.TrajectoryFollower`): an accepted one is
+  sampled at the start of every cycle and writes the targets of the joints it names; a new
+  one replaces the running one from its start; a ``/joint_targets`` message cancels it (the
+  joints stay where it had brought them, the named ones go to their new targets). A refused
+  one (unknown joint, a non-finite value, times not increasing, no points) changes nothing
+  and is counted (``refused_trajectories``) with its reason. :attr:`trajectory_columns` is
+  the progress per joint for ``~/state``.
+* :meth:`rearm_delays`: the next target or trajectory starts a new motion, and the
+  activation delays (``joint.<j>.delay``) run again from it.
 * :meth:`on_tick` (the fallback timer, ``rate_hz``): a cycle if none ran within 0.9 periods,
   so feedforward runs with no sensor; every other cycle asks the node to restart the timer
   (:attr:`Cycle.restart_fallback`), so while measurements come faster than ``rate_hz`` the
@@ -37,6 +47,7 @@ from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tup
 from agonist_ros.core.controller import ArAcController, ControllerConfig, StepResult
 from agonist_ros.core.hand import HandModel
 from agonist_ros.core.node_policy import ERROR, OK, Throttle, WARN
+from agonist_ros.core.trajectory import Point, TrajectoryError, TrajectoryFollower
 
 #: s between repeated log lines of one kind
 WARN_PERIOD = 2.0
@@ -74,8 +85,8 @@ class ControllerPolicy:
     """The node rules of ar_ac_controller (see the module docstring)."""
 
     COUNTS = ('cycles', 'measurements', 'targets', 'refused_measurements', 'refused_targets',
-              'future_stamps', 'stale_cycles', 'saturated_cycles', 'core_errors', 'no_clock',
-              'clock_jumps')
+              'trajectories', 'refused_trajectories', 'delay_rearms', 'future_stamps',
+              'stale_cycles', 'saturated_cycles', 'core_errors', 'no_clock', 'clock_jumps')
 
     def __init__(self, controller: ArAcController, *, rate_hz: float, state_rate_hz: float,
                  future_tolerance: float = 0.05) -> None:
@@ -110,6 +121,12 @@ class ControllerPolicy:
         self._future_seen = 0          # future_stamps at the last report
         self._last_ahead = math.nan    # s, how far ahead the last refused stamp was
         self._no_clock_seen = 0
+        self._follower = TrajectoryFollower(model.joints)
+        #: per joint: 1.0 while a trajectory drives it towards its last point, else 0.0
+        self._traj_active = [0.0] * n
+        #: per joint: elapsed / duration of the latest trajectory naming it, NaN if none
+        self._traj_progress = [math.nan] * n
+        self._rearm = False
 
     # -- read-only views ---------------------------------------------------------------------
     @property
@@ -161,12 +178,58 @@ class ControllerPolicy:
         if type(parsed) is Refused:
             return parsed
         index, values = parsed
+        if self._follower.pending:          # a target by hand takes over from a trajectory
+            self._follower.cancel()
+            self._traj_active = [0.0] * len(self._targets)
+        _put(self._traj_progress, index, [math.nan] * len(values))
         _put(self._targets, index, values)
-        self._have_target = True
+        self._new_motion(now)
         self.counts['targets'] += 1
         if self._ctl.config.mode == 'feedforward':
             return self._cycle(now, None, False)
         return None
+
+    def on_trajectory(self, now: float, names: Sequence[str], points: Sequence[Point],
+                      stamp: Optional[float] = None) -> Union[Cycle, Refused, None]:
+        """
+        Take one ``~/joint_trajectory`` message; run a cycle in feedforward mode (else None).
+
+        ``points``: :class:`~agonist_ros.core.trajectory.Point` (``t`` = time_from_start, s);
+        ``stamp``: ``header.stamp`` in s of the node clock, 0 or None = start at ``now``.
+        """
+        try:
+            self._follower.set_trajectory(now, names, points, stamp)
+        except (TrajectoryError, TypeError, ValueError) as exc:
+            self.counts['refused_trajectories'] += 1
+            n = self.counts['refused_trajectories']
+            return Refused('refused_trajectories', f'refused ~/joint_trajectory: {exc} ({n} '
+                           'refused so far; the running trajectory and the targets stay)',
+                           self._throttle.due('refused_trajectories', now))
+        self._new_motion(now)
+        self.counts['trajectories'] += 1
+        if self._ctl.config.mode == 'feedforward':
+            return self._cycle(now, None, False)
+        return None
+
+    def rearm_delays(self, now: float) -> str:
+        """Make the next target or trajectory restart the activation delays; say which."""
+        self._rearm = True
+        delayed = [f'{s.name} {s.delay:g} s' for s in self.model.specs if s.delay > 0.0]
+        return ('the activation delays run again from the next target or trajectory: '
+                + (', '.join(delayed) if delayed else 'no joint has a delay (joint.<j>.delay '
+                   '= 0 everywhere)'))
+
+    def _new_motion(self, now: float) -> None:
+        self._have_target = True
+        if self._rearm:
+            self._rearm = False
+            self._ctl.restart_delays(now)
+            self.counts['delay_rearms'] += 1
+
+    @property
+    def trajectory_columns(self) -> Tuple[List[float], List[float]]:
+        """Return (active, progress) per joint as of the last cycle (``~/state`` columns)."""
+        return self._traj_active, self._traj_progress
 
     def on_tick(self, now: float) -> Union[Cycle, Refused, None]:
         """Run the fallback timer's cycle if none ran within the last 0.9 periods (else None)."""
@@ -194,6 +257,8 @@ class ControllerPolicy:
         warning = ''
         if now < self._last_cycle:
             warning = self._clock_went_back(now)
+        if self._follower.pending:
+            self._sample_trajectory(now)
         measured = stamp = None
         if self._measured_complete:
             measured = list(self._measured)
@@ -220,6 +285,20 @@ class ControllerPolicy:
             self._last_state = now
         return Cycle(r, not from_timer, state_due, warning)
 
+    def _sample_trajectory(self, now: float) -> None:
+        """Write the running trajectory's targets at ``now`` and its progress per joint."""
+        self._targets, _ = self._follower.sample(now, self._targets)
+        index, elapsed, duration = self._follower.running(now)
+        if not index:
+            return
+        done = elapsed >= duration
+        fraction = 1.0 if duration <= 0.0 or done else max(0.0, elapsed / duration)
+        active, progress = [0.0] * len(self._targets), self._traj_progress
+        self._traj_active = active
+        for k in index:
+            active[k] = 0.0 if done else 1.0
+            progress[k] = fraction
+
     def _no_clock(self, now: float) -> Refused:
         self.counts['no_clock'] += 1
         return Refused('no_clock', NO_CLOCK, self._throttle.due('no_clock', now))
@@ -228,10 +307,13 @@ class ControllerPolicy:
         self.counts['clock_jumps'] += 1
         back = self._last_cycle - now
         self._ctl.reset()
+        self._follower.cancel()                  # its start lies on the old time line
+        self._traj_active = [0.0] * len(self._targets)
         self._stamps = [-math.inf] * len(self._stamps)
         self._last_state = -math.inf
         return (f'the node clock went back {back:.3f} s (to {now:.3f} s; use_sim_time: a '
-                'restarted /clock source?): PIDs and activation delays restart')
+                'restarted /clock source?): PIDs and activation delays restart, a running '
+                'trajectory is dropped')
 
     # -- input checks ------------------------------------------------------------------------
     def _parse(self, kind: str, names: Sequence[str], positions: Sequence[float],

@@ -2,8 +2,10 @@
 Time-varying targets: a JointTrajectory follower for the controller cycle (pure: no rclpy).
 
 The semantics are those of joint_trajectory_controller's topic interface, so a lab's
-trajectory tools work unchanged once the controller subscribes (``trajectory_msgs/
-JointTrajectory``; the node side is not wired yet):
+trajectory tools work unchanged: ar_ac_controller subscribes ``~/joint_trajectory``
+(``trajectory_msgs/JointTrajectory``) and its policy
+(:class:`~agonist_ros.core.controller_policy.ControllerPolicy`) samples the follower once per
+control cycle:
 
 * a trajectory names a subset of the joints (partial joint sets): the others keep their
   targets;
@@ -123,6 +125,11 @@ class TrajectoryFollower:
         """Drop every trajectory (the targets stay where they are)."""
         self._queue = []
 
+    @property
+    def pending(self) -> bool:
+        """Return True while a trajectory is accepted (running, waiting or holding its end)."""
+        return bool(self._queue)
+
     def sample(self, now: float, targets: Sequence[float]) -> Tuple[List[float], Progress]:
         """
         Return the targets of every joint at ``now`` and the progress of the running one.
@@ -175,6 +182,17 @@ class TrajectoryFollower:
         return [h00 * a + h10 * h * va + h01 * b + h11 * h * vb
                 for a, b, va, vb in zip(p0.positions, p1.positions, p0.velocities,
                                         p1.velocities)]
+
+    def running(self, now: float) -> Tuple[Tuple[int, ...], float, float]:
+        """
+        Return (joint indices, elapsed, duration) of the trajectory in force at ``now``.
+
+        Call after :meth:`sample` at ``now``; ``((), nan, nan)`` when none has started.
+        """
+        if not self._queue or self._queue[0].start > now:
+            return (), math.nan, math.nan
+        run = self._queue[0]
+        return run.index, now - run.start, run.points[-1].t
 
     def progress_fields(self, progress: Progress) -> Dict[str, float]:
         """Return the progress as the numbers a ``~/state`` row could carry."""

@@ -8,8 +8,13 @@ when, the report). The node declares the parameters with descriptors (README, pa
 validates every set against the cores (refusing with their reason, all or nothing), converts
 messages to policy calls and publishes what the policy returns.
 
-Topics: subscribes ``/joint_states`` (best effort) and ``/joint_targets``; publishes
+Topics: subscribes ``/joint_states`` (best effort), ``/joint_targets`` and
+``~/joint_trajectory`` (``trajectory_msgs/JointTrajectory``, joint_trajectory_controller's
+topic semantics: time_from_start, partial joint sets, a new trajectory replacing the running
+one, header stamp 0 = start on receipt; interpolated each cycle by the policy); publishes
 ``/pressure_commands``, ``~/state`` (see :data:`STATE_FIELDS`) and ``/diagnostics``.
+Service ``~/rearm_delays`` (std_srvs/Trigger): the next target or trajectory starts a new
+motion, from which the activation delays (``joint.<j>.delay``) run again.
 A control cycle runs on every valid measurement (lowest latency) and, as a fallback, from a
 timer at ``rate_hz`` whenever no measurement-driven cycle ran within the last period, so
 feedforward also runs with no sensor at all. Every cycle that is not the timer's restarts
@@ -41,6 +46,7 @@ from agonist_ros.core.hand import HandModel
 from agonist_ros.core.node_policy import check_names
 from agonist_ros.core.pid import ANTIWINDUP_MODES
 from agonist_ros.core.ratings import RATED_PRESSURE
+from agonist_ros.core.trajectory import Point
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
@@ -51,12 +57,18 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
 
 #: Columns of ``~/state`` (std_msgs/Float64MultiArray, row-major, one row per joint in the
 #: order of the ``joints`` parameter; dim[0].label = 'joints', dim[1].label = the fields
 #: joined by ','). Flags are 0.0/1.0; measured/error are NaN when no measurement was used.
+#: ``trajectory_active``: a trajectory drives the joint towards its last point;
+#: ``trajectory_progress``: elapsed / duration of the latest trajectory naming the joint
+#: (1 = at its last point), NaN when none has since the joint's last ``/joint_targets``.
+#: Readers find the columns by label (new ones are appended at the end).
 STATE_FIELDS = ('target', 'measured', 'error', 'u', 'ar', 'ac', 'saturated', 'target_clamped',
-                'active')
+                'active', 'trajectory_active', 'trajectory_progress')
 
 ANGLE_LIMIT = 2.0 * math.pi
 #: diagnostics level (core int) -> DiagnosticStatus level
@@ -98,6 +110,9 @@ class ArAcControllerNode(Node):
                                  common.SENSOR_QOS, event_callbacks=sub())
         self.create_subscription(JointState, '/joint_targets', self._on_target,
                                  common.COMMAND_QOS, event_callbacks=sub())
+        self.create_subscription(JointTrajectory, '~/joint_trajectory', self._on_trajectory,
+                                 common.COMMAND_QOS, event_callbacks=sub())
+        self.create_service(Trigger, '~/rearm_delays', self._on_rearm_delays)
         self._fallback_timer = self.create_timer(self._policy.period, self._on_timer)
         # The report runs on the steady clock: it also comes while no /clock is received.
         self.create_timer(1.0, self._publish_diagnostics, clock=Clock(clock_type=STEADY))
@@ -229,6 +244,22 @@ class ArAcControllerNode(Node):
         with self._lock:
             self._act(self._policy.on_target(self._now(), msg.name, msg.position))
 
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        stamp = msg.header.stamp
+        points = [Point(p.time_from_start.sec + p.time_from_start.nanosec * 1e-9,
+                        tuple(p.positions), tuple(p.velocities) if len(p.velocities) else None)
+                  for p in msg.points]
+        with self._lock:
+            self._act(self._policy.on_trajectory(self._now(), msg.joint_names, points,
+                                                 stamp.sec + stamp.nanosec * 1e-9))
+
+    def _on_rearm_delays(self, request: Trigger.Request, response: Trigger.Response):
+        with self._lock:
+            response.message = self._policy.rearm_delays(self._now())
+        response.success = True
+        self.get_logger().info(f'~/rearm_delays: {response.message}')
+        return response
+
     def _on_measurement(self, msg: JointState) -> None:
         stamp = msg.header.stamp
         with self._lock:
@@ -262,8 +293,10 @@ class ArAcControllerNode(Node):
 
     def _publish_state(self, r) -> None:
         rows = self._state_rows
+        active, progress = self._policy.trajectory_columns
         for k, column in enumerate((r.target, r.measured, r.error, r.u, r.ar, r.ac,
-                                    r.joint_saturated, r.target_clamped, r.active)):
+                                    r.joint_saturated, r.target_clamped, r.active,
+                                    active, progress)):
             rows[:, k] = column
         msg = Float64MultiArray()
         msg.layout.dim = self._state_dim

@@ -24,9 +24,25 @@ def _run(colcon_install, env, tmp_path, *args, timeout=240):
     return proc.stdout, trial
 
 
-def test_finger_posture_live(colcon_install, installed_env, tmp_path):
-    out, trial = _run(colcon_install, installed_env, tmp_path, '--launch-sim', 'index_finger',
-                      '--protocol', 'finger_posture', '--rest', '1', '--hold', '4')
+def test_finger_posture_live_on_a_running_graph(colcon_install, installed_env, tmp_path):
+    """
+    Section 6.2 on a graph that has run its configured targets already (not --launch-sim).
+
+    The run with the MP delay re-arms it through the controller's ~/rearm_delays.
+    """
+    graph = subprocess.Popen([str(colcon_install / 'lib/agonist_ros/bringup'), '--config',
+                              'index_finger', '--sim'], env=installed_env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        out, trial = _run(colcon_install, installed_env, tmp_path, '--protocol',
+                          'finger_posture', '--rest', '1', '--hold', '4')
+    finally:
+        graph.send_signal(subprocess.signal.SIGINT)
+        try:
+            graph.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            graph.kill()
+            graph.wait()
     runs = trial_report.runs_from_bag(trial / 'bag')
     assert [(r.mode, r.note, r.joint) for r in runs[::3]] == [
         ('feedforward', 'MP delay 0.5 s', 'dip'), ('feedforward', 'no MP delay', 'dip'),
@@ -46,7 +62,6 @@ def test_finger_posture_live(colcon_install, installed_env, tmp_path):
     assert 'finger_posture' in (trial / 'report.md').read_text()
     topics = read_bag(trial / 'bag', ['/diagnostics', '/parameter_events'])
     assert topics.get('/diagnostics') and topics.get('/parameter_events')
-    assert 'joint.dip.target' not in (trial / 'config.yaml').read_text()
 
 
 def test_sinusoid_and_ramp_tracking_live(colcon_install, installed_env, tmp_path):

@@ -19,10 +19,10 @@ Protocols (``--protocol``):
 * ``finger_posture`` (section 6.2): DIP/PIP/MP (the controller's first three joints, Ac on
   the third) step from full extension to a posture (default DIP -25, PIP -30, MP -40 deg;
   ``--posture NAME`` of the config), feedforward with the MP delay, feedforward without it,
-  then feedback; per-joint metrics, a plot of all three joints. The controller's activation
-  delay runs once, from its first target, so the run with the delay needs a controller
-  that has had no target yet (``--launch-sim`` starts one); otherwise it is skipped, and
-  the report says why.
+  then feedback; per-joint metrics, a plot of all three joints. Before the posture step of
+  the run with the delay it calls the controller's ``~/rearm_delays``, so the MP pair starts
+  ``--mp-delay`` s after DIP/PIP at the start of that motion, on any running controller
+  (hardware or sim; no fresh controller needed).
 
 ``--launch-sim CONFIG`` first starts the simulated graph (``bringup --config CONFIG --sim``)
 as a child process, from a copy of the config without initial targets (saved as
@@ -61,6 +61,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
 import yaml
 
 _TYPES = {'sensor_msgs/msg/JointState': JointState,
@@ -90,6 +91,7 @@ class TrialRunner(Node):
                                      lambda raw, topic=topic: self._on_raw(topic, raw),
                                      qos, raw=True)
         self.targets = TargetClient(self)
+        self._rearm = self.create_client(Trigger, f'/{self.targets.controller}/rearm_delays')
 
     def _on_raw(self, topic: str, raw: bytes) -> None:
         now = self.get_clock().now().nanoseconds
@@ -130,6 +132,16 @@ class TrialRunner(Node):
                          f'set {values}').result
         if not res.successful:
             raise TrialError(f'controller refused {values}: {res.reason}')
+
+    def rearm_delays(self) -> str:
+        """Make the controller's next target start a new motion (its delays run again)."""
+        if not self._rearm.wait_for_service(timeout_sec=3.0):
+            raise TrialError('the controller offers no ~/rearm_delays service (an older '
+                             'ar_ac_controller?): the MP delay cannot run again')
+        response = self._wait(self._rearm.call_async(Trigger.Request()), 3.0, 'rearm_delays')
+        if not response.success:
+            raise TrialError(f'~/rearm_delays refused: {response.message}')
+        return response.message
 
     def hold(self, **angles: float) -> None:
         """Set targets (rad) and wait until ``~/state`` shows them (resending meanwhile)."""
@@ -318,12 +330,6 @@ def run_finger_posture(runner: TrialRunner, opts, log=print) -> List[trial_repor
     conditions += [(m, 0.0, '') for m in opts.modes if m != 'feedforward']
     runs: List[trial_report.Run] = []
     for k, (mode, mp_delay, note) in enumerate(conditions, 1):
-        if mp_delay > 0.0 and not runner.targets.waiting():
-            log(f'[{k}/{len(conditions)}] {mode} ({note}): skipped: the controller has had a '
-                'target already, and its activation delay runs once, from its first target; '
-                'start the graph without joint.*.target (--launch-sim does)')
-            runner.skipped.append(f'{mode} ({note}): the controller had a target already')
-            continue
         runner.set_params(mode=mode, **{f'joint.{mp}.delay': float(mp_delay)})
         if not runner.targets.waiting():
             runner.hold(**open_)
@@ -333,6 +339,8 @@ def run_finger_posture(runner: TrialRunner, opts, log=print) -> List[trial_repor
         log(f'[{k}/{len(conditions)}] {mode} ({note or "PID"}): posture '
             + ', '.join(f'{j} {math.degrees(v):.0f}' for j, v in goal.items())
             + f' deg, recording {opts.hold:g} s ...', end='', flush=True)
+        if mp_delay > 0.0:
+            runner.rearm_delays()     # the posture step is a new motion: MP starts late
         t0 = runner.now()
         runner.hold(**goal)
         _sleep(opts.hold)
@@ -400,6 +408,7 @@ EPILOG = """Examples:
   trial_runner --launch-sim one_dof --protocol sinusoid --frequency 0.5 --cycles 4
   trial_runner --launch-sim one_dof --protocol ramp --targets -60 --ramp-time 3
   trial_runner --launch-sim index_finger --protocol finger_posture
+  trial_runner --protocol finger_posture     # a running index_finger graph (lab or sim)
   trial_runner --protocol step_response --joint hinge --modes feedback   # running graph"""
 
 
@@ -452,7 +461,6 @@ class Session:
         common.init(args)
         self.bag = None if opts.no_bag else BagWriter(self.out / 'bag')
         self.runner = TrialRunner(bag=self.bag, truth=opts.truth)
-        self.runner.skipped = []
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.runner)
         self._spinning = threading.Event()
@@ -493,12 +501,11 @@ class Session:
         else:
             png = trial_report.plot(runs, self.out / f'{opts.protocol}.png',
                                     f'{opts.protocol} of {opts.joint} (live graph)')
-        skipped = ''.join(f'\n* skipped: {s}' for s in self.runner.skipped)
         (self.out / 'report.md').write_text(
             f'# {opts.protocol}, joint(s) {", ".join(dict.fromkeys(r.joint for r in runs))}'
-            f'\n\n{report}\n{skipped}\n\n![]({png.name})\n')
+            f'\n\n{report}\n\n![]({png.name})\n')
         print()
-        print(report + skipped)
+        print(report)
         print(f'\nsaved {png}' + ('' if self.bag is None else f' and the bag {self.out / "bag"}'))
 
     def close(self, status: int) -> None:

@@ -662,3 +662,48 @@ def test_process_exit_vents(context, tmp_path):
             proc.wait()
         graph.close()
         recorder.close()
+
+
+# -- live parameters ---------------------------------------------------------------------------
+def _param_client(r):
+    from rclpy.parameter_client import AsyncParameterClient
+    client = AsyncParameterClient(r.graph.helper, 'valve_driver')
+    assert client.wait_for_services(timeout_sec=5.0)
+    return client
+
+
+def _done(future, timeout=3.0):
+    assert wait_until(future.done, timeout), 'parameter service call timed out'
+    return future.result()
+
+
+def test_live_parameters_are_set_validated_and_act(rig):
+    """safe_pressure, feedback_timeout live; the wiring read-only; refusals say why."""
+    r = rig(**{'command_timeout': 5.0})
+    client = _param_client(r)
+    (res,) = _done(client.set_parameters([Parameter('safe_pressure', value=0.02)])).results
+    assert res.successful, res.reason
+    (res,) = _done(client.set_parameters([Parameter('feedback_timeout', value=1)])).results
+    assert res.successful, res.reason            # an integer for a double, too
+    assert r.diag_where(lambda s: values_of(s).get('feedback_timeout') == '1')
+    r.send([0.1] * N)
+    assert r.wait_for([0.1] * N)
+    response = r.graph.call(r.stop, Trigger.Request())
+    assert response.success and '0.02 MPa' in response.message, response.message
+    assert r.wait_for([0.02] * N)                # the vent of a stop is the new safe pressure
+    assert wait_until(lambda: r.applied and r.applied[-1] == pytest.approx([0.02] * N))
+    for name, value, reason in (('safe_pressure', 0.5, 'out of range'),
+                                ('p_max', 0.1, 'read-only'),
+                                ('can.channel', 'other', 'read-only'),
+                                ('layout.protocol', 'canopen', 'read-only')):
+        (res,) = _done(client.set_parameters([Parameter(name, value=value)])).results
+        assert not res.successful and reason in res.reason, (name, res.reason)
+    values = _done(client.get_parameters(['safe_pressure', 'p_max'])).values
+    assert [v.double_value for v in values] == [0.02, 0.2]
+    names = ['command_timeout', 'feedback_timeout', 'feedback_tolerance', 'safe_pressure',
+             'rate_hz', 'p_max', 'actuators', 'can.channel', 'can.interface', 'layout.protocol',
+             'stop_latch_file']
+    described = _done(client.describe_parameters(names)).descriptors
+    assert {d.name: d.read_only for d in described} == {
+        **dict.fromkeys(names[:5], False), **dict.fromkeys(names[5:], True)}
+    r.graph.call(r.reset, Trigger.Request())

@@ -388,3 +388,55 @@ def test_a_configuration_error_names_the_parameter_value_and_rule(kwargs, words)
 def test_config_is_immutable():
     with pytest.raises(dataclasses.FrozenInstanceError):
         config().p_max = 0.1
+
+
+# -- live settings (reconfigure) --------------------------------------------------------------
+def test_a_longer_command_timeout_set_live_acts_on_the_running_watchdog():
+    d = Driver()
+    d.activate(0.0)
+    d.command(0.0, [0.1, 0.1, 0.1])
+    lines = d.core.reconfigure(0.05, {'command_timeout': 0.3})
+    assert lines == ['command_timeout: 0.1 -> 0.3 s']
+    assert (INFO, 'live: command_timeout: 0.1 -> 0.3 s') in d.events()
+    d.tick(0.2)                                  # 0.2 s without a command: < 0.3 s
+    assert d.core.gate.state is GateState.ACTIVE and d.sent[-1][1] == (0.1, 0.1, 0.1)
+    d.tick(0.31)
+    assert d.core.gate.state is GateState.WATCHDOG and d.sent[-1][1] == (0.0, 0.0, 0.0)
+
+
+def test_a_safe_pressure_set_live_is_what_a_latched_stop_holds():
+    d = Driver()
+    d.activate(0.0)
+    d.command(0.0, [0.1, 0.1, 0.1])
+    d.send(0.01, d.core.stop(0.01, 'test'))
+    d.core.reconfigure(0.02, {'safe_pressure': 0.02})
+    d.tick(0.03)
+    assert d.sent[-1][1] == (0.02, 0.02, 0.02) and d.core.safe_values == (0.02, 0.02, 0.02)
+    assert d.core.deactivate(0.04) == (0.02, 0.02, 0.02)
+
+
+def test_rate_hz_set_live_replans_the_schedule():
+    d = Driver()
+    d.activate(0.0)
+    d.tick(0.0)
+    d.core.reconfigure(0.002, {'rate_hz': 200.0})
+    assert d.core.period == pytest.approx(0.005) and d.core.timer_period == pytest.approx(0.005)
+    assert d.core.tick_due(0.005) and not d.core.tick_due(0.003)
+    d.command(0.006, [0.1, 0.1, 0.1])
+    assert d.core.timer_period == pytest.approx(SLACK * 0.005)
+
+
+@pytest.mark.parametrize('changes, reason', [
+    ({'safe_pressure': 0.3}, "parameter 'safe_pressure' = 0.3 is outside [0.0, 0.2]"),
+    ({'command_timeout': 0.0}, "parameter 'command_timeout' = 0.0 is outside (0.0, inf]"),
+    ({'rate_hz': math.nan}, "parameter 'rate_hz' = nan must be a finite number"),
+    ({'p_max': 0.1}, "['p_max'] cannot change while the driver runs"),
+    ({'feedback_timeout': 'long'}, "parameter 'feedback_timeout' = 'long' must be a number"),
+])
+def test_a_live_change_the_rules_refuse_names_the_value_and_changes_nothing(changes, reason):
+    d = Driver()
+    before = d.core.config
+    with pytest.raises(ValueError) as err:
+        d.core.reconfigure(0.0, changes)
+    assert reason in str(err.value), str(err.value)
+    assert d.core.config == before and d.core.gate.command_timeout == TIMEOUT

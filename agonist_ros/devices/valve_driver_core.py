@@ -37,7 +37,7 @@ The rules (docs/architecture.md, "Valve driver"):
   at most every :data:`WARN_PERIOD` seconds (the suppressed ones are counted in the next).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import json
 import math
 import os
@@ -63,6 +63,10 @@ ACTUATORS_LABEL = 'actuators'
 NOTHING: Tuple[float, ...] = ()
 
 INFO, WARN, ERROR = 'info', 'warn', 'error'
+#: The settings :meth:`ValveDriverCore.reconfigure` changes while the driver runs (live
+#: parameters); the others (actuators, p_max, the layout, the bus) change the wiring.
+LIVE = ('command_timeout', 'feedback_timeout', 'feedback_tolerance', 'safe_pressure',
+        'rate_hz')
 _LEVELS = {'ok': 0, WARN: 1, ERROR: 2}
 
 
@@ -284,6 +288,53 @@ class ValveDriverCore:
     def safe_values(self) -> Tuple[float, ...]:
         """Return the safe pressure on every channel."""
         return self._safe
+
+    # -- live settings -----------------------------------------------------------------------
+    def check(self, changes: Mapping[str, Any]) -> DriverConfig:
+        """
+        Return the configuration with ``changes`` (names of :data:`LIVE`) applied.
+
+        Raises ValueError naming the parameter, the value and the rule; names that are not
+        live are refused too (they change the wiring: restart the driver).
+        """
+        wiring = sorted(set(changes) - set(LIVE))
+        if wiring:
+            raise ValueError(f'{wiring} cannot change while the driver runs (live: '
+                             f'{", ".join(LIVE)})')
+        values = {}
+        for name, value in changes.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"parameter '{name}' = {value!r} must be a number")
+            values[name] = float(value)
+        return replace(self.config, **values)
+
+    def reconfigure(self, now: float, changes: Mapping[str, Any]) -> List[str]:
+        """
+        Apply ``changes`` (validated by :meth:`check`) at once; return ``name: old -> new``.
+
+        ``safe_pressure`` and ``command_timeout`` go to the gate together (a latched state
+        takes the new safe pressure from the next output on); ``rate_hz`` re-plans the
+        periodic work: the next is due one new period after the last (at once if that has
+        passed), never later than it was planned; feedback rules apply from the next report.
+        """
+        new = self.check(changes)
+        old = self.config
+        self.gate.set_limits(new.safe_pressure, new.command_timeout)
+        self.config = new
+        self._safe = tuple([new.safe_pressure + 0.0] * len(new.actuators))
+        if new.rate_hz != old.rate_hz:
+            slack = self.timer_period > self.period * 1.01
+            last = self._next_periodic - self.period       # the last periodic work
+            self.period = 1.0 / new.rate_hz
+            self.timer_period = SLACK * self.period if slack else self.period
+            self._next_periodic = min(self._next_periodic, max(last + self.period, now))
+        units = {'command_timeout': 's', 'feedback_timeout': 's', 'feedback_tolerance': 'MPa',
+                 'safe_pressure': 'MPa', 'rate_hz': 'Hz'}
+        lines = [f'{name}: {getattr(old, name):g} -> {getattr(new, name):g} {units[name]}'
+                 for name in LIVE if getattr(old, name) != getattr(new, name)]
+        for line in lines:
+            self._log(INFO, f'live: {line}')
+        return lines
 
     # -- lifecycle ---------------------------------------------------------------------------
     def activate(self, now: float) -> Tuple[float, ...]:

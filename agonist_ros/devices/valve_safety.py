@@ -132,6 +132,29 @@ class SafetyGate:
         self._trips = 0
         self._stops = 0
 
+    def set_limits(self, safe_pressure: float, command_timeout: float) -> None:
+        """
+        Change the safe pressure and the watchdog timeout at once (validated as at start).
+
+        A latched state (watchdog, stop, waiting) applies the new safe pressure from the next
+        output on; the watchdog judges the time since the last valid command by the new
+        timeout from the next call on. Raises ValueError (nothing changed) on a bad value.
+        """
+        safe_pressure = _finite_number('safe_pressure', safe_pressure)
+        if not 0.0 <= safe_pressure <= self.p_max:
+            raise ValueError(f'safe_pressure = {safe_pressure} MPa is outside [0, {self.p_max}] '
+                             'MPa (0 <= safe_pressure <= p_max)')
+        command_timeout = _finite_number('command_timeout', command_timeout)
+        if command_timeout <= 0.0:
+            raise ValueError(f'command_timeout must be > 0 s, got {command_timeout}')
+        with self._lock:
+            latched_safe = self._command is self._safe
+            self.safe_pressure = safe_pressure
+            self.command_timeout = command_timeout
+            self._safe = (safe_pressure,) * self.n_channels
+            if latched_safe:
+                self._command = self._safe
+
     # -- inputs ------------------------------------------------------------------------------
     def submit(self, now: float, values: Sequence[float],
                age: Optional[float] = None) -> Verdict:

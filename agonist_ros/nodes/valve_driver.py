@@ -42,10 +42,11 @@ from agonist_ros.devices import can_params
 from agonist_ros.devices.can_bus import (
     BusHealth, DeviceConfigError, ValveBus, ValveBusError, ValveOutput)
 from agonist_ros.devices.valve_driver_core import (
-    default_latch_path, DriverConfig, ERROR, LatchFile, ValveDriverCore, WARN)
+    default_latch_path, DriverConfig, ERROR, LatchFile, LIVE, ValveDriverCore, WARN)
 from agonist_ros.nodes import common
 from agonist_ros.nodes.canopen_params import canopen_layout, declare_protocol
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -93,6 +94,8 @@ class ValveDriverNode(Node):
         self._autostarting = False
         self.create_service(Trigger, '~/stop', self._on_stop)
         self.create_service(Trigger, '~/reset', self._on_reset)
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         if self._params['autostart']:
             self._autostarting = True
             result = self.trigger_configure()
@@ -122,12 +125,13 @@ class ValveDriverNode(Node):
                        "range) and layout.full_scale_mpa (the encoder's range, checked at "
                        'configure)', 0.0, RATED_PRESSURE, read_only=True)
         p['safe_pressure'] = d(self, 'safe_pressure', 0.0, 'Pressure of the safe state '
-                               '(watchdog, stop, deactivate, exit, a lost bus), MPa; 0 = vent',
-                               0.0, p['p_max'], read_only=True)
+                               '(watchdog, stop, deactivate, exit, a lost bus), MPa; 0 = vent. '
+                               'Live: a latched state takes it at once', 0.0, p['p_max'])
         p['command_timeout'] = d(self, 'command_timeout', 0.1, 'No valid command for this '
-                                 'long -> safe pressure, s', 0.001, 10.0, read_only=True)
+                                 'long -> safe pressure, s. Live', 0.001, 10.0)
         p['rate_hz'] = d(self, 'rate_hz', 100.0, 'Resend / watchdog / /pressure_states '
-                         'rate, Hz', 1.0, 1000.0, read_only=True)
+                         'rate, Hz. Live: the schedule is re-planned from the change', 1.0,
+                         1000.0)
         self._protocol = declare_protocol(self)
         p['reject_stale_commands'] = d(
             self, 'reject_stale_commands', True, 'Refuse a command published command_timeout '
@@ -138,15 +142,46 @@ class ValveDriverNode(Node):
         p['feedback_timeout'] = d(
             self, 'feedback_timeout', 0.2, 'Regulator feedback older than this is not a '
             'measurement: NaN on /pressure_states; while commanding WARN, and ERROR after 5 '
-            'times this, s', 0.001, 10.0, read_only=True)
+            'times this, s. Live', 0.001, 10.0)
         p['feedback_tolerance'] = d(
             self, 'feedback_tolerance', 0.01, 'Feedback above p_max + this is counted and '
-            'reported (WARN), MPa', 0.0, RATED_PRESSURE, read_only=True)
+            'reported (WARN), MPa. Live', 0.0, RATED_PRESSURE)
         p['stop_latch_file'] = d(
             self, 'stop_latch_file', '', 'File that keeps a ~/stop latch across a crash or a '
             'restart (exists while latched); empty = $ROS_HOME/agonist_ros/<node>.stop_latch '
             '(ROS_HOME defaults to ~/.ros)', read_only=True)
         return p
+
+    def _live_changes(self, parameters) -> dict:
+        return {p.name: p.value for p in parameters if p.name in LIVE}
+
+    def _validate_parameters(self, parameters) -> SetParametersResult:
+        """Check a set of live parameters against the core (names it does not own pass)."""
+        changes = self._live_changes(parameters)
+        if changes and self._core is not None:
+            try:
+                self._core.check(changes)
+            except ValueError as exc:
+                self.get_logger().warning(f'refused parameter set: {exc}')
+                return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters) -> None:
+        """Apply an accepted set: to the core at once, and to the next configure."""
+        changes = self._live_changes(parameters)
+        if not changes:
+            return
+        self._params.update(changes)
+        core, output = self._core, self._output
+        if core is None:
+            self.get_logger().info('set ' + ', '.join(f'{k} = {v}' for k, v in changes.items())
+                                   + ' (takes effect at configure)')
+            return
+        core.reconfigure(self._now(), changes)
+        if hasattr(output, 'feedback_limit'):
+            output.feedback_limit = core.config.feedback_limit
+        self._log_events()
+        self._arm(reset=False)
 
     def _configuration(self) -> Tuple[DriverConfig, dict]:
         """Return the core's settings and the bus's arguments; ValueError names the problem."""

@@ -355,3 +355,51 @@ def test_shipped_configs_load_into_both_nodes(context, config):
     finally:
         bridge.destroy_node()
         driver.destroy_node()
+
+
+# -- live parameters ---------------------------------------------------------------------------
+def test_the_calibration_jump_guard_and_stale_timeout_are_live(rig):
+    """`ros2 param set /sensor_bridge map.dip.offset ...` recalibrates the next sample."""
+    from rclpy.parameter_client import AsyncParameterClient
+    r = rig(**MAPPING)
+    client = AsyncParameterClient(r.graph.helper, 'sensor_bridge')
+    assert client.wait_for_services(timeout_sec=5.0)
+
+    def set_(**values):
+        future = client.set_parameters([Parameter(k.replace('__', '.'), value=v)
+                                        for k, v in values.items()])
+        assert wait_until(future.done, 3.0)
+        return future.result().results
+
+    def published(values):
+        n = len(r.states)
+        r.glove.send_angles(values)
+        assert wait_until(lambda: len(r.states) > n, 1.0), 'sample not published'
+        return list(r.states[-1][0].position)
+
+    values = [0.1, -0.2, -0.3, 0.4]
+    assert published(values) == pytest.approx(_expected(values), abs=1e-6)
+    # the jump guard: a step of 1 rad is refused at 0.5 rad, published at 2 rad
+    jump = [1.1, -0.2, -0.3, 0.4]
+    n = len(r.states)
+    r.glove.send_angles(jump)
+    r.report(lambda v: v['jump_rejected'] == '1')
+    assert len(r.states) == n
+    assert set_(jump_guard__max_step=2.0)[0].successful
+    assert published(jump)[1] == pytest.approx(1.1, abs=1e-6)
+    # the calibration: the next sample is mapped with the new offset and sign
+    assert all(res.successful for res in set_(map__dip__offset=0.3, map__mp__sign=-1))
+    assert published(jump) == pytest.approx(
+        [-1.0 * 2.0 * jump[2] + 0.3, jump[0], -jump[3] - 0.05], abs=1e-6)
+    (res,) = set_(map__dip__sign=0.5)            # in the descriptor range, not +-1
+    assert not res.successful and "parameter 'map.dip.sign' = 0.5" in res.reason, res.reason
+    (res,) = set_(map__dip__channel=1)
+    assert not res.successful and 'read-only' in res.reason
+    (res,) = set_(glove__port=1234)
+    assert not res.successful and 'read-only' in res.reason
+    # stale_timeout: 0.1 s -> 5 s: a 0.5 s pause is no longer stale
+    assert set_(stale_timeout=5.0)[0].successful
+    published(jump)
+    status = r.report(lambda v: float(v['age_s']) > 0.5, timeout=5.0)   # no sample since
+    assert status.level == DiagnosticStatus.OK and values_of(status)['state'] == 'flowing', \
+        status.message

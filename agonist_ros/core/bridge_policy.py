@@ -101,6 +101,22 @@ class BridgePolicy:
         self._last_published = -math.inf
         self._last_report = (0, math.nan, 0)   # (published, time, foreign) at the last report
 
+    # -- live settings -----------------------------------------------------------------------
+    def set_mapping(self, to_angles: Callable[[Any], Any]) -> None:
+        """Map the next samples with ``to_angles`` (a recalibrated channel map; one swap)."""
+        self._to_angles = to_angles
+
+    def set_guard(self, guard: Any) -> None:
+        """Judge the next samples with ``guard`` (a JumpGuard, or None: no jump guard)."""
+        self._guard = guard
+
+    def set_stale_timeout(self, stale_timeout: float) -> None:
+        """Judge staleness by ``stale_timeout`` s from the next tick on (ValueError if <= 0)."""
+        if isinstance(stale_timeout, bool) or not isinstance(stale_timeout, (int, float)) \
+                or not math.isfinite(stale_timeout) or stale_timeout <= 0.0:
+            raise ValueError(f'stale_timeout = {stale_timeout!r} s must be a finite number > 0')
+        self.stale_timeout = float(stale_timeout)
+
     # -- lifecycle ---------------------------------------------------------------------------
     def activate(self, now: float) -> None:
         """Start watching the stream at ``now``: no sample yet (the jump guard forgets)."""

@@ -76,6 +76,10 @@ class GloveReceiver(SensorBackend):
             raise OSError(exc.errno, f'cannot bind UDP {host}:{port}: {exc.strerror}') from exc
         self._sock.settimeout(poll_timeout)
 
+    def set_source_timeout(self, timeout: float) -> None:
+        """Keep to the bound sender until it is silent for ``timeout`` s (ValueError if bad)."""
+        self._source.set_timeout(timeout)
+
     @property
     def address(self) -> Tuple[str, int]:
         """Bound (host, port)."""

@@ -23,10 +23,7 @@ class SourceLock:
     """
 
     def __init__(self, timeout: float) -> None:
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) \
-                or not math.isfinite(timeout) or timeout <= 0.0:
-            raise ValueError(f'timeout = {timeout!r} s must be a finite number > 0')
-        self.timeout = float(timeout)
+        self.set_timeout(timeout)
         #: the address the stream is bound to (None before the first accepted packet)
         self.source: Optional[Any] = None
         self._t_last = -math.inf
@@ -36,6 +33,13 @@ class SourceLock:
         self.foreign_source: Optional[Any] = None
         #: times the lock moved to another address after the bound one went stale
         self.source_changes = 0
+
+    def set_timeout(self, timeout: float) -> None:
+        """Keep to the bound sender until it is silent for ``timeout`` s (ValueError if bad)."""
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) \
+                or not math.isfinite(timeout) or timeout <= 0.0:
+            raise ValueError(f'timeout = {timeout!r} s must be a finite number > 0')
+        self.timeout = float(timeout)
 
     def admits(self, address: Any, now: float) -> bool:
         """Return True if a packet from ``address`` at ``now`` may be used (else count it)."""

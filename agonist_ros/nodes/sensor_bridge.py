@@ -64,6 +64,7 @@ from agonist_ros.devices.jump_guard import JumpGuard
 from agonist_ros.devices.sensor_backend import SensorBackend
 from agonist_ros.nodes import common
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
@@ -71,6 +72,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 PUBLISH_FROM = ('receive_thread', 'executor')
+#: the channel-map fields that are live (the channel itself is wiring: read-only)
+LIVE_MAP = ('sign', 'offset', 'scale')
 #: rad of a tracker joint's rotation about other axes than its hinge's beyond which the
 #: calibration no longer fits (diagnostics WARN; calibrate_tracker refuses the same)
 MAX_SWING = math.radians(5.0)
@@ -95,6 +98,10 @@ class Backend:
     problem: Callable[[], str] = str
     #: the prefix of the per-kind counts of dropped readings in /diagnostics
     refusal_label: str = 'malformed'
+    #: ChannelMap -> mapping to use from the next sample on (None: the backend has no map)
+    remap: Optional[Callable[[ChannelMap], Callable[[Any], Any]]] = None
+    #: the stream's stale_timeout changed: how long it keeps to its sender (s)
+    set_source_timeout: Callable[[float], None] = lambda timeout: None
 
 
 def _declare_channel_map(node: Node, joints: Sequence[str]) -> None:
@@ -104,11 +111,10 @@ def _declare_channel_map(node: Node, joints: Sequence[str]) -> None:
         d(node, f'map.{j}.channel', k, f'Device channel of joint {j}', 0, 1023,
           read_only=True)
         d(node, f'map.{j}.sign', 1.0, f'Direction of joint {j}: +1 or -1 (flexion is '
-          'negative)', -1.0, 1.0, read_only=True, constraints='+1.0 or -1.0')
-        d(node, f'map.{j}.offset', 0.0, f'Added to joint {j} after sign and scale, rad',
-          -2 * math.pi, 2 * math.pi, read_only=True)
-        d(node, f'map.{j}.scale', 1.0, f'Gain of joint {j} (> 0)', 1e-6, 100.0,
-          read_only=True)
+          'negative). Live', -1.0, 1.0, constraints='+1.0 or -1.0')
+        d(node, f'map.{j}.offset', 0.0, f'Added to joint {j} after sign and scale, rad. Live',
+          -2 * math.pi, 2 * math.pi)
+        d(node, f'map.{j}.scale', 1.0, f'Gain of joint {j} (> 0). Live', 1e-6, 100.0)
     try:
         _channel_map(node, joints)
     except ValueError as exc:   # ChannelError names the parameter
@@ -145,7 +151,8 @@ def _create_glove_stream(node: Node, joints: Sequence[str],
                       f'glove.port = {port})') from exc
     host, port = receiver.address
     return Backend(device=receiver, to_angles=channel_map.apply_list, hardware_id=f'{host}:{port}',
-                   close=receiver.close)
+                   close=receiver.close, remap=lambda m: m.apply_list,
+                   set_source_timeout=receiver.set_source_timeout)
 
 
 def _declare_replay(node: Node, joints: Sequence[str]) -> None:
@@ -171,7 +178,8 @@ def _create_replay(node: Node, joints: Sequence[str], clock: Callable[[], float]
                                         loop=node.get_parameter('replay.loop').value,
                                         clock=clock)
     return Backend(device=player, to_angles=channel_map.apply_list,
-                   hardware_id=glove_replay.describe(recording), close=player.close)
+                   hardware_id=glove_replay.describe(recording), close=player.close,
+                   remap=lambda m: m.apply_list)
 
 
 def _declare_atc3dg(node: Node, joints: Sequence[str]) -> None:
@@ -263,6 +271,9 @@ class SensorBridgeNode(Node):
         self._handoff_gc = None
         self._transition_error = ''
         self._starting = False
+        self._before: Dict[str, Any] = {}
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         if self.get_parameter('autostart').value:
             self._starting = True
             try:
@@ -298,10 +309,10 @@ class SensorBridgeNode(Node):
             raise common.ConfigError(str(exc)) from None
         BACKENDS[backend][0](self, joints)
         d(self, 'jump_guard.max_step', 0.5, 'Largest plausible change of a joint between two '
-          'samples, rad (0 = no jump guard)', 0.0, 2 * math.pi, read_only=True)
+          'samples, rad (0 = no jump guard). Live', 0.0, 2 * math.pi)
         d(self, 'stale_timeout', 0.1, 'No sample for this long -> stale (diagnostics ERROR '
-          'once the stream has flowed); also how long the stream keeps to its sender, s',
-          0.001, 60.0, read_only=True)
+          'once the stream has flowed); also how long the stream keeps to its sender, s. Live',
+          0.001, 60.0)
         d(self, 'startup_grace', 5.0, 'No sample in this long since activation -> '
           'diagnostics ERROR and one log line (before: WARN, nothing logged), s',
           0.0, 600.0, read_only=True)
@@ -313,6 +324,54 @@ class SensorBridgeNode(Node):
             raise common.ConfigError(f"parameter 'publish_from' = {publish_from!r} is not one "
                                      f'of {list(PUBLISH_FROM)}')
         return joints
+
+    # -- live parameters ---------------------------------------------------------------------
+    def _live(self, parameters) -> Dict[str, Any]:
+        return {p.name: p.value for p in parameters if p.name in ('jump_guard.max_step',
+                                                                  'stale_timeout')
+                or (p.name.startswith('map.') and p.name.rsplit('.', 1)[-1] in LIVE_MAP)}
+
+    def _new_map(self, changes: Dict[str, Any]) -> Optional[ChannelMap]:
+        """Return the channel map with ``changes`` (None if none of them is a map.* name)."""
+        if not any(k.startswith('map.') for k in changes):
+            return None
+        params = {f'map.{j}.{fld}': self.get_parameter(f'map.{j}.{fld}').value
+                  for j in self._joints for fld in ChannelMap.FIELDS}
+        params.update(changes)
+        return ChannelMap.from_flat(params, self._joints, prefix='map')
+
+    def _validate_parameters(self, parameters) -> SetParametersResult:
+        """Check a set of live parameters (the channel map's rules); other names pass."""
+        changes = self._live(parameters)
+        try:
+            self._new_map(changes)
+        except ValueError as exc:    # ChannelError names the parameter, value and rule
+            self.get_logger().warning(f'refused parameter set: {exc}')
+            return SetParametersResult(successful=False, reason=str(exc))
+        self._before = {k: self.get_parameter(k).value for k in changes}
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters) -> None:
+        """Swap the accepted values into the running policy and backend (one swap each)."""
+        changes = self._live(parameters)
+        if not changes:
+            return
+        old = self._before
+        policy, backend = self._policy, self._backend
+        if policy is not None:
+            new_map = self._new_map(changes)
+            if new_map is not None and backend is not None and backend.remap is not None:
+                policy.set_mapping(backend.remap(new_map))
+            if 'jump_guard.max_step' in changes:
+                step = changes['jump_guard.max_step']
+                policy.set_guard(JumpGuard(step) if step > 0 else None)
+            if 'stale_timeout' in changes:
+                policy.set_stale_timeout(changes['stale_timeout'])
+                if backend is not None:
+                    backend.set_source_timeout(changes['stale_timeout'])
+        where = 'live' if policy is not None else 'takes effect at configure'
+        self.get_logger().info(f'{where}: ' + ', '.join(
+            f'{k}: {old.get(k)} -> {v}' for k, v in changes.items()))
 
     # -- lifecycle ---------------------------------------------------------------------------
     def on_configure(self, state: State) -> TransitionCallbackReturn:

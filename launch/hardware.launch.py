@@ -32,6 +32,9 @@ OVERRIDES = {
     'can_channel': ('valve_driver', 'can.channel', 'CAN channel, e.g. can0 or can1'),
     'can_bitrate': ('valve_driver', 'can.bitrate',
                     'CAN bit rate, bit/s (socketcan takes it from `ip link`)'),
+    'layout_protocol': ('valve_driver', 'layout.protocol',
+                        'regulator protocol: raw (the layout.* frames) | canopen (CiA 401 '
+                        'modules, the canopen.* block of the config)'),
     'glove_host': ('sensor_bridge', 'glove.host',
                    'address sensor_bridge listens on for the glove stream (0.0.0.0: all)'),
     'glove_port': ('sensor_bridge', 'glove.port', 'UDP port of the glove stream'),

@@ -93,6 +93,10 @@ def declared_parameters(executable):
     for table in ('CAN_PARAMETERS', 'LAYOUT_PARAMETERS'):
         if f'can_params.{table}' in source:
             names |= {spec.name for spec in getattr(can_params, table)}
+    # layout.protocol and canopen.* (agonist_ros.nodes.canopen_params.declare_protocol)
+    if 'declare_protocol(self)' in source:
+        from agonist_ros.nodes.canopen_params import PARAMETERS
+        names |= {'layout.protocol'} | {f'canopen.{p[0]}' for p in PARAMETERS}
     return names
 
 
@@ -151,8 +155,8 @@ def test_launch_arguments_are_declared_and_described(name):
 
 def test_hardware_launch_has_the_arguments_a_lab_changes():
     declared = _declared_arguments(_tree('hardware.launch.py'))
-    assert {'config', 'can_interface', 'can_channel', 'can_bitrate', 'glove_host',
-            'glove_port', 'log_level'} <= set(declared)
+    assert {'config', 'can_interface', 'can_channel', 'can_bitrate', 'layout_protocol',
+            'glove_host', 'glove_port', 'log_level'} <= set(declared)
 
 
 def _function(name, func, **globals_):
@@ -227,7 +231,8 @@ def test_hardware_arguments_become_node_specific_ros_arguments():
     """`-p <node>:<name>:=<value>` for every given argument, nothing for '' (the YAML's)."""
     tree = _tree('hardware.launch.py')
     given = {'log_level': 'warn', 'can_channel': 'can1', 'glove_port': '50001',
-             'can_interface': '', 'can_bitrate': '', 'glove_host': '', 'mode': ''}
+             'can_interface': '', 'can_bitrate': '', 'layout_protocol': 'canopen',
+             'glove_host': '', 'mode': ''}
 
     class Config:
 
@@ -240,7 +245,8 @@ def test_hardware_arguments_become_node_specific_ros_arguments():
     ros_arguments = _function('hardware.launch.py', 'ros_arguments', LaunchConfiguration=Config,
                               OVERRIDES=_module_value(tree, 'OVERRIDES'))
     assert ros_arguments('valve_driver', None) == [
-        '--log-level', 'warn', '-p', 'valve_driver:can.channel:=can1']
+        '--log-level', 'warn', '-p', 'valve_driver:can.channel:=can1',
+        '-p', 'valve_driver:layout.protocol:=canopen']
     assert ros_arguments('sensor_bridge', None) == [
         '--log-level', 'warn', '-p', 'sensor_bridge:glove.port:=50001']
     assert ros_arguments('ar_ac_controller', None) == ['--log-level', 'warn']

@@ -21,6 +21,7 @@ TRIAL_TOPICS = {
     '/joint_targets': 'sensor_msgs/msg/JointState',
     '/pressure_commands': 'std_msgs/msg/Float64MultiArray',
     '/pressure_states': 'std_msgs/msg/Float64MultiArray',
+    '/valve_driver/applied_pressures': 'std_msgs/msg/Float64MultiArray',
     '/ar_ac_controller/state': 'std_msgs/msg/Float64MultiArray',
     '/plant_sim/ground_truth': 'sensor_msgs/msg/JointState',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',

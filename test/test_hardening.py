@@ -16,6 +16,7 @@ import sys
 import time
 
 from agonist_ros.core.params import config_path
+import can
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
@@ -423,3 +424,54 @@ def test_a_sigint_during_start_up_ends_the_process_cleanly(colcon_install, env, 
         raise AssertionError(f'still running 20 s after SIGINT:\n{out}')
     assert proc.returncode == 0, out
     assert 'Traceback' not in out and 'KeyboardInterrupt' not in out, out
+
+
+def test_a_valve_driver_whose_parent_dies_vents_and_exits_within_1s(colcon_install, env, client):
+    """
+    Kill -9 the process that started valve_driver while commands keep coming.
+
+    The driver's last frames are the vent (0 counts on every channel), sent within 1 s of the
+    kill by their kernel receive stamps on an independent listener of the bus, and the driver
+    exits by itself.
+    """
+    group = f'239.76.{random.randint(1, 254)}.{random.randint(1, 254)}'
+    port = random.randint(40000, 60000)
+    listener = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0)
+    frames = []
+    pub = client.helper.create_publisher(Float64MultiArray, '/pressure_commands', 10)
+    timer = client.helper.create_timer(0.01, lambda: pub.publish(
+        Float64MultiArray(data=[0.1, 0.05])))
+    exe = str(colcon_install / 'lib/agonist_ros/valve_driver')
+    parent = subprocess.Popen(
+        [sys.executable, '-c', PARENT, exe, '--ros-args', '--params-file',
+         config_path('one_dof'), '-p', 'valve_driver:can.interface:=udp_multicast',
+         '-p', f'valve_driver:can.channel:={group}', '-p', f'valve_driver:can.port:={port}'],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    child = int(parent.stdout.readline())
+
+    def read_until(predicate, timeout):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            msg = listener.recv(timeout=0.05)
+            if msg is not None and msg.arbitration_id == 0x200:
+                frames.append((msg.timestamp, bytes(msg.data)))
+                if predicate():
+                    return True
+        return False
+    try:
+        assert read_until(lambda: frames[-1][1][:2] != bytes(2), 20.0), 'never pressurised'
+        t_kill = time.time()
+        parent.kill()
+        parent.wait()
+        assert wait_until(lambda: not os.path.exists(f'/proc/{child}'), 10.0), 'still running'
+        read_until(lambda: False, 0.3)   # the frames still in the socket
+    finally:
+        client.helper.destroy_timer(timer)
+        client.helper.destroy_publisher(pub)
+        listener.shutdown()
+        if os.path.exists(f'/proc/{child}'):
+            os.kill(child, signal.SIGKILL)
+    t_last, data = frames[-1]
+    assert data == bytes(len(data)), f'the last frame is not the vent: {data.hex()}'
+    vent = next(t for t, d in frames if t >= t_kill and d == bytes(len(d)))
+    assert vent - t_kill <= 1.0, f'vent {vent - t_kill:.3f} s after the kill'

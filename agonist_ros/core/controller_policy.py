@@ -5,10 +5,11 @@ ar_ac_controller's node rules, without ROS: ``ControllerPolicy``.
 node does around it, each method taking ``now`` (the node clock, s) and returning what to do:
 
 * :meth:`ControllerPolicy.on_measurement` (``/joint_states``), :meth:`on_target`
-  (``/joint_targets``), :meth:`on_trajectory` (``~/joint_trajectory``): check the message (names, lengths, finiteness; the name list of the
-  last valid message is cached with its index, so a message naming the same joints only needs
-  its length and finiteness checked), store it, and run a cycle: every valid measurement runs
-  one (lowest latency), a target runs one in ``feedforward`` mode. A measurement stamped more
+  (``/joint_targets``), :meth:`on_trajectory` (``~/joint_trajectory``): check the message
+  (names, lengths, finiteness; the name list of the last valid message is cached with its
+  index, so a message naming the same joints only needs its length and finiteness checked),
+  store it, and run a cycle: every valid measurement runs one (lowest latency), a target or
+  a trajectory runs one in ``feedforward`` mode. A measurement stamped more
   than ``future_tolerance`` ahead of ``now`` is refused and counted: freshness is bounded on
   both sides (``-future_tolerance <= now - stamp <= stale_timeout``), so a message stamped in
   the future cannot keep a frozen measurement fresh. An unstamped message (stamp 0) counts as

@@ -62,6 +62,22 @@ def installed_env(colcon_install):
 
 
 @pytest.fixture(scope='session')
+def reproduction(tmp_path_factory):
+    """
+    Run ``reproduce`` with its default seeds, once per test session.
+
+    Returns its results (numbers per seed, the claims, the figures); ``results['out']`` is the
+    folder with report.md, the PNGs and the calibrated YAMLs.
+    """
+    from agonist_ros.experiments import reproduce
+    out = tmp_path_factory.mktemp('reproduce')
+    results = reproduce.run(str(out), log=lambda *args, **kwargs: None,
+                            jobs=reproduce.DEFAULT_JOBS)
+    results['out'] = out
+    return results
+
+
+@pytest.fixture(scope='session')
 def atc3dg_standin(tmp_path_factory):
     """
     Path of the ATC3DG stand-in, compiled once per run with the system C compiler.

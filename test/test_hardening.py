@@ -211,9 +211,8 @@ def test_a_params_file_it_cannot_use_ends_the_node_with_one_line(
 @pytest.mark.parametrize('node, line, edited, expected', [
     ('valve_driver', '    p_max: 0.2', '    p_max: 0.5',
      "parameter 'p_max' = 0.5 is outside its range [0.0, 0.2]"),
-    ('ar_ac_controller', '    rate_hz: 200.0', '    rate_hz: 200',
-     "parameter 'rate_hz' = '200' has type INTEGER, expected DOUBLE (write a double with a "
-     'decimal point'),
+    ('ar_ac_controller', '    rate_hz: 200.0', '    rate_hz: [200.0]',
+     "parameter 'rate_hz' = '[200.0]' has type DOUBLE_ARRAY, expected DOUBLE"),
     ('sensor_bridge', '    stale_timeout: 0.1              # s without a sample',
      '    stale_timeout: fast  # s without a sample',
      "parameter 'stale_timeout' = 'fast' has type STRING, expected DOUBLE"),

@@ -414,10 +414,8 @@ def config_error_text(exc: BaseException) -> str:
     elif isinstance(exc, InvalidParameterTypeException):
         m = _TYPE_RE.search(text)
         if m:
-            hint = (' (write a double with a decimal point, e.g. 1.0)'
-                    if m['want'] == 'DOUBLE' and m['got'] == 'INTEGER' else '')
             return (f"parameter '{m['name']}' = {m['value']!r} has type {m['got']}, "
-                    f"expected {m['want']}{hint}")
+                    f"expected {m['want']}")
     elif isinstance(exc, ParameterAlreadyDeclaredException):
         names = re.findall(r"'([^']+)'", text)
         return (f'parameter(s) {names} would be declared twice: a name is listed twice in '

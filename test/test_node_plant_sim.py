@@ -165,10 +165,25 @@ def test_setpoints_move_the_joint_both_ways_in_glove_stream_and_ground_truth(one
 def test_ground_truth_runs_in_real_time(one_dof):
     rig = one_dof
     assert wait_for(lambda: len(rig.truth) >= 2, 2.0)
-    n0, sim0, wall0 = len(rig.truth), rig.node._sim_time, time.monotonic()
+    n0 = len(rig.truth)
     assert wait_for(lambda: len(rig.truth) >= n0 + 50, 2.0)     # 100 Hz
-    rate = (rig.node._sim_time - sim0) / (time.monotonic() - wall0)
+    # simulated time per wall second between two 1 Hz reports (sim_time in /diagnostics)
+    assert wait_for(lambda: len(rig.diags) >= 3, 5.0)
+    first, last = ({kv.key: kv.value for kv in d.values} for d in rig.diags[-2:])
+    assert float(last['sim_time']) > float(first['sim_time'])
+    rate = float(last['achieved_real_time_factor'])
     assert 0.8 < rate < 1.2, f'simulated s per wall s = {rate}'
+
+
+def test_sim_fields_are_declared_read_only_where_the_configuration_gives_them():
+    rig = Rig('one_dof', **{'sim.viscosity': 0.02})
+    try:
+        assert rig.node.has_parameter('sim.viscosity')
+        assert rig.node.get_parameter('sim.viscosity').value == 0.02
+        assert rig.node.describe_parameter('sim.viscosity').read_only
+        assert not rig.node.has_parameter('sim.muscle_friction')   # not given: not declared
+    finally:
+        rig.close()
 
 
 def test_diagnostics_report_overruns_when_the_clock_cannot_be_kept():

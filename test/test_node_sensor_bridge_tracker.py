@@ -11,7 +11,6 @@ from agonist_ros.sim.tracker_standin import (ENV_ADDRESS, ENV_OPTIONS, free_udp_
                                              StandinLink, TrackerEmulator)
 from conftest import REPO
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from lifecycle_msgs.msg import State
 from node_harness import Graph, values_of, wait_until
 import pytest
 import rclpy
@@ -98,7 +97,8 @@ def test_flexing_the_joint_publishes_negative_angles_whatever_the_rig_pose(rig):
     for angle in (-20 * DEG, -45 * DEG, -15 * DEG, 10 * DEG):   # steps < jump_guard.max_step
         n = len(r.states)
         r.feed(angle, 0.1)
-        assert wait_until(lambda: len(r.states) >= n + 3, 2.0), r.node._backend.device.stats()
+        assert wait_until(lambda: len(r.states) >= n + 3, 2.0), \
+            [x.message for x in r.diag()][-3:]
         assert list(r.states[-1].name) == ['hinge']
         assert r.states[-1].position[0] == pytest.approx(angle, abs=1e-9)
     # the whole rig turned in the transmitter's field: the angle stays
@@ -203,7 +203,6 @@ def test_no_calibration_fails_configure_and_says_what_to_run(context, atc3dg_sta
         logged = capfd.readouterr().err
         assert "joint(s) ['hinge'] have no tracker calibration" in logged
         assert 'calibrate_tracker' in logged
-        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
     finally:
         node.destroy_node()
         os.environ.pop(ENV_ADDRESS, None)

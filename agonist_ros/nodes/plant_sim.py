@@ -187,7 +187,6 @@ class PlantSimNode(Node):
     # -- parameters ------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
         d = common.declare
-        overrides = getattr(self, '_parameter_overrides', {})
         config = d(self, 'config', '', 'Which plant: one_dof | index_finger | squse_hand | '
                    'path to a parameters YAML (the shipped configs set it)', read_only=True)
         if not config:
@@ -197,10 +196,7 @@ class PlantSimNode(Node):
                 'config:=one_dof)')
         p = common.declare_table(self, TOPOLOGY + can_params.CAN_PARAMETERS
                                  + can_params.LAYOUT_PARAMETERS + DEVICES)
-        sim = {name: d(self, f'sim.{name}', float(getattr(SimParameters(), name)),
-                       f'Simulator parameter {name} (agonist_ros.sim.parameters)',
-                       read_only=True)
-               for name in SIM_FIELDS if f'sim.{name}' in overrides}
+        sim = self._declare_sim_fields()
         self._config = config
         self.plant = Plant.from_config(config, p['seed'], **sim)   # a name or a YAML path
         for what in ('joints', 'actuators'):
@@ -244,6 +240,24 @@ class PlantSimNode(Node):
         if self._canopen is not None:   # the modules' TPDO event timer sets the rate
             self._feedback_period = (self._canopen.feedback_period if self._canopen.feedback
                                      else math.inf)
+
+    def _declare_sim_fields(self) -> Dict[str, float]:
+        """Declare ``sim.<field>`` where the configuration gives it; return those values."""
+        sim = {}
+        for name in SIM_FIELDS:
+            key = f'sim.{name}'
+            described = common.describe(
+                f'Simulator parameter {name} (agonist_ros.sim.parameters; default '
+                f'{float(getattr(SimParameters(), name)):g})', read_only=True)
+            # A parameter without a default holds the configuration's value, if any; it is
+            # declared again read-only (it acts at start only) where there is one.
+            value = common.declare_double_tolerant(self, key, Parameter.Type.DOUBLE,
+                                                   common.describe(described.description))
+            self.undeclare_parameter(key)
+            if value is not None:
+                sim[name] = self.declare_parameter(key, value, described,
+                                                   ignore_override=True).value
+        return sim
 
     def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
         """Check live sets; answer success for names this node does not own."""

@@ -46,6 +46,7 @@ from graph_rig import (BEST_EFFORT, BusInjector, BusListener, COMMAND_BASE_ID, C
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import JointState
@@ -403,37 +404,66 @@ def test_bad_targets_are_refused_and_the_joint_holds(rig):
     assert rig.settled(window=1.0), 'the joint left its target under bad targets'
 
 
-def test_bad_runtime_parameters_are_refused_and_change_nothing(rig):
-    obs = rig.obs
-    client = AsyncParameterClient(obs.node, 'ar_ac_controller')
-    assert client.wait_for_services(timeout_sec=10.0)
+def _refused_sets(rig, node, attacks, atomic=(), undeclared=()):
+    """
+    Send each ``(name, value)`` of ``attacks`` alone, and ``atomic`` as one atomic batch.
+
+    ``undeclared``: the names among them the node does not declare (all others it must).
+    Asserts each is refused with a reason and that every attacked value is as before; puts
+    back whatever a wrongly accepted set changed, so one failure does not change the graph
+    for the tests after it.
+    """
+    client = AsyncParameterClient(rig.obs.node, node)
+    assert client.wait_for_services(timeout_sec=10.0), f'{node} parameter services'
 
     def call(future):
-        assert wait_for(future.done, 5.0), 'parameter service did not answer'
+        assert wait_for(future.done, 5.0), f'{node}: parameter service did not answer'
         return future.result()
 
-    names = ['joint.hinge.theta_min', 'joint.hinge.ac', 'gains.hinge.p', 'gains.hinge.i',
-             'mode']
-    before = list(call(client.get_parameters(names)).values)
-    attacks = [('joint.hinge.theta_min', 3.0), ('joint.hinge.ac', 0.5),
-               ('joint.hinge.ac', P_MAX + 0.01), ('gains.hinge.p', -0.5),
-               ('gains.hinge.p', math.nan), ('gains.hinge.i', math.inf),
-               ('gains.hinge.i', 'big'), ('mode', 'pid'), ('joint.hinge.flexor', 'extensor'),
-               ('p_max', 0.2), ('gains.hinge.q', 1.0)]
-    for name, value in attacks:
-        (res,) = call(client.set_parameters([Parameter(name, value=value)])).results
-        assert not res.successful and res.reason, (name, value, res.reason)
-    res = call(client.set_parameters_atomically([Parameter('gains.hinge.p', value=0.6),
-                                                 Parameter('joint.hinge.ac', value=0.5)]))
-    assert not res.result.successful
-    rig.counts['parameter_sets_injected'] += len(attacks) + 1
-    after = call(client.get_parameters(names)).values
-    assert [str(v) for v in after] == [str(v) for v in before]
-    valve = AsyncParameterClient(obs.node, 'valve_driver')
-    assert valve.wait_for_services(timeout_sec=10.0)
-    for name, value in (('p_max', 0.2), ('command_timeout', 5.0), ('safe_pressure', 0.1)):
-        (res,) = call(valve.set_parameters([Parameter(name, value=value)])).results
-        assert not res.successful, (name, res.reason)
+    names = sorted({n for n, _ in [*attacks, *atomic]})
+    declared = set(call(client.list_parameters(names, 1)).result.names)
+    known = [n for n in names if n in declared]
+    assert set(names) - set(known) == set(undeclared), (node, sorted(declared))
+    before = call(client.get_parameters(known)).values
+    accepted = []
+    try:
+        for name, value in attacks:
+            (res,) = call(client.set_parameters([Parameter(name, value=value)])).results
+            if res.successful:
+                accepted.append((name, value))
+            else:
+                assert res.reason, (node, name, value)
+        if atomic:
+            res = call(client.set_parameters_atomically(
+                [Parameter(n, value=v) for n, v in atomic])).result
+            if res.successful:
+                accepted.append(('atomic batch', atomic))
+        after = call(client.get_parameters(known)).values
+        changed = [n for n, a, b in zip(known, before, after) if str(a) != str(b)]
+        assert not accepted and not changed, (f'{node} accepted {accepted}; changed '
+                                              f'{changed}')
+    finally:
+        if accepted:
+            call(client.set_parameters([Parameter.from_parameter_msg(
+                ParameterMsg(name=n, value=v)) for n, v in zip(known, before)]))
+    rig.counts['parameter_sets_injected'] += len(attacks) + bool(atomic)
+
+
+def test_bad_runtime_parameters_are_refused_and_change_nothing(rig):
+    """Out of range, non-finite, of the wrong type, read-only, undeclared: refused, unchanged."""
+    _refused_sets(rig, 'ar_ac_controller', [
+        ('joint.hinge.theta_min', 3.0), ('joint.hinge.ac', 0.5),
+        ('joint.hinge.ac', P_MAX + 0.01), ('gains.hinge.p', -0.5), ('gains.hinge.p', math.nan),
+        ('gains.hinge.i', math.inf), ('gains.hinge.i', 'big'), ('mode', 'pid'),
+        ('joint.hinge.flexor', 'extensor'), ('p_max', 0.2), ('gains.hinge.q', 1.0)],
+        atomic=[('gains.hinge.p', 0.6), ('joint.hinge.ac', 0.5)], undeclared=['gains.hinge.q'])
+    # the driver's live ones out of their ranges, its read-only ones, an undeclared one
+    _refused_sets(rig, 'valve_driver', [
+        ('p_max', 0.2), ('command_timeout', 50.0), ('command_timeout', -1.0),
+        ('command_timeout', math.nan), ('command_timeout', 'long'), ('safe_pressure', 0.5),
+        ('safe_pressure', -0.1), ('rate_hz', 0.0), ('reject_stale_commands', False),
+        ('watchdog', 1.0)],
+        atomic=[('command_timeout', 0.2), ('safe_pressure', 0.5)], undeclared=['watchdog'])
     assert rig.settled()
 
 

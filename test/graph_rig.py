@@ -67,6 +67,27 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def free_multicast_port(lo: int = 40000, hi: int = 60000) -> int:
+    """
+    Return a random UDP port in [lo, hi] that a udp_multicast bus can bind right now.
+
+    python-can binds the group's port with SO_REUSEADDR and SO_REUSEPORT, which fails while
+    another socket holds the port without them (an ephemeral port of some other process:
+    Linux hands those out from 32768-60999); a probe bound the same way finds such a port.
+    """
+    for _ in range(50):
+        port = random.randint(lo, hi)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            try:
+                probe.bind(('', port))
+            except OSError:
+                continue
+        return port
+    raise AssertionError(f'no free UDP port in [{lo}, {hi}] after 50 tries')
+
+
 def clock_offset(reads: int = 20) -> float:
     """Return time.time() - time.monotonic(), from the tightest of ``reads`` bracketed reads."""
     best = None
@@ -346,7 +367,7 @@ class Processes:
         self.install, self.env, self.tmp = install, env, tmp_path
         self.config = config_path(config)
         self.group = f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'
-        self.port = random.randint(40000, 60000)
+        self.port = free_multicast_port()
         self.glove_port = free_udp_port()
         #: node -> {parameter: value} given on every start, beside the rig's own overrides
         self.extra: Dict[str, Dict[str, object]] = {k: dict(v) for k, v in

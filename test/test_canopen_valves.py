@@ -6,6 +6,7 @@ Driver (:class:`CanopenValveBus`, canopen RemoteNodes) and modules
 independent listener on the same bus sees every frame with the bus's send stamp.
 """
 
+import math
 import threading
 import time
 import uuid
@@ -279,6 +280,20 @@ def test_deactivate_vents_then_pre_operational_and_close_stops_the_modules(rig):
     bus.close()
     assert emu.wait_for(lambda: emu.nmt_state(2) == emu.nmt_state(3) == 'STOPPED', 2.0)
     assert not emu.commanded()[0].any() and bus.health is BusHealth.CLOSED
+
+
+def test_a_receive_thread_failure_is_counted_and_sets_no_error_by_itself(rig):
+    """As on the raw layout: a receive error is reported; a failing send marks the bus down."""
+    bus, _, _ = rig(layout=CanopenLayout(node_ids=(2, 3), module_timeout=60.0))
+    bus.bus.shutdown()   # the receive thread now fails on every read
+    assert wait_until(lambda: bus.status().receive_errors >= 1)
+    status = bus.status()
+    assert status.health is BusHealth.OK, status
+    assert 'closed' in status.last_receive_error and status.last_error == ''
+    assert math.isfinite(status.last_receive_error_time)
+    assert bus.counters()['receive_errors'] >= status.receive_errors
+    assert bus.send([0.1] * 10) is False   # the send finds the dead bus itself
+    assert bus.health is BusHealth.ERROR and 'RPDO' in bus.status().last_error
 
 
 def test_an_unknown_interface_is_a_clear_error(rig):

@@ -5,10 +5,14 @@ The output to the pressure regulators: the interface the valve driver uses, and 
   close, ``send(pressures) -> bool``, health, :meth:`~ValveOutput.status`,
   :meth:`~ValveOutput.latest_feedback`, :meth:`~ValveOutput.maybe_reconnect`). Every output
   (the raw CAN layout here, a CANopen one next to it) implements it.
-* :class:`ValveBus` is the raw layout (:mod:`agonist_ros.devices.can_codec`) on one python-can
-  bus: ``send()`` from the caller's thread, feedback decoded in python-can's
-  :class:`can.Notifier` thread, health (OK / ERROR + reason) and a reopen with exponential
-  backoff that the caller drives by passing its clock's time (``maybe_reconnect(now)``).
+* :class:`CanBusOutput` is a ValveOutput on one python-can bus, the part the CAN layouts
+  share: the bus opened with a receive filter and a :class:`can.Notifier` thread, receive
+  errors counted, health (OK / ERROR + reason), a reopen with exponential backoff that the
+  caller drives by passing its clock's time (``maybe_reconnect(now)``), the status counters
+  and the latest feedback.
+* :class:`ValveBus` is the raw layout (:mod:`agonist_ros.devices.can_codec`) on it:
+  ``send()`` from the caller's thread, feedback decoded in the Notifier thread. The CANopen
+  layout (:mod:`agonist_ros.devices.canopen_valves`) is the other.
 
 Failure rules (docs/can_protocol.md, "Bus behaviour"): only a failing send marks the bus down.
 A receive error (an undecodable datagram on ``udp_multicast``, a socket error in the receive
@@ -32,7 +36,7 @@ import enum
 import math
 import threading
 import time
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
 import can
@@ -201,9 +205,10 @@ class ValveOutput(abc.ABC):
         """Return a one-line description for the start-up log."""
 
 
-class _Listener(can.Listener):
+class _ReceiveListener(can.Listener):
+    """The listener of an output's python-can Notifier: frames to the output, errors counted."""
 
-    def __init__(self, owner: 'ValveBus', generation: int, wake: threading.Event) -> None:
+    def __init__(self, owner: 'CanBusOutput', generation: int, wake: threading.Event) -> None:
         self._owner = owner
         self._generation = generation
         self._wake = wake
@@ -227,12 +232,297 @@ class _Listener(can.Listener):
             self._wake.wait(self._owner.notifier_timeout)
 
 
+def check_seconds(name: str, value: Any) -> float:
+    """Return ``value`` as a float if it is a finite number > 0, else raise naming ``name``."""
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f'{name} must be a finite number > 0 s, got {value!r}')
+    return float(value)
+
+
+class CanBusOutput(ValveOutput):
+    """
+    A :class:`ValveOutput` on one python-can bus: the part every CAN layout shares.
+
+    It checks and keeps the bus arguments (``interface``/``channel``/``bitrate``/
+    ``bus_kwargs`` go to :func:`can.Bus`, or to ``bus_factory``), opens the bus with the
+    layout's receive filter and a :class:`can.Notifier` whose receive errors are counted, never
+    fatal (:meth:`open`), tears both down (:meth:`close`), reopens with exponential backoff
+    (:meth:`maybe_reconnect`) and keeps health, counters and the latest feedback for
+    :meth:`status` and :meth:`latest_feedback`. ``clock`` stamps feedback and receive errors.
+
+    A layout supplies the IDs it receives (:meth:`_receive_ids`), how its receive thread
+    starts on the open bus (:meth:`_start_receiving`), what it configures on the devices
+    before the output is up (:meth:`_configure_devices`) and after (:meth:`_started`), the
+    frames it decodes (:meth:`_on_frame`) and :meth:`send`. Its send path updates the counters
+    under ``_lock`` itself.
+    """
+
+    #: the lock of state and counters (a layout that waits on it uses a Condition)
+    _STATE_LOCK: Callable[[], Any] = threading.Lock
+
+    def __init__(self, n_channels: int, interface: str, channel: Any,
+                 bitrate: Optional[int] = None, bus_kwargs: Optional[Mapping[str, Any]] = None,
+                 *, send_timeout: float = 0.01, backoff_initial: float = 0.5,
+                 backoff_max: float = 8.0, notifier_timeout: float = 0.1,
+                 clock: Callable[[], float] = time.monotonic,
+                 bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
+        if not isinstance(interface, str) or not interface:
+            raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
+        if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int)
+                                    or not 1 <= bitrate <= 8_000_000):
+            raise ValueError(f'bitrate must be an integer in [1, 8000000] bit/s, got {bitrate!r}')
+        self.send_timeout = check_seconds('send_timeout', send_timeout)
+        self.backoff_initial = check_seconds('backoff_initial', backoff_initial)
+        self.backoff_max = check_seconds('backoff_max', backoff_max)
+        self.notifier_timeout = check_seconds('notifier_timeout', notifier_timeout)
+        if backoff_max < backoff_initial:
+            raise ValueError(f'backoff_max = {backoff_max} s must be >= backoff_initial = '
+                             f'{backoff_initial} s')
+        self.n_channels = n_channels
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self._clock = clock
+        self._bus_factory = bus_factory or can.Bus
+
+        self._lock = self._STATE_LOCK()     # state and counters
+        self._io_lock = threading.RLock()   # bus object lifetime vs send
+        self._bus: Optional[can.BusABC] = None
+        self._notifier: Optional[can.Notifier] = None
+        self._wake: Optional[threading.Event] = None
+        self._generation = 0
+        self._health = BusHealth.CLOSED
+        self._last_error = ''
+        self._frames_sent = 0
+        self._send_failures = 0
+        self._feedback_frames = 0
+        self._malformed = 0
+        self._foreign = 0
+        self._malformed_by_kind: Dict[str, int] = {}
+        self._receive_errors = 0
+        self._last_receive_error = ''
+        self._last_receive_error_time = math.nan
+        self._foreign_sender = 0
+        self._foreign_sender_id: Optional[int] = None
+        self._foreign_sender_time = math.nan
+        self._over_limit = 0
+        self._last_over_limit: Optional[Tuple[int, float]] = None
+        self._reconnects = 0
+        self._reconnect_attempts = 0
+        self._recoveries = 0
+        self._next_retry: Optional[float] = None
+        self._interval = self.backoff_initial
+        self._fb_pressures = np.full(n_channels, np.nan)
+        self._fb_stamps = np.full(n_channels, np.nan)
+        self._receive_filter = ''
+
+    # -- what a layout supplies --------------------------------------------------------------
+    @abc.abstractmethod
+    def _receive_ids(self) -> Iterable[int]:
+        """Return the arbitration IDs the layout receives (the receive filter)."""
+
+    def _start_receiving(self, bus: can.BusABC, listener: can.Listener) -> can.Notifier:
+        """Start the receive thread on ``bus`` with ``listener``; return its Notifier."""
+        return can.Notifier(bus, [listener], timeout=self.notifier_timeout)
+
+    def _configure_devices(self, reconnect: bool) -> None:
+        """Configure the devices on the open bus (``reconnect``: from maybe_reconnect)."""
+
+    def _started(self) -> None:
+        """Act once the output is up (health OK) after an open or a reconnect."""
+
+    def _on_frame(self, msg: can.Message) -> None:
+        """Take a received frame (the Notifier thread)."""
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def open(self) -> None:  # noqa: A003
+        """
+        Open the bus and start receiving; raise :class:`ValveBusError` on failure.
+
+        On failure the health is ERROR with the reason, so :meth:`maybe_reconnect` can retry.
+        """
+        with self._io_lock:
+            self._reopen(reconnect=False)
+
+    def close(self) -> None:
+        """Stop the receive thread and shut the bus down (idempotent)."""
+        with self._io_lock:
+            self._teardown()
+            with self._lock:
+                self._health = BusHealth.CLOSED
+                self._next_retry = None
+
+    def __enter__(self) -> 'CanBusOutput':
+        self.open()
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+    @property
+    def hardware_id(self) -> str:
+        """Return ``interface:channel`` (the diagnostics' hardware_id)."""
+        return f'{self.interface}:{self.channel}'
+
+    def _reopen(self, reconnect: bool) -> None:
+        self._teardown()
+        try:
+            self._start(reconnect)
+        except ValveBusError as exc:
+            self._set_error(str(exc))
+            self._teardown()
+            raise
+        with self._lock:
+            self._health = BusHealth.OK
+            self._last_error = ''
+        self._started()
+
+    def _start(self, reconnect: bool) -> None:
+        kwargs = dict(self.bus_kwargs)
+        if self.bitrate is not None:
+            kwargs['bitrate'] = self.bitrate
+        try:
+            bus = self._bus_factory(interface=self.interface, channel=self.channel, **kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            cause = exc.__cause__ or exc.__context__
+            why = f' ({type(cause).__name__}: {cause})' if cause is not None else ''
+            raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}{why}') from exc
+        try:
+            receive_filter = set_receive_filter(bus, self._receive_ids())
+        except (can.CanError, OSError, ValueError) as exc:
+            bus.shutdown()
+            raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
+                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+        with self._lock:
+            self._generation += 1
+            generation = self._generation
+            self._receive_filter = receive_filter
+        wake = threading.Event()
+        try:
+            notifier = self._start_receiving(bus, _ReceiveListener(self, generation, wake))
+        except (can.CanError, OSError, ValueError, RuntimeError) as exc:
+            bus.shutdown()
+            raise ValveBusError(f'cannot start the CAN receive thread on {self.interface!r} '
+                                f'{self.channel!r}: {exc}') from exc
+        self._bus, self._notifier, self._wake = bus, notifier, wake
+        self._configure_devices(reconnect)
+
+    def _teardown(self) -> None:
+        bus, notifier, wake = self._bus, self._notifier, self._wake
+        self._bus = self._notifier = self._wake = None
+        with self._lock:
+            self._generation += 1  # late errors from the old thread are ignored
+        if wake is not None:
+            wake.set()
+        if notifier is not None:
+            notifier.stop(timeout=self.notifier_timeout * 5 + 1.0)
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError) as exc:
+                with self._lock:
+                    self._last_error = self._last_error or f'shutdown: {exc}'
+
+    # -- recovery ----------------------------------------------------------------------------
+    def maybe_reconnect(self, now: float) -> bool:
+        """
+        If in ERROR and the backoff has elapsed at time ``now``, reopen; True on success.
+
+        The first attempt after an error is immediate (unless the layout set a later retry);
+        after each failed attempt the next one waits ``backoff_initial``, then twice that, ...
+        up to ``backoff_max``. After a success the next attempt waits ``backoff_initial``
+        again (a flapping bus cannot spin).
+        """
+        with self._io_lock:
+            with self._lock:
+                if self._health is not BusHealth.ERROR:
+                    return False
+                if self._next_retry is not None and now < self._next_retry:
+                    return False
+                self._reconnect_attempts += 1
+                reason = self._last_error
+            try:
+                self._reopen(reconnect=True)
+            except ValveBusError as exc:
+                with self._lock:
+                    self._last_error = f'{exc} (after: {reason})'
+                    self._next_retry = now + self._interval
+                    self._interval = min(self._interval * 2.0, self.backoff_max)
+                return False
+            with self._lock:
+                self._reconnects += 1
+                self._next_retry = now + self.backoff_initial
+                self._interval = self.backoff_initial
+            return True
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def health(self) -> BusHealth:
+        """Return the current health."""
+        with self._lock:
+            return self._health
+
+    @property
+    def bus(self) -> Optional[can.BusABC]:
+        """Return the python-can BusABC in use (None while closed); for tests, diagnostics."""
+        return self._bus
+
+    def status(self) -> BusStatus:
+        """Snapshot of health, last error and counters."""
+        with self._lock:
+            return BusStatus(
+                health=self._health, last_error=self._last_error,
+                frames_sent=self._frames_sent, send_failures=self._send_failures,
+                feedback_frames=self._feedback_frames, malformed_frames=self._malformed,
+                foreign_frames=self._foreign, malformed_by_kind=dict(self._malformed_by_kind),
+                receive_errors=self._receive_errors,
+                last_receive_error=self._last_receive_error,
+                last_receive_error_time=self._last_receive_error_time,
+                foreign_sender_frames=self._foreign_sender,
+                last_foreign_sender_id=self._foreign_sender_id,
+                last_foreign_sender_time=self._foreign_sender_time,
+                feedback_over_limit=self._over_limit, last_over_limit=self._last_over_limit,
+                reconnects=self._reconnects, reconnect_attempts=self._reconnect_attempts,
+                recoveries=self._recoveries, next_retry=self._next_retry,
+                receive_filter=self._receive_filter)
+
+    def latest_feedback(self) -> Optional[FeedbackSnapshot]:
+        """Latest reported pressures, or None if no feedback was ever received."""
+        with self._lock:
+            if self._feedback_frames == 0:
+                return None
+            stamps = self._fb_stamps.copy()
+            pressures = self._fb_pressures.copy()
+        oldest = float('nan') if np.isnan(stamps).any() else float(stamps.min())
+        return FeedbackSnapshot(pressures=pressures, stamps=stamps,
+                                latest_stamp=float(np.nanmax(stamps)), oldest_stamp=oldest)
+
+    def _set_error(self, reason: str) -> None:
+        with self._lock:
+            self._health = BusHealth.ERROR
+            self._last_error = reason
+
+    def _on_receive_error(self, generation: int, exc: Exception) -> None:
+        stamp = self._clock()
+        cause = exc.__cause__
+        text = f'{type(exc).__name__}: {exc}' + (
+            f' ({type(cause).__name__}: {cause})' if cause is not None else '')
+        with self._lock:
+            if generation != self._generation:
+                return
+            self._receive_errors += 1
+            self._last_receive_error = text
+            self._last_receive_error_time = stamp
+
+
 def _same_frame(a: can.Message, b: can.Message) -> bool:
     return (a.arbitration_id == b.arbitration_id and a.is_extended_id == b.is_extended_id
             and a.data == b.data)
 
 
-class ValveBus(ValveOutput):
+class ValveBus(CanBusOutput):
     """
     One python-can bus to the regulators: send setpoints, collect feedback, track health.
 
@@ -254,53 +544,20 @@ class ValveBus(ValveOutput):
                  bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
         self.codec = RawCodec(layout, n_channels)
         self.layout = layout
-        self.n_channels = self.codec.n_channels
         self.full_scale_mpa = layout.full_scale_mpa
-        if not isinstance(interface, str) or not interface:
-            raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
-        if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int)
-                                    or not 1 <= bitrate <= 8_000_000):
-            raise ValueError(f'bitrate must be an integer in [1, 8000000] bit/s, got {bitrate!r}')
-        for name, value in (('send_timeout', send_timeout), ('backoff_initial', backoff_initial),
-                            ('backoff_max', backoff_max), ('notifier_timeout', notifier_timeout)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f'{name} must be a finite number > 0 s, got {value!r}')
-        if backoff_max < backoff_initial:
-            raise ValueError(f'backoff_max = {backoff_max} s must be >= backoff_initial = '
-                             f'{backoff_initial} s')
+        super().__init__(self.codec.n_channels, interface, channel, bitrate, bus_kwargs,
+                         send_timeout=send_timeout, backoff_initial=backoff_initial,
+                         backoff_max=backoff_max, notifier_timeout=notifier_timeout,
+                         clock=clock, bus_factory=bus_factory)
         if feedback_limit is not None and not (isinstance(feedback_limit, (int, float))
                                                and math.isfinite(feedback_limit)):
             raise ValueError(f'feedback_limit must be a finite number (MPa), got '
                              f'{feedback_limit!r}')
-        self.interface = interface
-        self.channel = channel
-        self.bitrate = bitrate
-        self.bus_kwargs = dict(bus_kwargs or {})
-        self.send_timeout = float(send_timeout)
-        self.backoff_initial = float(backoff_initial)
-        self.backoff_max = float(backoff_max)
-        self.notifier_timeout = float(notifier_timeout)
         self.feedback_limit = math.inf if feedback_limit is None else float(feedback_limit)
         if loopback is None:
             loopback = (interface in LOOPBACK_INTERFACES
                         or bool(self.bus_kwargs.get('receive_own_messages', False)))
         self.loopback = bool(loopback)
-        self._clock = clock
-        self._bus_factory = bus_factory or can.Bus
-
-        self._lock = threading.Lock()       # state and counters
-        self._io_lock = threading.RLock()   # bus object lifetime vs send
-        self._bus: Optional[can.BusABC] = None
-        self._notifier: Optional[can.Notifier] = None
-        self._wake: Optional[threading.Event] = None
-        self._generation = 0
-        self._health = BusHealth.CLOSED
-        self._last_error = ''
-        self._frames_sent = 0
-        self._send_failures = 0
-        self._feedback_frames = 0
-        self._malformed = 0
-        self._foreign = 0
         n = self.codec.n_frames
         fb0 = self.codec.layout.feedback_base_id
         #: arbitration IDs the feedback decoder accepts (empty: feedback disabled)
@@ -309,116 +566,21 @@ class ValveBus(ValveOutput):
         #: this bus's command IDs: a frame there that it did not send is a foreign sender
         self._command_ids = frozenset(range(c0, c0 + n))
         self._sent: collections.deque = collections.deque(maxlen=SENT_RECORD)
-        self._malformed_by_kind: Dict[str, int] = {}
-        self._receive_errors = 0
-        self._last_receive_error = ''
-        self._last_receive_error_time = math.nan
-        self._foreign_sender = 0
-        self._foreign_sender_id: Optional[int] = None
-        self._foreign_sender_time = math.nan
-        self._over_limit = 0
-        self._last_over_limit: Optional[Tuple[int, float]] = None
-        self._reconnects = 0
-        self._reconnect_attempts = 0
-        self._recoveries = 0
-        self._next_retry: Optional[float] = None
-        self._interval = self.backoff_initial
-        self._fb_pressures = np.full(self.n_channels, np.nan)
-        self._fb_stamps = np.full(self.n_channels, np.nan)
-        self._receive_filter = ''
-
-    # -- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> None:  # noqa: A003
-        """
-        Open the bus and start the feedback Notifier; raise :class:`ValveBusError` on failure.
-
-        On failure the health is ERROR with the reason, so :meth:`maybe_reconnect` can retry.
-        """
-        with self._io_lock:
-            self._teardown()
-            try:
-                self._start()
-            except ValveBusError as exc:
-                self._set_error(str(exc))
-                raise
-            with self._lock:
-                self._health = BusHealth.OK
-                self._last_error = ''
-
-    def close(self) -> None:
-        """Stop the Notifier and shut the bus down (idempotent)."""
-        with self._io_lock:
-            self._teardown()
-            with self._lock:
-                self._health = BusHealth.CLOSED
-                self._next_retry = None
-
-    def __enter__(self) -> 'ValveBus':
-        self.open()
-        return self
-
-    def __exit__(self, *exc_info: Any) -> None:
-        self.close()
-
-    @property
-    def hardware_id(self) -> str:
-        """Return ``interface:channel`` (the diagnostics' hardware_id)."""
-        return f'{self.interface}:{self.channel}'
 
     def describe(self) -> str:
         """Return e.g. ``socketcan 'can0' (7 frames from 0x200)``."""
         return (f'{self.interface} {self.channel!r} ({self.codec.n_frames} frames from '
                 f'0x{self.layout.command_base_id:X})')
 
-    def _start(self) -> None:
-        kwargs = dict(self.bus_kwargs)
-        if self.bitrate is not None:
-            kwargs['bitrate'] = self.bitrate
-        try:
-            bus = self._bus_factory(interface=self.interface, channel=self.channel, **kwargs)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            cause = exc.__cause__ or exc.__context__
-            why = f' ({type(cause).__name__}: {cause})' if cause is not None else ''
-            raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
-                                f'{self.channel!r}: {type(exc).__name__}: {exc}{why}') from exc
-        try:
-            # Exact IDs, standard and extended alike: a wrong ID type still reaches the
-            # decoder and is counted.
-            receive_filter = set_receive_filter(bus, self._feedback_ids | self._command_ids)
-        except (can.CanError, OSError, ValueError) as exc:
-            bus.shutdown()
-            raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
-                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
-        with self._lock:
-            self._generation += 1
-            generation = self._generation
-            self._sent.clear()
-            self._receive_filter = receive_filter
-        wake = threading.Event()
-        try:
-            notifier = can.Notifier(bus, [_Listener(self, generation, wake)],
-                                    timeout=self.notifier_timeout)
-        except (ValueError, RuntimeError) as exc:
-            bus.shutdown()
-            raise ValveBusError(f'cannot start the CAN receive thread on {self.interface!r} '
-                                f'{self.channel!r}: {exc}') from exc
-        self._bus, self._notifier, self._wake = bus, notifier, wake
+    def _receive_ids(self) -> Iterable[int]:
+        # Exact IDs, standard and extended alike: a wrong ID type still reaches the decoder
+        # and is counted.
+        return self._feedback_ids | self._command_ids
 
-    def _teardown(self) -> None:
-        bus, notifier, wake = self._bus, self._notifier, self._wake
-        self._bus = self._notifier = self._wake = None
+    def _start_receiving(self, bus: can.BusABC, listener: can.Listener) -> can.Notifier:
         with self._lock:
-            self._generation += 1  # late errors from the old thread are ignored
-        if wake is not None:
-            wake.set()
-        if notifier is not None:
-            notifier.stop(timeout=self.notifier_timeout * 5 + 1.0)
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except (can.CanError, OSError) as exc:
-                with self._lock:
-                    self._last_error = self._last_error or f'shutdown: {exc}'
+            self._sent.clear()
+        return super()._start_receiving(bus, listener)
 
     # -- commands ----------------------------------------------------------------------------
     def send(self, pressures: Sequence[float]) -> bool:
@@ -463,87 +625,6 @@ class ValveBus(ValveOutput):
                     self._next_retry = None
                     self._interval = self.backoff_initial
             return True
-
-    # -- recovery ----------------------------------------------------------------------------
-    def maybe_reconnect(self, now: float) -> bool:
-        """
-        If in ERROR and the backoff has elapsed at time ``now``, reopen; True on success.
-
-        The first attempt after an error is immediate; after each failed attempt the next one
-        waits ``backoff_initial``, then twice that, ... up to ``backoff_max``. After a success
-        the next attempt waits ``backoff_initial`` again (a flapping bus cannot spin).
-        """
-        with self._io_lock:
-            with self._lock:
-                if self._health is not BusHealth.ERROR:
-                    return False
-                if self._next_retry is not None and now < self._next_retry:
-                    return False
-                self._reconnect_attempts += 1
-                reason = self._last_error
-            self._teardown()
-            try:
-                self._start()
-            except ValveBusError as exc:
-                with self._lock:
-                    self._last_error = f'{exc} (after: {reason})'
-                    self._next_retry = now + self._interval
-                    self._interval = min(self._interval * 2.0, self.backoff_max)
-                return False
-            with self._lock:
-                self._health = BusHealth.OK
-                self._last_error = ''
-                self._reconnects += 1
-                self._next_retry = now + self.backoff_initial
-                self._interval = self.backoff_initial
-            return True
-
-    # -- state -------------------------------------------------------------------------------
-    @property
-    def health(self) -> BusHealth:
-        """Return the current health."""
-        with self._lock:
-            return self._health
-
-    @property
-    def bus(self) -> Optional[can.BusABC]:
-        """Return the python-can BusABC in use (None while closed); for tests, diagnostics."""
-        return self._bus
-
-    def status(self) -> BusStatus:
-        """Snapshot of health, last error and counters."""
-        with self._lock:
-            return BusStatus(
-                health=self._health, last_error=self._last_error,
-                frames_sent=self._frames_sent, send_failures=self._send_failures,
-                feedback_frames=self._feedback_frames, malformed_frames=self._malformed,
-                foreign_frames=self._foreign, malformed_by_kind=dict(self._malformed_by_kind),
-                receive_errors=self._receive_errors,
-                last_receive_error=self._last_receive_error,
-                last_receive_error_time=self._last_receive_error_time,
-                foreign_sender_frames=self._foreign_sender,
-                last_foreign_sender_id=self._foreign_sender_id,
-                last_foreign_sender_time=self._foreign_sender_time,
-                feedback_over_limit=self._over_limit, last_over_limit=self._last_over_limit,
-                reconnects=self._reconnects, reconnect_attempts=self._reconnect_attempts,
-                recoveries=self._recoveries, next_retry=self._next_retry,
-                receive_filter=self._receive_filter)
-
-    def latest_feedback(self) -> Optional[FeedbackSnapshot]:
-        """Latest reported pressures, or None if no feedback frame was ever decoded."""
-        with self._lock:
-            if self._feedback_frames == 0:
-                return None
-            stamps = self._fb_stamps.copy()
-            pressures = self._fb_pressures.copy()
-        oldest = float('nan') if np.isnan(stamps).any() else float(stamps.min())
-        return FeedbackSnapshot(pressures=pressures, stamps=stamps,
-                                latest_stamp=float(np.nanmax(stamps)), oldest_stamp=oldest)
-
-    def _set_error(self, reason: str) -> None:
-        with self._lock:
-            self._health = BusHealth.ERROR
-            self._last_error = reason
 
     # -- Notifier thread ---------------------------------------------------------------------
     def _on_frame(self, msg: can.Message) -> None:
@@ -595,15 +676,3 @@ class ValveBus(ValveOutput):
         stamp = self._clock()
         with self._lock:
             self._foreign_sender_time = stamp
-
-    def _on_receive_error(self, generation: int, exc: Exception) -> None:
-        stamp = self._clock()
-        cause = exc.__cause__
-        text = f'{type(exc).__name__}: {exc}' + (
-            f' ({type(cause).__name__}: {cause})' if cause is not None else '')
-        with self._lock:
-            if generation != self._generation:
-                return
-            self._receive_errors += 1
-            self._last_receive_error = text
-            self._last_receive_error_time = stamp

@@ -35,8 +35,7 @@ import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.devices.can_bus import (
-    BusHealth, BusStatus, DeviceConfigError, FeedbackSnapshot, RECEIVE_ERROR_RATE_LIMIT,
-    set_receive_filter, ValveBusError, ValveOutput)
+    BusHealth, CanBusOutput, check_seconds, DeviceConfigError)
 from agonist_ros.devices.canopen_layout import (
     CanopenLayout, HeartbeatWatch, ModulePlan, OBJ_ANALOG_INPUT_16, OBJ_ANALOG_OUTPUT_16,
     plan_modules, SdoWrite)
@@ -45,7 +44,6 @@ import canopen
 from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
-import numpy as np
 
 # The canopen package logs every SDO transfer (INFO) and each client-side abort (WARNING) on
 # its own; this module turns every failure into an error naming module, index, sub-index and
@@ -68,31 +66,6 @@ def _hex(value: Any) -> str:
     return f'0x{value:X}' if isinstance(value, int) and value >= 0 else repr(value)
 
 
-class _Listener(can.Listener):
-    """
-    Counts a receive error of the Notifier thread (the thread stays; sends are not affected).
-
-    As :class:`~agonist_ros.devices.can_bus.ValveBus`'s: the thread waits ``notifier_timeout``
-    only when errors come faster than ``RECEIVE_ERROR_RATE_LIMIT`` (a dead socket).
-    """
-
-    def __init__(self, owner: 'CanopenValveBus', generation: int) -> None:
-        self._owner, self._generation = owner, generation
-        self._window_start, self._window_errors = -math.inf, 0
-
-    def on_message_received(self, msg: can.Message) -> None:
-        pass
-
-    def on_error(self, exc: Exception) -> None:
-        self._owner._on_receive_error(self._generation, exc)
-        now = time.monotonic()
-        if now - self._window_start >= 0.1:
-            self._window_start, self._window_errors = now, 0
-        self._window_errors += 1
-        if self._window_errors > RECEIVE_ERROR_RATE_LIMIT * 0.1:
-            time.sleep(self._owner.notifier_timeout)
-
-
 class _ModuleState:
 
     def __init__(self, plan: ModulePlan) -> None:
@@ -105,14 +78,22 @@ class _ModuleState:
         self.boot_ups = 0
 
 
-class CanopenValveBus(ValveOutput):
+class CanopenValveBus(CanBusOutput):
     """
     The ``canopen`` layout's modules on one python-can bus (see the module docstring).
 
     ``interface``/``channel``/``bitrate``/``bus_kwargs`` go to :func:`can.Bus`. ``clock``
     stamps heartbeats and feedback (pass the node clock's seconds, as to ``ValveBus``).
-    Thread-safe.
+    The bus, its receive thread, receive errors, the backoff of :meth:`maybe_reconnect`, the
+    status and the feedback are :class:`~agonist_ros.devices.can_bus.CanBusOutput`'s. Each
+    open configures every module by SDO: :meth:`open` asks a module that does not answer yet
+    (it boots after the PC) again until the layout's ``boot_timeout``; each reconnect asks
+    once (one SDO timeout, the executor waits on it) and runs the whole configure sequence, so
+    a module that rebooted or lost its heartbeat comes back configured. Thread-safe.
     """
+
+    #: the monitor thread waits on the state lock
+    _STATE_LOCK = threading.Condition
 
     def __init__(self, layout: CanopenLayout, n_channels: int, interface: str, channel: Any,
                  bitrate: Optional[int] = None, bus_kwargs: Optional[Mapping[str, Any]] = None,
@@ -122,81 +103,31 @@ class CanopenValveBus(ValveOutput):
                  bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
         if not isinstance(layout, CanopenLayout):
             raise ValueError(f'layout must be a CanopenLayout, got {type(layout).__name__}')
-        if not isinstance(interface, str) or not interface:
-            raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
-        for name, value in (('send_timeout', send_timeout), ('backoff_initial', backoff_initial),
-                            ('backoff_max', backoff_max), ('notifier_timeout', notifier_timeout),
-                            ('sdo_timeout', sdo_timeout)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f'{name} must be a finite number > 0 s, got {value!r}')
+        super().__init__(int(n_channels), interface, channel, bitrate, bus_kwargs,
+                         send_timeout=send_timeout, backoff_initial=backoff_initial,
+                         backoff_max=backoff_max, notifier_timeout=notifier_timeout,
+                         clock=clock, bus_factory=bus_factory)
+        self.sdo_timeout = check_seconds('sdo_timeout', sdo_timeout)
         self.layout = layout
-        self.n_channels = int(n_channels)
         try:
             self._ods = {n: canopen.import_od(layout.eds_of(n), n) for n in layout.node_ids}
         except (OSError, KeyError) as exc:
             raise ValueError(f'canopen.eds: cannot read an EDS: {exc}') from exc
         self.plans: Tuple[ModulePlan, ...] = plan_modules(layout, self.n_channels, self._ods)
-        self.interface, self.channel, self.bitrate = interface, channel, bitrate
-        self.bus_kwargs = dict(bus_kwargs or {})
-        self.send_timeout = float(send_timeout)
-        self.backoff_initial, self.backoff_max = float(backoff_initial), float(backoff_max)
-        self.notifier_timeout = float(notifier_timeout)
-        self.sdo_timeout = float(sdo_timeout)
-        self._clock = clock
-        self._bus_factory = bus_factory or can.Bus
-        self._lock = threading.Condition()      # state, counters, the heartbeat watch
-        self._io_lock = threading.RLock()       # bus/network lifetime vs send
-        self._bus: Optional[can.BusABC] = None
         self._network: Optional[canopen.Network] = None
         self._last_beat = -math.inf             # time.monotonic() of the last PC heartbeat
-        self._generation = 0
-        self._health = BusHealth.CLOSED
-        self._last_error = ''
         self._active = False
         self._expected = 'PRE-OPERATIONAL'
         self._nmt_time = -math.inf
         self._modules = {p.node_id: _ModuleState(p) for p in self.plans}
         self._watch = HeartbeatWatch(layout.module_timeout)
-        self._counts = dict.fromkeys(('frames_sent', 'send_failures', 'feedback_frames',
-                                      'receive_errors', 'reconnects', 'reconnect_attempts',
-                                      'heartbeat_losses', 'emcy', 'vents_by_monitor',
+        #: the counters of this layout beside the shared ones (see :meth:`counters`)
+        self._counts = dict.fromkeys(('heartbeat_losses', 'emcy', 'vents_by_monitor',
                                       'heartbeats_sent'), 0)
-        self._next_retry: Optional[float] = None
-        self._interval = self.backoff_initial
-        self._receive_filter = ''
-        self._last_receive_error = ''
-        self._last_receive_error_time = math.nan
-        self._fb_pressures = np.full(self.n_channels, np.nan)
-        self._fb_stamps = np.full(self.n_channels, np.nan)
         self._stop = threading.Event()
         self._monitor: Optional[threading.Thread] = None
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def open(self, boot_timeout: Optional[float] = None) -> None:  # noqa: A003
-        """
-        Open the bus and configure every module; raise ValveBusError / CanopenConfigError.
-
-        A module that does not answer SDO yet (it boots after the PC) is asked again until
-        ``boot_timeout`` s (default: the layout's ``boot_timeout``) have passed.
-        """
-        with self._io_lock:
-            self._teardown()
-            try:
-                self._start_network()
-                self._wait_for_modules(self.layout.boot_timeout if boot_timeout is None
-                                       else boot_timeout)
-                self._configure()
-            except ValveBusError as exc:
-                self._set_error(str(exc))
-                self._teardown()
-                raise
-            with self._lock:
-                self._health = BusHealth.OK
-                self._last_error = ''
-            self._start_monitor()
-            if self._active:
-                self._start_modules()
-
     def activate(self) -> None:
         """NMT start every module and send the first heartbeat (then :meth:`send` does)."""
         with self._io_lock:
@@ -218,44 +149,19 @@ class CanopenValveBus(ValveOutput):
                 self._vent_now()
                 self._nmt_all('STOPPED')
             self._active = False
-            self._teardown()
-            with self._lock:
-                self._health = BusHealth.CLOSED
-                self._next_retry = None
+            super().close()
 
-    def __enter__(self) -> 'CanopenValveBus':
-        self.open()
-        return self
-
-    def __exit__(self, *exc_info: Any) -> None:
-        self.close()
-
-    def _start_network(self) -> None:
-        kwargs = dict(self.bus_kwargs)
-        if self.bitrate is not None:
-            kwargs['bitrate'] = self.bitrate
-        try:
-            bus = self._bus_factory(interface=self.interface, channel=self.channel, **kwargs)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise ValveBusError(f'cannot open CAN interface {self.interface!r} channel '
-                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
+    def _receive_ids(self) -> List[int]:
         ids = []
         for plan in self.plans:
             n = plan.node_id
             ids += [0x580 + n, 0x700 + n, 0x80 + n] + [t.cob_id for t in plan.tpdos]
-        try:
-            receive_filter = set_receive_filter(bus, ids)
-        except (can.CanError, OSError, ValueError) as exc:
-            bus.shutdown()
-            raise ValveBusError(f'cannot set the receive filter on {self.interface!r} '
-                                f'{self.channel!r}: {type(exc).__name__}: {exc}') from exc
-        with self._lock:
-            self._generation += 1
-            generation = self._generation
-            self._receive_filter = receive_filter
+        return ids
+
+    def _start_receiving(self, bus: can.BusABC, listener: can.Listener) -> can.Notifier:
         network = canopen.Network(bus)
         network.NOTIFIER_CYCLE = self.notifier_timeout
-        network.listeners.append(_Listener(self, generation))
+        network.listeners.append(listener)
         for state in self._modules.values():
             node = canopen.RemoteNode(state.plan.node_id, self._ods[state.plan.node_id])
             node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
@@ -263,29 +169,26 @@ class CanopenValveBus(ValveOutput):
             node.emcy.add_callback(self._emcy_callback(state))
             network.subscribe(0x700 + node.id, self._on_heartbeat)
             state.node = node
-        try:
-            network.connect()
-        except (can.CanError, OSError, RuntimeError) as exc:
-            bus.shutdown()
-            raise ValveBusError(f'cannot start the CAN receive thread on {self.interface!r} '
-                                f'{self.channel!r}: {exc}') from exc
-        self._bus, self._network = bus, network
+        network.connect()
+        self._network = network
+        return network.notifier
+
+    def _configure_devices(self, reconnect: bool) -> None:
+        self._wait_for_modules(0.0 if reconnect else self.layout.boot_timeout)
+        self._configure()
+
+    def _started(self) -> None:
+        self._start_monitor()
+        if self._active:
+            self._start_modules()
 
     def _teardown(self) -> None:
         self._stop_monitor()
-        network, self._network, self._bus = self._network, None, None
+        self._network = None
         with self._lock:
-            self._generation += 1
             for key in self._watch.watched():
                 self._watch.forget(key)
-        if network is not None:
-            if network.notifier is not None:
-                network.notifier.stop(self.notifier_timeout * 5 + 1.0)
-            try:
-                network.bus.shutdown()
-            except (can.CanError, OSError) as exc:
-                with self._lock:
-                    self._last_error = self._last_error or f'shutdown: {exc}'
+        super()._teardown()
 
     # -- configure (SDO) ---------------------------------------------------------------------
     def _wait_for_modules(self, boot_timeout: float) -> None:
@@ -487,16 +390,8 @@ class CanopenValveBus(ValveOutput):
                 for actuator, value in zip(actuators, values):
                     self._fb_pressures[actuator] = value
                     self._fb_stamps[actuator] = stamp
-                self._counts['feedback_frames'] += 1
+                self._feedback_frames += 1
         return on_tpdo
-
-    def _on_receive_error(self, generation: int, exc: Exception) -> None:
-        with self._lock:
-            if generation != self._generation:
-                return
-            self._counts['receive_errors'] += 1
-            self._last_receive_error = f'{type(exc).__name__}: {exc}'
-            self._last_receive_error_time = self._clock()
 
     # -- commands ----------------------------------------------------------------------------
     def send(self, pressures: Sequence[float]) -> bool:
@@ -534,14 +429,14 @@ class CanopenValveBus(ValveOutput):
                     bus.send(msg, timeout=self.send_timeout)
                 except (can.CanError, OSError) as exc:
                     with self._lock:
-                        self._counts['frames_sent'] += sent
-                        self._counts['send_failures'] += 1
+                        self._frames_sent += sent
+                        self._send_failures += 1
                     self._set_error(f'send of RPDO 0x{msg.arbitration_id:X} failed: '
                                     f'{type(exc).__name__}: {exc}')
                     return False
                 sent += 1
         with self._lock:
-            self._counts['frames_sent'] += sent
+            self._frames_sent += sent
         return True
 
     def _vent_now(self) -> bool:
@@ -549,59 +444,11 @@ class CanopenValveBus(ValveOutput):
         zero = self.layout.to_counts(0.0)
         return self._send_counts([zero] * self.n_channels)
 
-    # -- recovery ----------------------------------------------------------------------------
-    def maybe_reconnect(self, now: float) -> bool:
-        """
-        In ERROR, once the backoff has elapsed at ``now``: reopen, reconfigure, restart.
-
-        Each attempt reopens the bus and runs the whole configure sequence (a module that
-        rebooted or lost its heartbeat comes back configured); a module that does not answer
-        fails the attempt within one SDO timeout. Backoff as :class:`ValveBus`: at once, then
-        ``backoff_initial``, doubling up to ``backoff_max``.
-        """
-        with self._io_lock:
-            with self._lock:
-                if self._health is not BusHealth.ERROR:
-                    return False
-                if self._next_retry is not None and now < self._next_retry:
-                    return False
-                self._counts['reconnect_attempts'] += 1
-                reason = self._last_error
-            try:
-                self.open(boot_timeout=0.0)   # one SDO timeout: the executor waits on this
-            except ValveBusError as exc:
-                with self._lock:
-                    self._last_error = f'{exc} (after: {reason})'
-                    self._next_retry = now + self._interval
-                    self._interval = min(self._interval * 2.0, self.backoff_max)
-                return False
-            with self._lock:
-                self._counts['reconnects'] += 1
-                self._next_retry = now + self.backoff_initial
-                self._interval = self.backoff_initial
-            return True
-
     # -- state -------------------------------------------------------------------------------
-    @property
-    def health(self) -> BusHealth:
-        """Return the current health."""
-        with self._lock:
-            return self._health
-
-    @property
-    def bus(self) -> Optional[can.BusABC]:
-        """Return the python-can bus in use (None while closed)."""
-        return self._bus
-
     @property
     def full_scale_mpa(self) -> float:
         """Return the largest pressure the modules' outputs encode, MPa."""
         return self.layout.full_scale_mpa
-
-    @property
-    def hardware_id(self) -> str:
-        """Return ``interface:channel`` (the diagnostics' hardware_id)."""
-        return f'{self.interface}:{self.channel}'
 
     def describe(self) -> str:
         """Return e.g. ``socketcan 'can0' (canopen: modules [2] configured, ...)``."""
@@ -614,25 +461,13 @@ class CanopenValveBus(ValveOutput):
         """Return the RPDOs of one setpoint cycle."""
         return sum(len(p.rpdos) for p in self.plans)
 
-    def status(self) -> BusStatus:
-        """Snapshot of health, last error and counters (the fields of ``ValveBus.status``)."""
-        with self._lock:
-            c = self._counts
-            return BusStatus(
-                health=self._health, last_error=self._last_error,
-                frames_sent=c['frames_sent'], send_failures=c['send_failures'],
-                feedback_frames=c['feedback_frames'], malformed_frames=0, foreign_frames=0,
-                receive_errors=c['receive_errors'],
-                last_receive_error=self._last_receive_error,
-                last_receive_error_time=self._last_receive_error_time,
-                reconnects=c['reconnects'],
-                reconnect_attempts=c['reconnect_attempts'], next_retry=self._next_retry,
-                receive_filter=self._receive_filter)
-
     def counters(self) -> Dict[str, int]:
         """Counters of the canopen layout (heartbeat losses, EMCY, vents by the monitor...)."""
         with self._lock:
-            return dict(self._counts)
+            return {'frames_sent': self._frames_sent, 'send_failures': self._send_failures,
+                    'feedback_frames': self._feedback_frames,
+                    'receive_errors': self._receive_errors, 'reconnects': self._reconnects,
+                    'reconnect_attempts': self._reconnect_attempts, **self._counts}
 
     def modules(self) -> Dict[int, Dict[str, Any]]:
         """Per module: NMT state (last heartbeat), heartbeat age, EMCY count and the last."""
@@ -648,18 +483,3 @@ class CanopenValveBus(ValveOutput):
                     'emcy_count': state.emcy_count, 'last_emcy': state.last_emcy,
                     'emcy_active': state.emcy_active, 'boot_ups': state.boot_ups}
             return out
-
-    def latest_feedback(self) -> Optional[FeedbackSnapshot]:
-        """Latest pressures from the analogue inputs (TPDO), or None before the first."""
-        with self._lock:
-            if self._counts['feedback_frames'] == 0:
-                return None
-            stamps, pressures = self._fb_stamps.copy(), self._fb_pressures.copy()
-        oldest = float('nan') if np.isnan(stamps).any() else float(stamps.min())
-        return FeedbackSnapshot(pressures=pressures, stamps=stamps,
-                                latest_stamp=float(np.nanmax(stamps)), oldest_stamp=oldest)
-
-    def _set_error(self, reason: str) -> None:
-        with self._lock:
-            self._health = BusHealth.ERROR
-            self._last_error = reason

@@ -38,7 +38,7 @@ from agonist_ros.devices.can_bus import (
     BusHealth, CanBusOutput, check_seconds, DeviceConfigError)
 from agonist_ros.devices.canopen_layout import (
     CanopenLayout, HeartbeatWatch, ModulePlan, OBJ_ANALOG_INPUT_16, OBJ_ANALOG_OUTPUT_16,
-    plan_modules, SdoWrite)
+    PdoPlan, plan_modules, SdoWrite)
 import can
 import canopen
 from canopen.emcy import EmcyError
@@ -64,6 +64,15 @@ class CanopenConfigError(DeviceConfigError):
 
 def _hex(value: Any) -> str:
     return f'0x{value:X}' if isinstance(value, int) and value >= 0 else repr(value)
+
+
+def _map_pdo(pdo_map: Any, pdo: PdoPlan, index: int) -> Any:
+    """Set ``pdo_map`` (the driver's copy of a module's PDO) to the plan's ``pdo``; return it."""
+    pdo_map.clear()
+    pdo_map.cob_id, pdo_map.enabled, pdo_map.trans_type = pdo.cob_id, True, 255
+    for sub in pdo.subindices:
+        pdo_map.add_variable(index, sub, 16)   # one 16-bit analogue value of object ``index``
+    return pdo_map
 
 
 class _ModuleState:
@@ -215,20 +224,11 @@ class CanopenValveBus(CanBusOutput):
             node = state.node
             for write in state.plan.writes:
                 self._write_verified(node, write)
-            state.rpdo_maps = []
-            for pdo in state.plan.rpdos:
-                pdo_map = node.rpdo[pdo.number]
-                pdo_map.clear()
-                pdo_map.cob_id, pdo_map.enabled, pdo_map.trans_type = pdo.cob_id, True, 255
-                for sub in pdo.subindices:
-                    pdo_map.add_variable(OBJ_ANALOG_OUTPUT_16, sub, 16)
-                state.rpdo_maps.append((pdo_map, pdo.actuators))
+            state.rpdo_maps = [
+                (_map_pdo(node.rpdo[pdo.number], pdo, OBJ_ANALOG_OUTPUT_16), pdo.actuators)
+                for pdo in state.plan.rpdos]
             for pdo in state.plan.tpdos:
-                pdo_map = node.tpdo[pdo.number]
-                pdo_map.clear()
-                pdo_map.cob_id, pdo_map.enabled, pdo_map.trans_type = pdo.cob_id, True, 255
-                for sub in pdo.subindices:
-                    pdo_map.add_variable(OBJ_ANALOG_INPUT_16, sub, 16)
+                pdo_map = _map_pdo(node.tpdo[pdo.number], pdo, OBJ_ANALOG_INPUT_16)
                 pdo_map.callbacks = [self._feedback_callback(pdo.actuators)]
                 pdo_map.subscribe()
         now = self._clock()

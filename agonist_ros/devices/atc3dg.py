@@ -49,12 +49,11 @@ import ctypes
 from dataclasses import dataclass
 import math
 import os
-import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
-from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
+from agonist_ros.devices.sensor_backend import BackendStats, OnSample, ThreadedBackend
 
 # -- ATC3DG.h: enumerated constants -------------------------------------------------------
 #: enum BIRD_ERROR_CODES (the "Code" field, bits 0-15, of every return value); the codes this
@@ -402,7 +401,7 @@ class SensorInfo:
     attached: bool
 
 
-class Atc3dgTracker(SensorBackend):
+class Atc3dgTracker(ThreadedBackend):
     """
     Every used sensor of a 3D Guidance tracker, read in a thread at the measurement rate.
 
@@ -445,19 +444,12 @@ class Atc3dgTracker(SensorBackend):
         self.read_mode = read
         self._requested_transmitter = int(transmitter)
         self._metric = bool(metric)
-        self._clock = clock
-        self._on_sample = on_sample
         self._period = 1.0 / self.measurement_rate
         self._filter = RecordFilter(self.sensors, max_quality,
                                     frozen_after=FROZEN_PERIODS * self._period)
-        self._lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        super().__init__(on_sample, clock=clock, thread_name='atc3dg-rx')
         self._reads = 0
         self._error_returns = 0
-        self._callback_errors = 0
-        self._last_error = ''
-        self._last_sample_time = math.nan
         self._last_status: Dict[int, int] = {}
         self._last_quality: Dict[int, int] = {}
         self._problem = ''
@@ -555,32 +547,14 @@ class Atc3dgTracker(SensorBackend):
         return f'{os.path.basename(self.api.path)} tx{self.transmitter} sensors {sensors}'
 
     # -- SensorBackend ----------------------------------------------------------------------
-    def start(self, on_sample: Optional[OnSample] = None) -> None:
-        """Start the reader (opens the system again after :meth:`stop`)."""
-        if on_sample is not None:
-            self._on_sample = on_sample
-        if self._on_sample is None:
-            raise ValueError('on_sample callback is required (constructor or start())')
-        if self._thread is not None and self._thread.is_alive():
-            return
+    def _prepare(self) -> None:
+        # start() after stop() opens the system again
         if not self._open:
             self._open_system()
-        self._stop_event.clear()
-        self._thread = threading.Thread(target=self._run, name='atc3dg-rx', daemon=True)
-        self._thread.start()
 
-    def stop(self) -> None:
-        """Join the reader, turn the transmitter off and close the system."""
-        self._stop_event.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        self._thread = None
+    def _stopped(self) -> None:
+        # the reader has ended: transmitter off, system closed
         self._close_system()
-
-    def close(self) -> None:
-        """Stop and close; idempotent."""
-        self.stop()
 
     def stats(self) -> BackendStats:
         """Return the counters: ``received`` new measurements, refusals by kind (malformed)."""
@@ -589,12 +563,8 @@ class Atc3dgTracker(SensorBackend):
             by_kind = dict(f.refused)
             if self._error_returns:
                 by_kind['error_return'] = self._error_returns
-            return BackendStats(
-                received=f.new, accepted=f.accepted, malformed=sum(by_kind.values()),
-                malformed_by_kind=by_kind,
-                callback_errors=self._callback_errors, last_error=self._last_error,
-                last_sample_time=self._last_sample_time,
-                running=self._thread is not None and self._thread.is_alive())
+            return self._stats(received=f.new, accepted=f.accepted,
+                               malformed=sum(by_kind.values()), malformed_by_kind=by_kind)
 
     def problem(self) -> str:
         """Return why the last read was refused ('' while reads are accepted)."""
@@ -650,13 +620,8 @@ class Atc3dgTracker(SensorBackend):
                 elif verdict.kinds:
                     self._last_error = self._problem = verdict.reason
             if verdict.accepted:
-                sample = TrackerSample(max(r.time for r in records.values()), records)
-                try:
-                    self._on_sample(sample, now)
-                except Exception as exc:  # the callback's fault: count it, keep reading
-                    with self._lock:
-                        self._callback_errors += 1
-                        self._last_error = f'on_sample raised {type(exc).__name__}: {exc}'
+                self._deliver(TrackerSample(max(r.time for r in records.values()), records),
+                              now)
             if poll:
                 next_read += poll
                 delay = next_read - self._clock()

@@ -9,17 +9,16 @@ and calls ``on_sample(sample, receive_time)``.
 
 import math
 import socket
-import threading
 import time
-from typing import Any, Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 from agonist_ros.devices.glove_wire import decode_packet, KIND_COUNT, MAX_CHANNELS, PacketError
-from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
+from agonist_ros.devices.sensor_backend import BackendStats, OnSample, ThreadedBackend
 from agonist_ros.devices.sequence_filter import SequenceFilter
 from agonist_ros.devices.source_lock import SourceLock
 
 
-class GloveReceiver(SensorBackend):
+class GloveReceiver(ThreadedBackend):
     """
     UDP glove stream receiver: decode, one sender, channel count, sequence, in a thread.
 
@@ -53,21 +52,13 @@ class GloveReceiver(SensorBackend):
         if isinstance(min_channels, bool) or not isinstance(min_channels, int) \
                 or not 1 <= min_channels <= MAX_CHANNELS:
             raise ValueError(f'min_channels = {min_channels!r} is outside [1, {MAX_CHANNELS}]')
-        self._on_sample = on_sample
         self._expected = expected_channels
         self._min_channels = min_channels
         self._source = SourceLock(source_timeout)
-        self._clock = clock
         self._filter = sequence_filter or SequenceFilter()
-        self._lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: Optional[threading.Thread] = None
         self._received = 0
         self._malformed = 0
         self._by_kind: Dict[str, int] = {}
-        self._callback_errors = 0
-        self._last_error = ''
-        self._last_sample_time = math.nan
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((host, port))
@@ -75,57 +66,30 @@ class GloveReceiver(SensorBackend):
             self._sock.close()
             raise OSError(exc.errno, f'cannot bind UDP {host}:{port}: {exc.strerror}') from exc
         self._sock.settimeout(poll_timeout)
+        super().__init__(on_sample, clock=clock, thread_name=f'glove-rx {self.address}')
 
     @property
     def address(self) -> Tuple[str, int]:
         """Bound (host, port)."""
         return self._sock.getsockname()[:2]
 
-    def start(self, on_sample: Optional[OnSample] = None) -> None:
-        """Start the receive thread; ``on_sample`` overrides the constructor's callback."""
-        if on_sample is not None:
-            self._on_sample = on_sample
-        if self._on_sample is None:
-            raise ValueError('on_sample callback is required (constructor or start())')
+    def _prepare(self) -> None:
         if self._sock.fileno() < 0:
             raise RuntimeError('receiver is closed')
-        if self._thread is not None and self._thread.is_alive():
-            return
-        self._stop_event.clear()
-        self._thread = threading.Thread(target=self._run, name=f'glove-rx {self.address}',
-                                        daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the thread (returns within about ``poll_timeout``)."""
-        self._stop_event.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        self._thread = None
 
     def close(self) -> None:
-        """Stop and close the socket (idempotent)."""
+        """Stop (within about ``poll_timeout``) and close the socket (idempotent)."""
         self.stop()
         self._sock.close()
-
-    def __enter__(self) -> 'GloveReceiver':
-        return self
-
-    def __exit__(self, *exc_info: Any) -> None:
-        self.close()
 
     def stats(self) -> BackendStats:
         """Counters snapshot."""
         f, src = self._filter, self._source
         with self._lock:
-            return BackendStats(
+            return self._stats(
                 received=self._received, accepted=f.accepted, malformed=self._malformed,
                 malformed_by_kind=dict(self._by_kind), duplicates=f.duplicates,
                 out_of_order=f.out_of_order, lost=f.lost, restarts=f.restarts,
-                callback_errors=self._callback_errors, last_error=self._last_error,
-                last_sample_time=self._last_sample_time,
-                running=self._thread is not None and self._thread.is_alive(),
                 source=_address_text(src.source), foreign_packets=src.foreign_packets,
                 foreign_source=_address_text(src.foreign_source),
                 source_changes=src.source_changes)
@@ -174,14 +138,8 @@ class GloveReceiver(SensorBackend):
                 if verdict.accepted:
                     source.accepted(address, now)
                     self._last_sample_time = now
-            if not verdict.accepted:
-                continue
-            try:
-                self._on_sample(sample, now)
-            except Exception as exc:  # the callback's fault: count it, keep receiving
-                with self._lock:
-                    self._callback_errors += 1
-                    self._last_error = f'on_sample raised {type(exc).__name__}: {exc}'
+            if verdict.accepted:
+                self._deliver(sample, now)
 
     def _count_rule(self, count: int) -> str:
         if count < self._min_channels:

@@ -22,12 +22,11 @@ from dataclasses import dataclass
 import math
 import os
 import pathlib
-import threading
 import time
 from typing import Callable, List, Optional, Sequence, Tuple
 
 from agonist_ros.devices.glove_wire import GloveSample, MAX_CHANNELS, UNIT_CODES
-from agonist_ros.devices.sensor_backend import BackendStats, OnSample, SensorBackend
+from agonist_ros.devices.sensor_backend import BackendStats, OnSample, ThreadedBackend
 
 
 class RecordingError(ValueError):
@@ -139,7 +138,7 @@ def load_recording(path, topic: str = '/joint_states') -> Recording:
     return read_bag(p, topic)
 
 
-class ReplayBackend(SensorBackend):
+class ReplayBackend(ThreadedBackend):
     """
     Play a :class:`Recording` as glove samples, in a thread, at its recorded pace.
 
@@ -154,45 +153,14 @@ class ReplayBackend(SensorBackend):
                  on_sample: Optional[OnSample] = None) -> None:
         if not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
             raise ValueError(f'replay.speed must be a finite number > 0, got {speed!r}')
+        super().__init__(on_sample, clock=clock, thread_name='replay')
         self.recording = recording
         self.speed = float(speed)
         self.loop = bool(loop)
-        self._clock = clock
-        self._on_sample = on_sample
-        self._lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: Optional[threading.Thread] = None
         self._sent = 0
         self._passes = 0
-        self._callback_errors = 0
-        self._last_error = ''
-        self._last_sample_time = math.nan
         n = len(recording.times)
         self._gap = recording.duration / (n - 1) if n > 1 else 0.01
-
-    def start(self, on_sample: Optional[OnSample] = None) -> None:
-        """Start playing from the first sample."""
-        if on_sample is not None:
-            self._on_sample = on_sample
-        if self._on_sample is None:
-            raise ValueError('on_sample callback is required (constructor or start())')
-        if self._thread is not None and self._thread.is_alive():
-            return
-        self._stop_event.clear()
-        self._thread = threading.Thread(target=self._run, name='replay', daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop playing (returns at once; the thread ends before its next sample)."""
-        self._stop_event.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        self._thread = None
-
-    def close(self) -> None:
-        """Stop; idempotent."""
-        self.stop()
 
     @property
     def finished(self) -> bool:
@@ -203,11 +171,7 @@ class ReplayBackend(SensorBackend):
     def stats(self) -> BackendStats:
         """Return the counters: every replayed sample is received and accepted."""
         with self._lock:
-            return BackendStats(received=self._sent, accepted=self._sent,
-                                callback_errors=self._callback_errors,
-                                last_error=self._last_error,
-                                last_sample_time=self._last_sample_time,
-                                running=self._thread is not None and self._thread.is_alive())
+            return self._stats(received=self._sent, accepted=self._sent)
 
     def _run(self) -> None:
         rec, seq = self.recording, 0
@@ -223,12 +187,7 @@ class ReplayBackend(SensorBackend):
                 with self._lock:
                     self._sent += 1
                     self._last_sample_time = now
-                try:
-                    self._on_sample(sample, now)
-                except Exception as exc:  # the callback's fault: count it, keep playing
-                    with self._lock:
-                        self._callback_errors += 1
-                        self._last_error = f'on_sample raised {type(exc).__name__}: {exc}'
+                self._deliver(sample, now)
                 seq = (seq + 1) % (1 << 32)
             with self._lock:
                 self._passes += 1

@@ -28,11 +28,11 @@ import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
-from agonist_ros.devices.can_bus import set_receive_filter
 from agonist_ros.devices.canopen_layout import (
     CanopenLayout, COUNTS_MAX, COUNTS_MIN, HeartbeatWatch, OBJ_ANALOG_INPUT_16,
     OBJ_ANALOG_OUTPUT_16, OBJ_CONSUMER_HEARTBEAT, OBJ_ERROR_BEHAVIOUR, OBJ_OUTPUT_ERROR_MODE,
     OBJ_OUTPUT_ERROR_VALUE, OBJ_RPDO_COMM, plan_modules)
+from agonist_ros.sim.emulators import measured_pressures, open_device_bus
 import can
 import canopen
 from canopen.sdo import SdoAbortedError
@@ -107,19 +107,8 @@ class CanopenRegulatorEmulator:
         self._emcy_sent = 0
         self._sdo_writes = 0
         self._errors: List[str] = []
-        self.receive_filter = ''
-        if isinstance(bus_or_config, can.BusABC):
-            bus, self._owns_bus = bus_or_config, False
-        elif isinstance(bus_or_config, Mapping):
-            bus, self._owns_bus = can.Bus(**dict(bus_or_config)), True
-            try:
-                self.receive_filter = set_receive_filter(bus, self._listened_ids())
-            except BaseException:
-                bus.shutdown()
-                raise
-        else:
-            raise ValueError('bus_or_config must be a can.BusABC or a mapping of can.Bus '
-                             f'arguments, got {type(bus_or_config).__name__}')
+        bus, self._owns_bus, self.receive_filter = open_device_bus(bus_or_config,
+                                                                   self._listened_ids)
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = notifier_timeout
         self._modules: Dict[int, _Module] = {}
@@ -312,12 +301,7 @@ class CanopenRegulatorEmulator:
         Only modules in OPERATIONAL with an enabled TPDO send. Values are clamped into the
         16-bit input range like a saturating sensor; NaN/Inf raise ``ValueError``.
         """
-        p = np.asarray(actual_pressures, dtype=float)
-        if p.shape != (self.n_channels,):
-            raise ValueError(f'expected {self.n_channels} pressures, got shape {p.shape}')
-        if not np.isfinite(p).all():
-            i = int(np.flatnonzero(~np.isfinite(p))[0])
-            raise ValueError(f'actual_pressures[{i}] = {p[i]} is not finite')
+        p = measured_pressures(actual_pressures, self.n_channels)
         if not self.layout.feedback:
             return 0
         by_output = {w: p[i] for i, w in enumerate(self.wiring)}

@@ -14,7 +14,7 @@ trial exercises the real driver and bridge code.
 import math
 import threading
 import time
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Sequence, Tuple, Union
 
 from agonist_ros.devices.can_bus import RECEIVE_ERROR_RATE_LIMIT, set_receive_filter
 from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
@@ -22,6 +22,39 @@ from agonist_ros.devices.glove_sender import GloveSender
 from agonist_ros.devices.glove_wire import SEQ_MOD, UNIT_CODES
 import can
 import numpy as np
+
+
+def open_device_bus(bus_or_config: Union[can.BusABC, Mapping[str, Any]],
+                    receive_ids: Callable[[], Iterable[int]]) -> Tuple[can.BusABC, bool, str]:
+    """
+    Return ``(bus, owned, receive_filter)`` of an emulated device's ``bus_or_config``.
+
+    An open ``can.BusABC`` is used as given (not owned, no filter: ``''``); a mapping of
+    :func:`can.Bus` arguments opens a bus the device owns, filtered to ``receive_ids()`` (as a
+    device's acceptance filter does); anything else is a ``ValueError``.
+    """
+    if isinstance(bus_or_config, can.BusABC):
+        return bus_or_config, False, ''
+    if not isinstance(bus_or_config, Mapping):
+        raise ValueError('bus_or_config must be a can.BusABC or a mapping of can.Bus '
+                         f'arguments, got {type(bus_or_config).__name__}')
+    bus = can.Bus(**dict(bus_or_config))
+    try:
+        return bus, True, set_receive_filter(bus, receive_ids())
+    except BaseException:
+        bus.shutdown()
+        raise
+
+
+def measured_pressures(actual_pressures: Sequence[float], n_channels: int) -> np.ndarray:
+    """Return the pressures a device reports as an array; ValueError for a wrong shape or NaN."""
+    p = np.asarray(actual_pressures, dtype=float)
+    if p.shape != (n_channels,):
+        raise ValueError(f'expected {n_channels} pressures, got shape {p.shape}')
+    if not np.isfinite(p).all():
+        i = int(np.flatnonzero(~np.isfinite(p))[0])
+        raise ValueError(f'actual_pressures[{i}] = {p[i]} is not finite')
+    return p
 
 
 class _RegulatorListener(can.Listener):
@@ -78,22 +111,11 @@ class RegulatorEmulator:
             raise ValueError(f'device_timeout must be a finite number >= 0 s (0 = none), got '
                              f'{device_timeout!r}')
         self.device_timeout = float(device_timeout)
+        first = layout.command_base_id
+        self.bus, self._owns_bus, receive_filter = open_device_bus(
+            bus_or_config, lambda: range(first, first + self.codec.n_frames))
         #: where the bus drops frames other than commands ('' on a caller's bus)
-        self.receive_filter = ''
-        if isinstance(bus_or_config, can.BusABC):
-            self.bus, self._owns_bus = bus_or_config, False
-        elif isinstance(bus_or_config, Mapping):
-            self.bus, self._owns_bus = can.Bus(**dict(bus_or_config)), True
-            first = layout.command_base_id
-            try:
-                self.receive_filter = set_receive_filter(
-                    self.bus, range(first, first + self.codec.n_frames))
-            except BaseException:
-                self.bus.shutdown()
-                raise
-        else:
-            raise ValueError('bus_or_config must be a can.BusABC or a mapping of can.Bus '
-                             f'arguments, got {type(bus_or_config).__name__}')
+        self.receive_filter = receive_filter
         self._clock = clock
         self._cond = threading.Condition()
         self._commanded = np.zeros(self.n_channels)
@@ -198,13 +220,8 @@ class RegulatorEmulator:
         Values are clamped into the encodable ``[0, full_scale]`` like a saturating sensor;
         NaN/Inf raise ``ValueError``. ``can.CanError`` from the bus propagates.
         """
-        p = np.asarray(actual_pressures, dtype=float)
-        if p.shape != (self.n_channels,):
-            raise ValueError(f'expected {self.n_channels} pressures, got shape {p.shape}')
-        if not np.isfinite(p).all():
-            i = int(np.flatnonzero(~np.isfinite(p))[0])
-            raise ValueError(f'actual_pressures[{i}] = {p[i]} is not finite')
-        p = np.clip(p, 0.0, self.layout.full_scale_mpa)
+        p = np.clip(measured_pressures(actual_pressures, self.n_channels), 0.0,
+                    self.layout.full_scale_mpa)
         for msg in self.codec.encode_feedback(p):
             self.bus.send(msg, timeout=0.1)
 

@@ -53,6 +53,7 @@ import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core.hinge import HingeCalibration, HingeMap, JointSensors
+from agonist_ros.devices.checks import require_int, require_positive
 from agonist_ros.devices.sensor_backend import BackendStats, OnSample, ThreadedBackend
 
 # -- ATC3DG.h: enumerated constants -------------------------------------------------------
@@ -319,15 +320,9 @@ class RecordFilter:
                  frozen_after: float = 0.05) -> None:
         if not sensors:
             raise ValueError('at least one sensor must be checked')
-        if isinstance(max_quality, bool) or not isinstance(max_quality, int) \
-                or not 0 <= max_quality <= 0xFFFF:
-            raise ValueError(f'max_quality must be an integer in [0, 65535], got {max_quality!r}')
-        if not (isinstance(frozen_after, (int, float)) and math.isfinite(frozen_after)
-                and frozen_after > 0):
-            raise ValueError(f'frozen_after must be a finite number > 0 s, got {frozen_after!r}')
         self.sensors = tuple(sensors)
-        self.max_quality = max_quality
-        self.frozen_after = float(frozen_after)
+        self.max_quality = require_int('max_quality', max_quality, 0, 0xFFFF)
+        self.frozen_after = require_positive('frozen_after', frozen_after)
         self.refused: Dict[str, int] = {}
         self.accepted = 0
         self.new = 0
@@ -432,15 +427,11 @@ class Atc3dgTracker(ThreadedBackend):
                  on_sample: Optional[OnSample] = None) -> None:
         if read not in READ_MODES:
             raise ValueError(f'tracker.read {read!r} is not one of {READ_MODES}')
-        if not (isinstance(measurement_rate, (int, float)) and math.isfinite(measurement_rate)
-                and measurement_rate > 0):
-            raise ValueError(f'measurement_rate must be a finite number > 0 Hz, got '
-                             f'{measurement_rate!r}')
+        self.measurement_rate = require_positive('measurement_rate', measurement_rate, 'Hz')
         used = sorted({int(s) for s in sensors})
         if not used:
             raise ValueError('no sensor to read')
         self.sensors = tuple(used)
-        self.measurement_rate = float(measurement_rate)
         self.read_mode = read
         self._requested_transmitter = int(transmitter)
         self._metric = bool(metric)

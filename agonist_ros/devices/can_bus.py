@@ -39,6 +39,7 @@ import time
 from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
+from agonist_ros.devices.checks import require_int, require_positive
 import can
 import numpy as np
 
@@ -232,13 +233,6 @@ class _ReceiveListener(can.Listener):
             self._wake.wait(self._owner.notifier_timeout)
 
 
-def check_seconds(name: str, value: Any) -> float:
-    """Return ``value`` as a float if it is a finite number > 0, else raise naming ``name``."""
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ValueError(f'{name} must be a finite number > 0 s, got {value!r}')
-    return float(value)
-
-
 class CanBusOutput(ValveOutput):
     """
     A :class:`ValveOutput` on one python-can bus: the part every CAN layout shares.
@@ -268,13 +262,12 @@ class CanBusOutput(ValveOutput):
                  bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
         if not isinstance(interface, str) or not interface:
             raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
-        if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int)
-                                    or not 1 <= bitrate <= 8_000_000):
-            raise ValueError(f'bitrate must be an integer in [1, 8000000] bit/s, got {bitrate!r}')
-        self.send_timeout = check_seconds('send_timeout', send_timeout)
-        self.backoff_initial = check_seconds('backoff_initial', backoff_initial)
-        self.backoff_max = check_seconds('backoff_max', backoff_max)
-        self.notifier_timeout = check_seconds('notifier_timeout', notifier_timeout)
+        if bitrate is not None:
+            bitrate = require_int('bitrate', bitrate, 1, 8_000_000, 'bit/s')
+        self.send_timeout = require_positive('send_timeout', send_timeout)
+        self.backoff_initial = require_positive('backoff_initial', backoff_initial)
+        self.backoff_max = require_positive('backoff_max', backoff_max)
+        self.notifier_timeout = require_positive('notifier_timeout', notifier_timeout)
         if backoff_max < backoff_initial:
             raise ValueError(f'backoff_max = {backoff_max} s must be >= backoff_initial = '
                              f'{backoff_initial} s')

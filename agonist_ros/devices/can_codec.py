@@ -18,6 +18,7 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Seque
 
 from agonist_ros.core.floats import plain_floats
 from agonist_ros.core.ratings import RATED_PRESSURE
+from agonist_ros.devices.checks import MalformedError, parse_int, require_int, require_positive
 import can
 import numpy as np
 
@@ -45,32 +46,8 @@ KIND_ERROR_FRAME = 'error_frame'
 KIND_FD = 'fd_frame'
 
 
-class ProtocolError(ValueError):
+class ProtocolError(MalformedError):
     """A frame that does not fit the layout; ``kind`` says how (one of the ``KIND_*``)."""
-
-    def __init__(self, kind: str, detail: str) -> None:
-        super().__init__(f'{kind}: {detail}')
-        self.kind = kind
-        self.detail = detail
-
-
-def _require_int(name: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f'{name} must be an integer in [{lo}, {hi}], got {value!r}')
-    if not lo <= int(value) <= hi:
-        raise ValueError(f'{name} = {int(value)} (0x{int(value):X}) is outside [{lo}, {hi}]')
-    return int(value)
-
-
-def _parse_int(name: str, value: Any) -> Any:
-    """Accept ints and integer strings ('0x200', '512') from parameter files."""
-    if isinstance(value, str):
-        try:
-            return int(value, 0)
-        except ValueError:
-            raise ValueError(f'{name} must be an integer (e.g. 512 or "0x200"), '
-                             f'got {value!r}') from None
-    return value
 
 
 @dataclass(frozen=True)
@@ -97,15 +74,12 @@ class RawLayout:
         if not isinstance(self.is_extended_id, bool):
             raise ValueError(f'is_extended_id must be a bool, got {self.is_extended_id!r}')
         id_max = EXTENDED_ID_MAX if self.is_extended_id else STANDARD_ID_MAX
-        _require_int('command_base_id', self.command_base_id, 0, id_max)
+        require_int('command_base_id', self.command_base_id, 0, id_max, show_hex=True)
         if self.feedback_base_id is not None:
-            _require_int('feedback_base_id', self.feedback_base_id, 0, id_max)
-        _require_int('channels_per_frame', self.channels_per_frame, 1, MAX_CHANNELS_PER_FRAME)
-        fs = self.full_scale_mpa
-        if (isinstance(fs, bool) or not isinstance(fs, (int, float, np.floating))
-                or not math.isfinite(fs) or fs <= 0.0):
-            raise ValueError(f'full_scale_mpa must be a finite number > 0 MPa, got {fs!r}')
-        object.__setattr__(self, 'full_scale_mpa', float(fs))
+            require_int('feedback_base_id', self.feedback_base_id, 0, id_max, show_hex=True)
+        require_int('channels_per_frame', self.channels_per_frame, 1, MAX_CHANNELS_PER_FRAME)
+        object.__setattr__(self, 'full_scale_mpa',
+                           require_positive('full_scale_mpa', self.full_scale_mpa, 'MPa'))
         if self.byte_order not in BYTE_ORDERS:
             raise ValueError(f'byte_order must be one of {BYTE_ORDERS}, got {self.byte_order!r}')
         if self.channel_map is not None:
@@ -114,7 +88,7 @@ class RawLayout:
                 raise ValueError('channel_map must list one wire slot per actuator, got []')
             slot_max = (id_max - self.command_base_id + 1) * self.channels_per_frame - 1
             for i, slot in enumerate(slots):
-                _require_int(f'channel_map[{i}]', slot, 0, slot_max)
+                require_int(f'channel_map[{i}]', slot, 0, slot_max)
             if len(set(slots)) != len(slots):
                 dup = sorted({s for s in slots if slots.count(s) > 1})
                 raise ValueError(f'channel_map uses wire slot(s) {dup} more than once: {slots}')
@@ -153,7 +127,7 @@ class RawLayout:
         kwargs: Dict[str, Any] = {}
         for key in ('command_base_id', 'feedback_base_id', 'channels_per_frame'):
             if key in d:
-                kwargs[key] = _parse_int(key, d[key])
+                kwargs[key] = parse_int(key, d[key])
         fb = kwargs.get('feedback_base_id', 0)
         if fb is None or (isinstance(fb, int) and not isinstance(fb, bool) and fb < 0):
             kwargs['feedback_base_id'] = None
@@ -173,7 +147,7 @@ class RawLayout:
             elif isinstance(cmap, str):
                 raise ValueError(f'channel_map must be a list of integers, got {cmap!r}')
             else:
-                kwargs['channel_map'] = tuple(_parse_int('channel_map', s) for s in cmap)
+                kwargs['channel_map'] = tuple(parse_int('channel_map', s) for s in cmap)
         return cls(**kwargs)
 
 
@@ -193,7 +167,7 @@ class RawCodec:
     def __init__(self, layout: RawLayout, n_channels: int) -> None:
         if not isinstance(layout, RawLayout):
             raise ValueError(f'layout must be a RawLayout, got {type(layout).__name__}')
-        _require_int('n_channels', n_channels, 1, 4096)
+        require_int('n_channels', n_channels, 1, 4096)
         if layout.channel_map is not None and len(layout.channel_map) != n_channels:
             raise ValueError(f'channel_map has {len(layout.channel_map)} entries, expected one '
                              f'per actuator: n_channels = {n_channels}')

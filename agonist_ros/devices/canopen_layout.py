@@ -27,6 +27,8 @@ import math
 import os
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
+from agonist_ros.devices.checks import parse_int, require_int
+
 #: The generic CiA 401 analogue I/O module written for this project (config/).
 GENERIC_EDS = 'cia401_analog_io.eds'
 
@@ -87,15 +89,7 @@ PARAMETER_DEFAULTS = {name: default for name, default, *_ in PARAMETERS}
 
 
 def _int(name: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, str):
-        try:
-            value = int(value, 0)
-        except ValueError:
-            raise ValueError(f'{name} must be an integer in [{lo}, {hi}], got {value!r}') \
-                from None
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ValueError(f'{name} = {value!r} must be an integer in [{lo}, {hi}]')
-    return value
+    return require_int(name, parse_int(name, value), lo, hi)
 
 
 def _seconds(name: str, value: Any, lo: float, hi: float) -> float:

@@ -34,11 +34,11 @@ import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from agonist_ros.devices.can_bus import (
-    BusHealth, CanBusOutput, check_seconds, DeviceConfigError)
+from agonist_ros.devices.can_bus import BusHealth, CanBusOutput, DeviceConfigError
 from agonist_ros.devices.canopen_layout import (
     CanopenLayout, HeartbeatWatch, ModulePlan, OBJ_ANALOG_INPUT_16, OBJ_ANALOG_OUTPUT_16,
     PdoPlan, plan_modules, SdoWrite)
+from agonist_ros.devices.checks import require_positive
 import can
 import canopen
 from canopen.emcy import EmcyError
@@ -116,7 +116,7 @@ class CanopenValveBus(CanBusOutput):
                          send_timeout=send_timeout, backoff_initial=backoff_initial,
                          backoff_max=backoff_max, notifier_timeout=notifier_timeout,
                          clock=clock, bus_factory=bus_factory)
-        self.sdo_timeout = check_seconds('sdo_timeout', sdo_timeout)
+        self.sdo_timeout = require_positive('sdo_timeout', sdo_timeout)
         self.layout = layout
         try:
             self._ods = {n: canopen.import_od(layout.eds_of(n), n) for n in layout.node_ids}

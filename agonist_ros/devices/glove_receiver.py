@@ -7,11 +7,11 @@ channels, filters by sequence (:class:`~agonist_ros.devices.sequence_filter.Sequ
 and calls ``on_sample(sample, receive_time)``.
 """
 
-import math
 import socket
 import time
 from typing import Callable, Dict, Optional, Tuple
 
+from agonist_ros.devices.checks import require_int, require_positive
 from agonist_ros.devices.glove_wire import decode_packet, KIND_COUNT, MAX_CHANNELS, PacketError
 from agonist_ros.devices.sensor_backend import BackendStats, OnSample, ThreadedBackend
 from agonist_ros.devices.sequence_filter import SequenceFilter
@@ -41,19 +41,13 @@ class GloveReceiver(ThreadedBackend):
                  source_timeout: float = 1.0, poll_timeout: float = 0.05,
                  clock: Callable[[], float] = time.monotonic,
                  sequence_filter: Optional[SequenceFilter] = None) -> None:
-        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
-            raise ValueError(f'port must be an integer in [0, 65535], got {port!r}')
-        if not (isinstance(poll_timeout, (int, float)) and math.isfinite(poll_timeout)
-                and poll_timeout > 0):
-            raise ValueError(f'poll_timeout must be a finite number > 0 s, got {poll_timeout!r}')
-        if expected_channels is not None and not 1 <= expected_channels <= MAX_CHANNELS:
-            raise ValueError(f'expected_channels = {expected_channels} is outside '
-                             f'[1, {MAX_CHANNELS}]')
-        if isinstance(min_channels, bool) or not isinstance(min_channels, int) \
-                or not 1 <= min_channels <= MAX_CHANNELS:
-            raise ValueError(f'min_channels = {min_channels!r} is outside [1, {MAX_CHANNELS}]')
+        port = require_int('port', port, 0, 65535)
+        poll_timeout = require_positive('poll_timeout', poll_timeout)
+        if expected_channels is not None:
+            expected_channels = require_int('expected_channels', expected_channels, 1,
+                                            MAX_CHANNELS)
         self._expected = expected_channels
-        self._min_channels = min_channels
+        self._min_channels = require_int('min_channels', min_channels, 1, MAX_CHANNELS)
         self._source = SourceLock(source_timeout)
         self._filter = sequence_filter or SequenceFilter()
         self._received = 0

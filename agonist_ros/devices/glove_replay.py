@@ -25,6 +25,7 @@ import pathlib
 import time
 from typing import Callable, List, Optional, Sequence, Tuple
 
+from agonist_ros.devices.checks import require_positive
 from agonist_ros.devices.glove_wire import GloveSample, MAX_CHANNELS, UNIT_CODES
 from agonist_ros.devices.sensor_backend import BackendStats, OnSample, ThreadedBackend
 
@@ -151,11 +152,9 @@ class ReplayBackend(ThreadedBackend):
     def __init__(self, recording: Recording, *, speed: float = 1.0, loop: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_sample: Optional[OnSample] = None) -> None:
-        if not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
-            raise ValueError(f'replay.speed must be a finite number > 0, got {speed!r}')
+        self.speed = require_positive('replay.speed', speed, '')
         super().__init__(on_sample, clock=clock, thread_name='replay')
         self.recording = recording
-        self.speed = float(speed)
         self.loop = bool(loop)
         self._sent = 0
         self._passes = 0

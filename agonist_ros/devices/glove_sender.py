@@ -3,6 +3,7 @@
 import socket
 from typing import Any, Sequence
 
+from agonist_ros.devices.checks import require_int
 from agonist_ros.devices.glove_wire import encode_packet
 
 
@@ -10,9 +11,7 @@ class GloveSender:
     """Send glove packets to ``host:port`` over UDP (emulators and tests)."""
 
     def __init__(self, host: str = '127.0.0.1', port: int = 0) -> None:
-        if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
-            raise ValueError(f'port must be an integer in [1, 65535], got {port!r}')
-        self.target = (host, port)
+        self.target = (host, require_int('port', port, 1, 65535))
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
     def send(self, sequence: int, device_time: float, values: Sequence[float],

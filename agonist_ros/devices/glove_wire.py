@@ -10,6 +10,7 @@ import math
 import struct
 from typing import Dict, Sequence, Tuple
 
+from agonist_ros.devices.checks import MalformedError, require_int
 import numpy as np
 
 MAGIC = b'AGLV'
@@ -32,13 +33,8 @@ KIND_COUNT = 'count_mismatch'
 KIND_NON_FINITE = 'non_finite'
 
 
-class PacketError(ValueError):
+class PacketError(MalformedError):
     """A datagram that is not a valid glove packet; ``kind`` says how (``KIND_*``)."""
-
-    def __init__(self, kind: str, detail: str) -> None:
-        super().__init__(f'{kind}: {detail}')
-        self.kind = kind
-        self.reason = detail
 
 
 @dataclass(frozen=True)
@@ -59,9 +55,7 @@ class GloveSample:
 def encode_packet(sequence: int, device_time: float, values: Sequence[float],
                   unit: str = 'rad') -> bytes:
     """Build one datagram; raises ValueError naming the offending field."""
-    if isinstance(sequence, bool) or not isinstance(sequence, (int, np.integer)) \
-            or not 0 <= sequence < SEQ_MOD:
-        raise ValueError(f'sequence must be an integer in [0, {SEQ_MOD - 1}], got {sequence!r}')
+    require_int('sequence', sequence, 0, SEQ_MOD - 1)
     if isinstance(device_time, bool) \
             or not isinstance(device_time, (int, float, np.integer, np.floating)) \
             or not math.isfinite(device_time):

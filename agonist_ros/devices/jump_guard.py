@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import math
 from typing import List, Optional, Sequence, Tuple
 
+from agonist_ros.devices.checks import require_int, require_positive
 import numpy as np
 
 
@@ -35,13 +36,8 @@ class JumpGuard:
     """
 
     def __init__(self, max_step_rad: float, reacquire_count: int = 3) -> None:
-        if not (isinstance(max_step_rad, (int, float)) and not isinstance(max_step_rad, bool)
-                and math.isfinite(max_step_rad) and max_step_rad > 0):
-            raise ValueError(f'max_step_rad must be a finite number > 0 rad, '
-                             f'got {max_step_rad!r}')
-        if isinstance(reacquire_count, bool) or not isinstance(reacquire_count, int) \
-                or reacquire_count < 1:
-            raise ValueError(f'reacquire_count must be an integer >= 1, got {reacquire_count!r}')
+        max_step_rad = require_positive('max_step_rad', max_step_rad, 'rad')
+        reacquire_count = require_int('reacquire_count', reacquire_count, 1)
         self.max_step_rad = float(max_step_rad)
         self.reacquire_count = reacquire_count
         self.reset()

@@ -9,6 +9,7 @@ import enum
 import math
 from typing import Optional
 
+from agonist_ros.devices.checks import require_int, require_positive
 from agonist_ros.devices.glove_wire import SEQ_MOD
 
 
@@ -39,15 +40,9 @@ class SequenceFilter:
 
     def __init__(self, restart_gap: float = 1.0, resync_count: int = 3,
                  resync_window: int = 16) -> None:
-        if not (isinstance(restart_gap, (int, float)) and math.isfinite(restart_gap)
-                and restart_gap > 0):
-            raise ValueError(f'restart_gap must be a finite number > 0 s, got {restart_gap!r}')
-        for name, value in (('resync_count', resync_count), ('resync_window', resync_window)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f'{name} must be an integer >= 1, got {value!r}')
-        self.restart_gap = float(restart_gap)
-        self.resync_count = resync_count
-        self.resync_window = resync_window
+        self.restart_gap = require_positive('restart_gap', restart_gap)
+        self.resync_count = require_int('resync_count', resync_count, 1)
+        self.resync_window = require_int('resync_window', resync_window, 1)
         self.reset()
 
     def reset(self) -> None:

@@ -13,6 +13,8 @@ the stream over from a live one; it can only take over a stream that already wen
 import math
 from typing import Any, Optional
 
+from agonist_ros.devices.checks import require_positive
+
 
 class SourceLock:
     """
@@ -23,10 +25,7 @@ class SourceLock:
     """
 
     def __init__(self, timeout: float) -> None:
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) \
-                or not math.isfinite(timeout) or timeout <= 0.0:
-            raise ValueError(f'timeout = {timeout!r} s must be a finite number > 0')
-        self.timeout = float(timeout)
+        self.timeout = require_positive('timeout', timeout)
         #: the address the stream is bound to (None before the first accepted packet)
         self.source: Optional[Any] = None
         self._t_last = -math.inf

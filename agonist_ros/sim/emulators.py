@@ -18,6 +18,7 @@ from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Sequence, T
 
 from agonist_ros.devices.can_bus import RECEIVE_ERROR_RATE_LIMIT, set_receive_filter
 from agonist_ros.devices.can_codec import KIND_UNKNOWN_ID, ProtocolError, RawCodec, RawLayout
+from agonist_ros.devices.checks import require_int
 from agonist_ros.devices.glove_sender import GloveSender
 from agonist_ros.devices.glove_wire import SEQ_MOD, UNIT_CODES
 import can
@@ -251,10 +252,8 @@ class GloveEmulator:
                  start_sequence: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
         if unit not in UNIT_CODES:
             raise ValueError(f'unit must be one of {sorted(UNIT_CODES)}, got {unit!r}')
-        if isinstance(n_channels, bool) or not isinstance(n_channels, int) or n_channels < 1:
-            raise ValueError(f'n_channels must be an integer >= 1, got {n_channels!r}')
+        self.n_channels = require_int('n_channels', n_channels, 1)
         self.sender = GloveSender(host, port)
-        self.n_channels = n_channels
         self.unit = unit
         self._clock = clock
         self.restart(start_sequence)

@@ -25,6 +25,7 @@ import subprocess
 from typing import Dict, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.core import hinge
+from agonist_ros.devices.checks import require_int
 from agonist_ros.sim.parameters import TRACKER
 import numpy as np
 
@@ -108,9 +109,7 @@ class StandinLink:
     """UDP to the stand-in at ``host:port``: poses and the failure state."""
 
     def __init__(self, host: str, port: int) -> None:
-        if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
-            raise ValueError(f'port must be an integer in [1, 65535], got {port!r}')
-        self.target = (host, port)
+        self.target = (host, require_int('port', port, 1, 65535))
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
     @property

@@ -36,10 +36,8 @@ class JumpGuard:
     """
 
     def __init__(self, max_step_rad: float, reacquire_count: int = 3) -> None:
-        max_step_rad = require_positive('max_step_rad', max_step_rad, 'rad')
-        reacquire_count = require_int('reacquire_count', reacquire_count, 1)
-        self.max_step_rad = float(max_step_rad)
-        self.reacquire_count = reacquire_count
+        self.max_step_rad = require_positive('max_step_rad', max_step_rad, 'rad')
+        self.reacquire_count = require_int('reacquire_count', reacquire_count, 1)
         self.reset()
 
     def reset(self) -> None:

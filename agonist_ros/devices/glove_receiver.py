@@ -62,6 +62,10 @@ class GloveReceiver(ThreadedBackend):
         self._sock.settimeout(poll_timeout)
         super().__init__(on_sample, clock=clock, thread_name=f'glove-rx {self.address}')
 
+    def set_source_timeout(self, timeout: float) -> None:
+        """Keep to the bound sender until it is silent for ``timeout`` s (ValueError if bad)."""
+        self._source.set_timeout(timeout)
+
     @property
     def address(self) -> Tuple[str, int]:
         """Bound (host, port)."""

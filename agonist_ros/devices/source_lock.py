@@ -13,6 +13,8 @@ the stream over from a live one; it can only take over a stream that already wen
 import math
 from typing import Any, Optional
 
+from agonist_ros.devices.checks import require_positive
+
 
 class SourceLock:
     """
@@ -36,10 +38,7 @@ class SourceLock:
 
     def set_timeout(self, timeout: float) -> None:
         """Keep to the bound sender until it is silent for ``timeout`` s (ValueError if bad)."""
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) \
-                or not math.isfinite(timeout) or timeout <= 0.0:
-            raise ValueError(f'timeout = {timeout!r} s must be a finite number > 0')
-        self.timeout = float(timeout)
+        self.timeout = require_positive('timeout', timeout)
 
     def admits(self, address: Any, now: float) -> bool:
         """Return True if a packet from ``address`` at ``now`` may be used (else count it)."""

@@ -164,11 +164,14 @@ def test_a_module_that_stops_its_heartbeat_errors_and_vents_the_driver(co_graph)
         f'vent {t_vent - last_beat:.3f} s after the module last beat\n' + procs.logs()
 
     def error_reported():
+        # (the first ERROR naming the loss: under load a reconnect may already report a newer
+        # fault in the latest status)
         found = [s for t, s in obs.diags if t >= t0 and s.name.endswith('valve_driver')
-                 and s.level == DiagnosticStatus.ERROR]
-        return found[-1] if found else None
-    assert wait_for(error_reported, 3.0), procs.logs()
-    assert f'module {MODULE} heartbeat lost' in error_reported().message
+                 and s.level == DiagnosticStatus.ERROR
+                 and f'module {MODULE} heartbeat lost' in s.message]
+        return found[0] if found else None
+    assert wait_for(error_reported, 3.0), \
+        [s.message for t, s in obs.diags if t >= t0][-5:]
     assert values_of(error_reported())['protocol'] == 'canopen'
     # the driver reconfigures the module (0x1017 again) and runs on
     assert wait_for(lambda: _pressurised(observer, t_vent + 0.01), 10.0), procs.logs()

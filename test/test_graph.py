@@ -3,33 +3,24 @@ The live graph as separate processes (what `ros2 launch agonist_ros sim.launch.p
 
 Each test starts the installed executables of the colcon-built package as separate processes
 on a ``udp_multicast`` CAN bus (hop limit 0: frames never leave this host) with a per-test
-multicast group and port, and watches the bus with an independent python-can listener that
-decodes the raw protocol. Deadlines everywhere; no bare sleeps decide an outcome.
+multicast group and port, and watches the bus with an independent listener that decodes the
+raw protocol from its doc (the rig: ``graph_rig.py``). Deadlines everywhere; no bare sleeps
+decide an outcome.
 """
 
-import bisect
 import math
 import os
-import pathlib
-import random
 import re
 import signal
-import socket
 import subprocess
 import threading
 import time
 
-from agonist_ros.core.params import config_path
-from agonist_ros.devices.can_codec import RawCodec, RawLayout
-import can
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from node_harness import Graph, undecodable_datagram, wait_until
+from diagnostic_msgs.msg import DiagnosticStatus
+from graph_rig import (BEST_EFFORT, BusListener, free_udp_port, graph_domain, Junk, Observer,
+                       Processes, settled_error, since, wait_for)
 import pytest
-import rclpy
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
-from std_srvs.srv import Trigger
 
 pytestmark = pytest.mark.graph
 
@@ -37,226 +28,6 @@ DEG = math.pi / 180.0
 P_MAX = 0.2
 COMMAND_TIMEOUT = 0.1
 STALE_TIMEOUT = 0.1
-BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
-
-
-def since(entries, t0):
-    """Return the (t, value) entries with t >= t0 of a time-ordered, append-only list."""
-    return entries[bisect.bisect_left(entries, t0, key=lambda e: e[0]):]
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
-
-
-def _clock_offset(reads: int = 20) -> float:
-    """Return time.time() - time.monotonic(), from the tightest of ``reads`` bracketed reads."""
-    best = None
-    for _ in range(reads):
-        m0 = time.monotonic()
-        w = time.time()
-        m1 = time.monotonic()
-        if best is None or m1 - m0 < best[0]:
-            best = (m1 - m0, w - 0.5 * (m0 + m1))
-    return best[1]
-
-
-class BusListener:
-    """
-    An independent observer of the CAN bus: every command and feedback frame, with its time.
-
-    Datagrams python-can cannot decode (another sender's junk on the group) are counted in
-    ``undecodable`` and skipped.
-    """
-
-    def __init__(self, group: str, port: int, n_actuators: int):
-        self.codec = RawCodec(RawLayout(), n_actuators)
-        self.bus = can.Bus(interface='udp_multicast', channel=group, port=port, hop_limit=0,
-                           receive_own_messages=False)
-        # (monotonic time the frame reached this socket, pressures of the actuators in it)
-        self.frames = []
-        self.feedback = []
-        self.undecodable = 0
-        self.wall_minus_monotonic = _clock_offset()
-        self._lock = threading.Lock()
-        self._run = True
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _loop(self):
-        command, feedback = self.codec.command_id(0), self.codec.feedback_id(0)
-        while self._run:
-            try:
-                msg = self.bus.recv(timeout=0.05)
-            except can.CanOperationError:
-                self.undecodable += 1
-                continue
-            if msg is None or msg.arbitration_id not in (command, feedback):
-                continue
-            if msg.arbitration_id == command:
-                values = [v for _, v in self.codec.decode_command(msg).channels]
-            else:
-                values = [v for _, v in self.codec.decode_feedback(msg).channels]
-            # The kernel's receive stamp (wall clock) on the monotonic clock: a frame's time
-            # does not depend on when this thread got to read it (the test process's other
-            # threads and garbage collections hold the GIL at times). One socket's stamps
-            # come in order, so the list stays sorted for since().
-            t = msg.timestamp - self.wall_minus_monotonic
-            with self._lock:
-                (self.frames if msg.arbitration_id == command else self.feedback).append(
-                    (t, values))
-
-    def since(self, t0: float):
-        with self._lock:
-            return since(self.frames, t0)
-
-    def feedback_since(self, t0: float):
-        with self._lock:
-            return since(self.feedback, t0)
-
-    def close(self):
-        self._run = False
-        self._thread.join(timeout=2.0)
-        self.bus.shutdown()
-
-
-class Processes:
-    """The graph's executables started as separate processes with --params-file."""
-
-    def __init__(self, install, env, tmp_path, config='one_dof'):
-        self.install, self.env, self.tmp = install, env, tmp_path
-        self.config = config_path(config)
-        self.group = f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'
-        self.port = random.randint(40000, 60000)
-        self.glove_port = _free_udp_port()
-        self.procs = {}
-        self.ended = []   # (process, log) of the runs a restart replaced
-
-    def overrides(self, name):
-        can_bus = {'can.interface': 'udp_multicast', 'can.channel': self.group,
-                   'can.port': self.port}
-        return {
-            'valve_driver': can_bus,
-            'plant_sim': {**can_bus, 'glove.port': self.glove_port},
-            'sensor_bridge': {'glove.host': '127.0.0.1', 'glove.port': self.glove_port},
-            'ar_ac_controller': {},
-        }[name]
-
-    def start(self, *names, extra=None, params_files=()):
-        for name in names:
-            args = [str(self.install / 'lib/agonist_ros' / name), '--ros-args',
-                    '--params-file', self.config]
-            for path in params_files:
-                args += ['--params-file', str(path)]
-            for k, v in {**self.overrides(name), **(extra or {}).get(name, {})}.items():
-                args += ['-p', f'{name}:{k}:={v}']   # node-specific: beats the YAML block
-            if name in self.procs:   # a restart: the earlier run's log is kept
-                self.ended.append(self.procs.pop(name))
-            runs = sum(1 for _, log in self.ended if pathlib.Path(log.name).name.startswith(
-                f'{name}.'))
-            log = open(self.tmp / (f'{name}.log' if not runs else f'{name}.{runs}.log'), 'w+')
-            self.procs[name] = (subprocess.Popen(args, env=self.env, stdout=log,
-                                                 stderr=subprocess.STDOUT), log)
-
-    def wait_up(self, obs, names, timeout=30.0):
-        """Wait until every node of ``names`` published /diagnostics (its process is up)."""
-        wanted = {f'/{n}' for n in names}
-        return wait_for(lambda: wanted <= {s.name for _, s in obs.diags}, timeout)
-
-    def log(self, name):
-        """Return everything the running ``name`` logged so far."""
-        log = self.procs[name][1]
-        log.flush()
-        return pathlib.Path(log.name).read_text()
-
-    def signal(self, name, sig):
-        self.procs[name][0].send_signal(sig)
-
-    def alive(self, name):
-        return self.procs[name][0].poll() is None
-
-    def logs(self):
-        out = []
-        for name, (_, log) in list(self.procs.items()):
-            log.flush()
-            out.append(f'--- {name}\n' + pathlib.Path(log.name).read_text()[-3000:])
-        return '\n'.join(out)
-
-    def stop(self):
-        every = list(self.procs.values()) + self.ended
-        for proc, _ in every:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc, log in every:
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            log.close()
-
-
-class Observer:
-    """Test-side ROS node: topics of the graph, a command publisher, service clients."""
-
-    def __init__(self, domain_id: int):
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id)
-        self.graph = Graph(self.ctx)
-        self.node = self.graph.helper
-        self.truth, self.commands, self.diags, self.states = [], [], [], []
-        self.node.create_subscription(
-            JointState, '/plant_sim/ground_truth',
-            lambda m: self.truth.append((time.monotonic(), dict(zip(m.name, m.position)))),
-            BEST_EFFORT)
-        self.node.create_subscription(
-            JointState, '/joint_states',
-            lambda m: self.states.append((time.monotonic(), dict(zip(m.name, m.position)))),
-            BEST_EFFORT)
-        self.targets = self.node.create_publisher(JointState, '/joint_targets', 10)
-        self.node.create_subscription(
-            Float64MultiArray, '/pressure_commands',
-            lambda m: self.commands.append((time.monotonic(), list(m.data))), BEST_EFFORT)
-        self.node.create_subscription(
-            DiagnosticArray, '/diagnostics',
-            lambda m: self.diags.extend((time.monotonic(), s) for s in m.status), 50)
-        self.cmd_pub = self.node.create_publisher(Float64MultiArray, '/pressure_commands', 10)
-        self.stop_cli = self.node.create_client(Trigger, '/valve_driver/stop')
-        self.reset_cli = self.node.create_client(Trigger, '/valve_driver/reset')
-
-    def publish(self, values):
-        self.cmd_pub.publish(Float64MultiArray(data=[float(v) for v in values]))
-
-    def trigger(self, client, timeout=3.0):
-        """Call a Trigger service; return (time of the request, response)."""
-        assert client.wait_for_service(timeout_sec=10.0), f'{client.srv_name} not available'
-        t0 = time.monotonic()
-        return t0, self.graph.call(client, Trigger.Request(), timeout)
-
-    def close(self):
-        self.graph.close()
-        rclpy.shutdown(context=self.ctx)
-
-
-def wait_for(predicate, timeout):
-    """
-    Poll until ``predicate`` is true or ``timeout`` s passed (see node_harness).
-
-    Every 10 ms: the observer's executor thread shares the GIL with this loop.
-    """
-    return bool(wait_until(predicate, timeout, period=0.01))
-
-
-def graph_domain() -> int:
-    """
-    Return the ROS domain of this run's graph tests: not the one of the other tests.
-
-    conftest gives the run ``1 + pid % 100``; in a domain of their own, no node another test
-    of the run leaves behind can reach these graphs' valve drivers.
-    """
-    return 101 + (int(os.environ['ROS_DOMAIN_ID']) % 100)
 
 
 @pytest.fixture
@@ -273,20 +44,12 @@ def graph(colcon_install, installed_env, tmp_path):
     listener.close()
 
 
-def _settled_error(obs, target, window=1.0):
-    now = time.monotonic()
-    recent = [s['hinge'] for t, s in since(obs.truth, now - window)]
-    if len(recent) < 20:
-        return math.inf
-    return abs(sum(recent) / len(recent) - target)
-
-
 def test_minus_30_deg_reaches_the_pid_band_across_processes(graph):
     """one_dof, feedback (Table 5 gains): -30 deg within 1 deg, as the simulator measured."""
     procs, listener, obs = graph
     procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
-    ok = wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=25.0)
-    assert ok, (f'error {math.degrees(_settled_error(obs, -30 * DEG)):.2f} deg\n'
+    ok = wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=25.0)
+    assert ok, (f'error {math.degrees(settled_error(obs, -30 * DEG)):.2f} deg\n'
                 + procs.logs())
     # the frames the plant obeyed are the controller's, within [0, p_max]
     frames = listener.since(0.0)
@@ -383,7 +146,7 @@ def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(g
     """Freeze the glove stream: the controller drops to eq. 5 (the documented policy)."""
     procs, listener, obs = graph
     procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
-    assert wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, 25.0), procs.logs()
+    assert wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, 25.0), procs.logs()
     # feedforward for -30 deg at Ac 0.15: Ar = 1/3 -> Pf = 0.1, Pe = 0.05 (eq. 3-5)
     feedforward = [0.1, 0.05]
     # The observer's /pressure_commands subscription may match the controller's publisher
@@ -505,32 +268,6 @@ def _diag_values(obs, node, since_t=0.0):
     return ({kv.key: kv.value for kv in mine[-1].values}, mine[-1]) if mine else (None, None)
 
 
-class Junk(threading.Thread):
-    """Send datagrams python-can cannot decode to the CAN group at ``rate`` per second."""
-
-    def __init__(self, group, port, rate=200.0):
-        super().__init__(daemon=True)
-        self.target, self.period = (group, port), 1.0 / rate
-        self.halt = threading.Event()
-        self.sent = 0
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-
-    def run(self):
-        datagrams = [undecodable_datagram(0x280), undecodable_datagram(0x200)]
-        t_next = time.monotonic()
-        while not self.halt.is_set():
-            self.sock.sendto(datagrams[self.sent % 2], self.target)
-            self.sent += 1
-            t_next += self.period
-            self.halt.wait(max(0.0, t_next - time.monotonic()))
-
-    def stop(self):
-        self.halt.set()
-        self.join(timeout=2.0)
-        self.sock.close()
-
-
 def test_undecodable_datagrams_leave_the_command_frames_and_the_vent_alone(graph):
     """
     Defect 1: 200 undecodable datagrams a second on the CAN group.
@@ -591,7 +328,7 @@ def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(g
     """
     procs, listener, obs = graph
     procs.start('plant_sim', 'valve_driver', 'sensor_bridge', 'ar_ac_controller')
-    assert wait_for(lambda: _settled_error(obs, -30 * DEG) < 2.0 * DEG, 25.0), procs.logs()
+    assert wait_for(lambda: settled_error(obs, -30 * DEG) < 2.0 * DEG, 25.0), procs.logs()
     assert wait_for(lambda: listener.feedback_since(time.monotonic() - 0.2), 5.0)
     held = listener.feedback_since(time.monotonic() - 0.2)[-1][1]
     assert min(held) > 0.02, held   # both muscles of the pair pressurised
@@ -664,7 +401,7 @@ def test_a_stop_latch_survives_kill_9_and_a_restart_of_the_driver(graph):
 def tracker_graph(colcon_install, installed_env, tmp_path, atc3dg_standin):
     """Run one_dof_tracker: plant_sim sends tracker poses to the stand-in sensor_bridge loads."""
     domain = graph_domain()
-    standin = f'127.0.0.1:{_free_udp_port()}'
+    standin = f'127.0.0.1:{free_udp_port()}'
     env = dict(installed_env, ROS_DOMAIN_ID=str(domain), AGONIST_ATC3DG_STANDIN=standin,
                AGONIST_ATC3DG_STANDIN_OPTIONS='', ROS_HOME=str(tmp_path / 'ros_home'))
     procs = Processes(colcon_install, env, tmp_path, config='one_dof_tracker')

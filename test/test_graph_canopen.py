@@ -1,10 +1,11 @@
 """
 The canopen layout across processes: valve_driver and plant_sim's emulated CiA 401 modules.
 
-The executables run as in test_graph.py (udp_multicast, hop limit 0, a group and port per
-test), with ``layout.protocol: canopen`` on both sides. An independent observer in this
-process sees every frame with its kernel receive stamp and asks the modules over SDO (its own
-``canopen`` client), so the device side is checked by the device's own answers.
+The executables run as in test_graph.py (the rig of graph_rig.py: udp_multicast, hop limit 0,
+a group and port per test), with ``layout.protocol: canopen`` on both sides. An independent
+observer in this process sees every frame with its kernel receive stamp and asks the modules
+over SDO (its own ``canopen`` client), so the device side is checked by the device's own
+answers.
 """
 
 import math
@@ -16,12 +17,14 @@ from agonist_ros.devices.canopen_layout import CanopenLayout, plan_modules, reso
 import can
 import canopen
 from diagnostic_msgs.msg import DiagnosticStatus
+from graph_rig import (clock_offset, graph_domain, Observer, Processes, settled_error, since,
+                       wait_for)
 from node_harness import values_of
 import pytest
-from test_graph import (_clock_offset, _settled_error, DEG, graph_domain, Observer, Processes,
-                        since, wait_for)
 
 pytestmark = pytest.mark.graph
+
+DEG = math.pi / 180.0
 
 CANOPEN = {'layout.protocol': 'canopen'}
 CONSUMER_TIMEOUT = 0.1     # canopen.consumer_timeout (default): the modules' watch of the PC
@@ -38,7 +41,7 @@ class CanopenObserver(can.Listener):
                       receive_own_messages=False)
         self.frames = []
         self._lock = threading.Lock()
-        self._offset = _clock_offset()
+        self._offset = clock_offset()
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = 0.05
         self.network.listeners.append(self)
@@ -113,8 +116,8 @@ def test_configure_leaves_the_modules_exactly_configured(co_graph):
 def test_minus_30_deg_through_the_canopen_layout(co_graph):
     procs, observer, obs = co_graph
     _start_all(procs)
-    ok = wait_for(lambda: _settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=30.0)
-    assert ok, (f'error {math.degrees(_settled_error(obs, -30 * DEG)):.2f} deg\n'
+    ok = wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, timeout=30.0)
+    assert ok, (f'error {math.degrees(settled_error(obs, -30 * DEG)):.2f} deg\n'
                 + procs.logs())
     assert observer.of(0x180 + MODULE), 'no TPDO feedback from the module'
 

@@ -163,6 +163,9 @@ def test_diagnostics_warn_on_more_than_one_joint_states_publisher():
     assert message == ('2 publishers on /joint_states (/sensor_bridge, /stray): the '
                        'measurement can jump between sources')
     assert values['joint_states_publishers'] == 2
+    # a restarted bridge whose dead predecessor is still listed: said as what it likely is
+    level, message, _ = _report(p, T0, ['/sensor_bridge', '/sensor_bridge'])
+    assert level == WARN and 'listed more than once: a restarted node' in message
 
 
 def test_latency_is_measurement_stamp_to_published():

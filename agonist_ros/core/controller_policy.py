@@ -412,9 +412,13 @@ class ControllerPolicy:
             sat = [a for a, s in zip(self.model.actuators, r.saturated) if s]
             found.append((WARN, f'saturated at p_max: {", ".join(sat)}'))
         if len(publishers) > 1:
+            twins = sorted({p for p in publishers if publishers.count(p) > 1})
+            why = (f'; {", ".join(twins)} listed more than once: a restarted node whose '
+                   'predecessor stays in the graph until its DDS lease ends, or two nodes '
+                   'of one name' if twins else '')
             found.append((WARN, f'{len(publishers)} publishers on /joint_states '
                                 f'({", ".join(publishers)}): the measurement can jump '
-                                'between sources'))
+                                f'between sources{why}'))
         future = self.counts['future_stamps'] - self._future_seen
         self._future_seen = self.counts['future_stamps']
         if future > 0:

@@ -69,6 +69,8 @@ def test_valid_command_passes(gate):
     ([], ['expected 4', 'got 0']),
     ([[0.1, 0.1], [0.1, 0.1]], ['expected 4', 'shape (2, 2)']),
     (['a', 'b', 'c', 'd'], ['not a list of numbers']),
+    (['0.1'] * 4, ['not a list of numbers']),                # numbers as text are not numbers
+    ([10 ** 400, 0.1, 0.1, 0.1], ['not a list of numbers']),  # no float holds it
 ])
 def test_malformed_command_refused_whole_previous_output_stays(gate, bad, words):
     assert gate.submit(0.0, [0.1, 0.1, 0.1, 0.1]).accepted
@@ -338,8 +340,11 @@ def test_valves_never_held_on_a_command_older_than_the_timeout(timeout, ops):
 def _reference_submit(values, n, p_max):
     """Validate and clamp one command the numpy way: (accepted, reason, clamped, output)."""
     try:
-        v = np.asarray(values, dtype=float)
-    except (TypeError, ValueError) as exc:
+        v = np.asarray(values)
+        if v.dtype.kind not in 'iuf':
+            raise TypeError(f'elements of type {v.dtype}')
+        v = v.astype(float)
+    except (TypeError, ValueError, OverflowError) as exc:
         return False, f'command is not a list of numbers: {exc}', (), None
     if v.ndim != 1 or v.shape[0] != n:
         got = v.shape[0] if v.ndim == 1 else f'shape {v.shape}'
@@ -426,8 +431,9 @@ def test_negative_zero_is_not_clamped_and_comes_out_as_zero():
 def test_odd_number_types_keep_the_numpy_conversion(gate):
     assert gate.submit(0.0, [True, False, np.float32(0.125), 0]).clamped == (0,)
     assert gate.output(0.0)[0].tolist() == [P_MAX, 0.0, 0.125, 0.0]
-    assert gate.submit(0.0, ('0.1', '0.2', '0', '0.05')).accepted   # numpy parses strings
-    assert gate.output(0.0)[0].tolist() == [0.1, 0.2, 0.0, 0.05]
+    # text is not a number, even where numpy would parse it: refused, the output stays
+    assert not gate.submit(0.0, ('0.1', '0.2', '0', '0.05')).accepted
+    assert gate.output(0.0)[0].tolist() == [P_MAX, 0.0, 0.125, 0.0]
 
 
 def test_output_values_is_output_as_a_tuple(gate):

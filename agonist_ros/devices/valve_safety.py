@@ -197,8 +197,11 @@ class SafetyGate:
         v = plain_floats(values)
         if v is None:
             try:
-                a = np.asarray(values, dtype=float)
-            except (TypeError, ValueError) as exc:
+                a = np.asarray(values)
+                if a.dtype.kind not in 'iuf':   # strings, bools, objects (e.g. 10**400)
+                    raise TypeError(f'elements of type {a.dtype}')
+                a = a.astype(float)
+            except (TypeError, ValueError, OverflowError) as exc:
                 return self._refuse(f'command is not a list of numbers: {exc}')
             if a.ndim != 1 or a.shape[0] != self.n_channels:
                 got = a.shape[0] if a.ndim == 1 else f'shape {a.shape}'

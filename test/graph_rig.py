@@ -12,7 +12,7 @@ Shared by ``test_graph.py`` and the fault suite ``test_faults.py``:
   stamps, so a pause of the test process does not move them.
 * :class:`BusInjector` plays a second sender on the bus: frames (marked, so the listener can
   tell them from the driver's) and arbitrary datagrams; :class:`Junk` sends the datagrams
-  python-can cannot decode (issue 12, defect 1) at a rate.
+  python-can cannot decode (a receive-side fault, docs/safety.md) at a rate.
 * :class:`Observer` is the test-side ROS node: topics, a command publisher, service clients.
 
 Deadlines everywhere; no bare sleep decides an outcome.

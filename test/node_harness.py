@@ -255,7 +255,7 @@ def undecodable_datagram(arbitration_id):
 
     python-can's receiver raises ``CanOperationError: could not unpack received message`` for
     it; the arbitration ID sits where a filter on python-can's encoding reads it (the stray
-    datagram of issue 12, defect 1).
+    datagram of the receive-side fault in docs/safety.md).
     """
     import msgpack
     data = msgpack.packb({'timestamp': 1.0, 'arbitration_id': arbitration_id,

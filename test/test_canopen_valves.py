@@ -7,6 +7,8 @@ independent listener on the same bus sees every frame with the bus's send stamp.
 """
 
 import math
+import random
+import socket
 import threading
 import time
 import uuid
@@ -14,8 +16,10 @@ import uuid
 from agonist_ros.devices.can_bus import BusHealth, ValveBusError
 from agonist_ros.devices.canopen_layout import CanopenLayout
 from agonist_ros.devices.canopen_valves import CanopenConfigError, CanopenValveBus
+from agonist_ros.nodes.bringup import free_udp_port
 from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator, EMCY_HEARTBEAT
 import can
+from node_harness import undecodable_datagram
 import numpy as np
 import pytest
 from waiting import wait_until
@@ -301,3 +305,73 @@ def test_an_unknown_interface_is_a_clear_error(rig):
     with pytest.raises(ValveBusError, match='no_such_interface'):
         bus.open()
     bus.close()
+
+
+@pytest.fixture
+def udp():
+    """``can.Bus`` arguments of a fresh udp_multicast bus that never leaves the host."""
+    return {'interface': 'udp_multicast', 'hop_limit': 0, 'port': free_udp_port(),
+            'channel': f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'}
+
+
+def _on_udp(udp, layout, n):
+    """Modules and an active driver on the udp_multicast bus ``udp`` (loops frames back)."""
+    emu = CanopenRegulatorEmulator(udp, layout, n)
+    bus = CanopenValveBus(layout, n, 'udp_multicast', udp['channel'],
+                          bus_kwargs={'hop_limit': 0, 'port': udp['port']})
+    try:
+        bus.open()
+        bus.activate()
+        assert emu.wait_for(lambda: all(s == 'OPERATIONAL' for s in emu.stats()['nmt'].values()),
+                            3.0)
+    except BaseException:
+        bus.close()
+        emu.close()
+        raise
+    return bus, emu
+
+
+def test_undecodable_datagrams_leave_both_sides_receiving(udp):
+    """
+    A datagram on the udp_multicast group that is not a frame: counted on both sides.
+
+    The emulated modules' receive thread (canopen's Notifier) reads on: they keep taking
+    setpoints and the PC's heartbeat, so they do not vent; the driver's sends go out.
+    """
+    bus, emu = _on_udp(udp, CanopenLayout(), 2)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            junk = [undecodable_datagram(0x202), undecodable_datagram(0x77F), b'not a frame']
+            for i in range(60):   # junk at about 300/s between sends at 100/s
+                for datagram in junk:
+                    raw.sendto(datagram, (udp['channel'], udp['port']))
+                assert bus.send([0.1 + 0.001 * (i % 2), 0.05]), bus.status()
+                time.sleep(0.01)
+        assert emu.wait_for(lambda: emu.commanded()[0][1] == pytest.approx(0.05, abs=1e-5),
+                            2.0)
+        stats = emu.stats()
+        assert stats['receive_errors'] >= 100, stats
+        assert 'could not unpack' in stats['last_receive_error']
+        assert stats['frames'] >= 55 and not emu.vent_events(), stats
+        assert stats['nmt'] == {2: 'OPERATIONAL'}
+        frames = stats['frames']
+        assert bus.send([0.12, 0.05])
+        assert emu.wait_for(lambda: emu.stats()['frames'] > frames, 2.0)   # still receiving
+        # and both still send through canopen (NMT, SDO, PDO): a handled receive error is no
+        # reason to refuse a send
+        assert emu.send_feedback([0.07, 0.03]) == 1
+        assert wait_until(lambda: bus.latest_feedback() is not None and
+                          bus.latest_feedback().pressures[0] == pytest.approx(0.07, abs=1e-4))
+        bus.deactivate()
+        assert emu.wait_for(lambda: emu.nmt_state(2) == 'PRE-OPERATIONAL', 2.0)
+        bus.activate()
+        assert emu.wait_for(lambda: emu.nmt_state(2) == 'OPERATIONAL', 2.0)
+        assert emu.read_object(2, 0x1017, 0) == 20
+        status = bus.status()
+        assert status.health is BusHealth.OK and status.receive_errors >= 100, status
+        assert status.foreign_sender_frames == 0
+        assert emu.stats()['errors'] == []
+    finally:
+        bus.close()
+        emu.close()

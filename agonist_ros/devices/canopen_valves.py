@@ -58,6 +58,23 @@ _NMT_CODE = {'OPERATIONAL': 0x01, 'STOPPED': 0x02, 'PRE-OPERATIONAL': 0x80}
 _STATE_CODE = {'OPERATIONAL': 5, 'STOPPED': 4, 'PRE-OPERATIONAL': 127}
 
 
+class ReadingNetwork(canopen.Network):
+    """
+    A ``canopen.Network`` whose receive thread reads on after an error its listener handled.
+
+    Used with a listener of our own in the network's listeners whose ``on_error`` handles
+    every receive error (counts it; python-can's Notifier then reads on). The Notifier keeps
+    the last error of its thread in ``exception`` even so, and canopen's ``check()``, which
+    ``send_message`` calls after every frame it sends (NMT, SDO, EMCY, PDO), raises it: one
+    stray datagram on a ``udp_multicast`` group would fail every later send of the network.
+    With every error handled the thread ends only when stopped, so :meth:`check` has
+    nothing to raise.
+    """
+
+    def check(self) -> None:
+        """Raise nothing: no receive error ends the thread (see the class docstring)."""
+
+
 class CanopenConfigError(DeviceConfigError):
     """A module could not be configured (the message names module, object and cause)."""
 
@@ -168,7 +185,7 @@ class CanopenValveBus(CanBusOutput):
         return ids
 
     def _start_receiving(self, bus: can.BusABC, listener: can.Listener) -> can.Notifier:
-        network = canopen.Network(bus)
+        network = ReadingNetwork(bus)   # the listener counts every receive error
         network.NOTIFIER_CYCLE = self.notifier_timeout
         network.listeners.append(listener)
         for state in self._modules.values():

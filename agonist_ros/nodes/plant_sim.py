@@ -457,14 +457,14 @@ class PlantSimNode(Node):
                  ('load', load), ('max_lag_ms', max_lag * 1e3), ('dropped_sim_time', dropped),
                  ('regulator_frames', reg['frames']), ('malformed_frames', reg['malformed']),
                  ('foreign_frames', reg['foreign']),
+                 ('receive_errors', reg['receive_errors']),
                  ('receive_filter', reg['receive_filter']),
                  ('last_error', last_error), ('protocol', self._protocol)] + list(c.items())
         if 'nmt' in reg:   # canopen: the emulated modules' side
             pairs += [(f'module.{n}.nmt', state) for n, state in reg['nmt'].items()]
             pairs += [('vent_events', reg['vent_events']), ('emcy_sent', reg['emcy_sent'])]
         else:   # raw: the boards' device timeout
-            pairs += [('receive_errors', reg['receive_errors']),
-                      ('device_timeout', self._device_timeout),
+            pairs += [('device_timeout', self._device_timeout),
                       ('device_timeouts', reg['device_timeouts']),
                       ('boards_vented', reg['boards_vented'])]
         self._pub_diag.publish(common.diagnostic_array(

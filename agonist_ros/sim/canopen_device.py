@@ -14,7 +14,10 @@ producer; this module adds what a real module does on top of its object dictiona
   mode ``0x6443`` is 1 takes its error value ``0x6444`` (vent), an EMCY ``0x8130`` (heartbeat
   error) goes out and the NMT state follows the error behaviour ``0x1029:1``. So the modules
   vent by themselves when the valve driver dies;
-* analogue inputs ``0x6401`` (the regulators' measured pressure) by TPDO in OPERATIONAL.
+* analogue inputs ``0x6401`` (the regulators' measured pressure) by TPDO in OPERATIONAL;
+* a receive error (a datagram on the ``udp_multicast`` group that is not a frame) is counted
+  (``receive_errors`` of :meth:`~CanopenRegulatorEmulator.stats`) and the modules read and
+  send on, as a module's CAN controller drops a bad frame.
 
 Fault injection for tests: :meth:`~CanopenRegulatorEmulator.refuse_write` (an SDO abort with a
 given code) and :meth:`~CanopenRegulatorEmulator.stop_heartbeat` (a module that falls silent).
@@ -32,7 +35,8 @@ from agonist_ros.devices.canopen_layout import (
     CanopenLayout, COUNTS_MAX, COUNTS_MIN, HeartbeatWatch, OBJ_ANALOG_INPUT_16,
     OBJ_ANALOG_OUTPUT_16, OBJ_CONSUMER_HEARTBEAT, OBJ_ERROR_BEHAVIOUR, OBJ_OUTPUT_ERROR_MODE,
     OBJ_OUTPUT_ERROR_VALUE, OBJ_RPDO_COMM, plan_modules)
-from agonist_ros.sim.emulators import measured_pressures, open_device_bus
+from agonist_ros.devices.canopen_valves import ReadingNetwork
+from agonist_ros.sim.emulators import DeviceListener, measured_pressures, open_device_bus
 import can
 import canopen
 from canopen.sdo import SdoAbortedError
@@ -107,9 +111,12 @@ class CanopenRegulatorEmulator:
         self._emcy_sent = 0
         self._sdo_writes = 0
         self._errors: List[str] = []
+        self._receive_errors = 0
+        self._last_receive_error = ''
+        self._wake = threading.Event()
         bus, self._owns_bus, self.receive_filter = open_device_bus(bus_or_config,
                                                                    self._listened_ids)
-        self.network = canopen.Network(bus)
+        self.network = ReadingNetwork(bus)   # with the DeviceListener below
         self.network.NOTIFIER_CYCLE = notifier_timeout
         self._modules: Dict[int, _Module] = {}
         for node_id in layout.node_ids:
@@ -119,6 +126,11 @@ class CanopenRegulatorEmulator:
             node.add_write_callback(self._write_callback(module))
             self._modules[node_id] = module
         self.network.subscribe(0, self._on_nmt)    # after the nodes' own NMT handlers
+        # receive errors (a datagram on the udp_multicast group that is not a frame) are
+        # counted; canopen's own listener handles none, so one would end the receive thread,
+        # and ReadingNetwork keeps a handled one from failing every later send
+        self.network.listeners.append(DeviceListener(None, self._on_receive_error, self._wake,
+                                                     notifier_timeout))
         self.network.connect()
         self._monitor = threading.Thread(target=self._watch, name='canopen_consumer_hb',
                                          daemon=True)
@@ -280,6 +292,11 @@ class CanopenRegulatorEmulator:
         except (KeyError, SdoAbortedError, TypeError, ValueError):
             return default
 
+    def _on_receive_error(self, exc: Exception) -> None:
+        with self._lock:
+            self._receive_errors += 1
+            self._last_receive_error = f'receive failed: {type(exc).__name__}: {exc}'
+
     def _record_error(self, text: str) -> None:
         with self._lock:
             self._errors.append(text)
@@ -369,18 +386,21 @@ class CanopenRegulatorEmulator:
             return self._lock.wait_for(predicate, timeout=timeout)
 
     def stats(self) -> Dict[str, Any]:
-        """Counters: ``frames`` (RPDOs applied), ``ignored`` (outside OPERATIONAL), ..."""
+        """Counters: ``frames`` (RPDOs applied), ``ignored_pdos``, ``receive_errors``, ..."""
         with self._lock:
             return {'frames': self._frames, 'ignored_pdos': self._ignored,
                     'sdo_writes': self._sdo_writes, 'emcy_sent': self._emcy_sent,
                     'vent_events': len(self._events), 'errors': list(self._errors[-5:]),
                     'malformed': 0, 'foreign': 0, 'receive_filter': self.receive_filter,
+                    'receive_errors': self._receive_errors,
+                    'last_receive_error': self._last_receive_error,
                     'nmt': {n: m.node.nmt.state for n, m in self._modules.items()},
                     'last_frame_time': self._last_frame_time}
 
     def close(self) -> None:
         """Stop the modules' heartbeats and the monitor; shut the bus down if owned."""
         self._stop.set()
+        self._wake.set()
         with self._lock:
             self._lock.notify_all()
         self._monitor.join(timeout=2.0)

@@ -58,26 +58,40 @@ def measured_pressures(actual_pressures: Sequence[float], n_channels: int) -> np
     return p
 
 
-class _RegulatorListener(can.Listener):
+class DeviceListener(can.Listener):
+    """
+    The listener of an emulated device's receive thread: frames to ``on_frame``, errors counted.
 
-    def __init__(self, owner: 'RegulatorEmulator') -> None:
-        self._owner = owner
+    As the valve driver's bus does: a receive error (a datagram on the ``udp_multicast`` group
+    that is not a frame, a socket error) goes to ``on_error`` and the thread reads on at once;
+    only errors faster than ``RECEIVE_ERROR_RATE_LIMIT`` (a dead socket) make it wait
+    ``timeout`` s (or until ``wake`` is set). Without a listener that handles them, python-can's
+    Notifier ends its thread at the first one. ``on_frame`` None: frames are left to the other
+    listeners of the Notifier (the canopen package's).
+    """
+
+    def __init__(self, on_frame: Optional[Callable[[can.Message], None]],
+                 on_error: Callable[[Exception], None], wake: threading.Event,
+                 timeout: float) -> None:
+        self._on_frame, self._on_error = on_frame, on_error
+        self._wake, self._timeout = wake, timeout
         self._window_start = -math.inf
         self._window_errors = 0
 
     def on_message_received(self, msg: can.Message) -> None:
-        self._owner._on_frame(msg)
+        """Hand a frame to ``on_frame`` (the Notifier thread)."""
+        if self._on_frame is not None:
+            self._on_frame(msg)
 
     def on_error(self, exc: Exception) -> None:
-        # As the valve driver's bus does: a stray datagram is counted and the thread reads
-        # on at once; only errors faster than RECEIVE_ERROR_RATE_LIMIT (a dead socket) wait.
-        self._owner._on_error(exc)
+        """Count a receive error; wait only when they come faster than the rate limit."""
+        self._on_error(exc)
         now = time.monotonic()
         if now - self._window_start >= 0.1:
             self._window_start, self._window_errors = now, 0
         self._window_errors += 1
         if self._window_errors > RECEIVE_ERROR_RATE_LIMIT * 0.1:
-            self._owner._wake.wait(self._owner._timeout)
+            self._wake.wait(self._timeout)
 
 
 class RegulatorEmulator:
@@ -138,8 +152,9 @@ class RegulatorEmulator:
         self._last_error = ''
         self._wake = threading.Event()
         self._timeout = notifier_timeout
-        self._notifier = can.Notifier(self.bus, [_RegulatorListener(self)],
-                                      timeout=notifier_timeout)
+        self._notifier = can.Notifier(
+            self.bus, [DeviceListener(self._on_frame, self._on_error, self._wake,
+                                      notifier_timeout)], timeout=notifier_timeout)
 
     # -- receive side ------------------------------------------------------------------------
     def _on_frame(self, msg: can.Message) -> None:

@@ -331,6 +331,82 @@ def _on_udp(udp, layout, n):
     return bus, emu
 
 
+@pytest.mark.parametrize('interface', ['udp_multicast', 'virtual'])
+def test_a_foreign_sender_on_an_rpdo_or_the_pc_heartbeat_is_counted(rig, udp, interface):
+    """
+    As on the raw layout: the modules obey another sender's RPDO; the driver tells.
+
+    Another producer of the PC's heartbeat would keep the modules from venting when the
+    driver dies: it is counted too. udp_multicast loops the driver's own frames back to it:
+    those are not foreign.
+    """
+    layout = CanopenLayout()
+    if interface == 'virtual':
+        bus, emu, _ = rig(n=2, layout=layout)
+        args = {'interface': 'virtual', 'channel': bus.channel}
+    else:
+        bus, emu = _on_udp(udp, layout, 2)
+        args = udp
+    feeder = Feeder(bus, [0.1, 0.05])   # the driver's loop: setpoints and heartbeats
+    try:
+        time.sleep(0.5)
+        assert bus.status().frames_sent >= 20
+        assert bus.status().foreign_sender_frames == 0, bus.status()
+        with can.Bus(**args) as intruder:
+            intruder.send(can.Message(arbitration_id=0x202, data=bytes(4),
+                                      is_extended_id=False))
+            assert wait_until(lambda: bus.status().foreign_sender_frames == 1, 2.0)
+            status = bus.status()
+            assert status.last_foreign_sender_id == 0x202
+            assert math.isfinite(status.last_foreign_sender_time)
+            intruder.send(can.Message(arbitration_id=0x77F, data=b'\x05', is_extended_id=False))
+            assert wait_until(lambda: bus.status().last_foreign_sender_id == 0x77F, 2.0)
+        assert bus.status().foreign_sender_frames == 2
+        assert bus.health is BusHealth.OK
+    finally:
+        feeder.stop()
+        if interface == 'udp_multicast':
+            bus.close()
+            emu.close()
+
+
+def test_malformed_tpdos_are_counted_by_kind_and_dropped(rig):
+    """Another ID type, a remote, an error frame, another length on a TPDO's COB-ID."""
+    bus, emu, _ = rig()
+    rig.feed(bus, [0.0] * 10)
+    actual = np.linspace(0.01, 0.19, 10)
+    assert emu.send_feedback(actual) == 3
+    assert wait_until(lambda: bus.status().feedback_frames >= 3, 2.0)
+    with can.Bus(interface='virtual', channel=bus.channel) as intruder:
+        for kwargs in ({'data': bytes(3)}, {'data': bytes(8), 'is_extended_id': True},
+                       {'is_remote_frame': True, 'dlc': 8},
+                       {'is_error_frame': True, 'data': bytes(8)}, {'data': bytes(7)}):
+            kwargs.setdefault('is_extended_id', False)
+            intruder.send(can.Message(arbitration_id=0x182, **kwargs))
+        assert wait_until(lambda: bus.status().malformed_frames == 5, 2.0), bus.status()
+    status = bus.status()
+    assert status.malformed_by_kind == {'dlc': 2, 'id_type': 1, 'remote_frame': 1,
+                                        'error_frame': 1}
+    assert status.feedback_frames == 3            # none of them taken as feedback
+    np.testing.assert_allclose(bus.latest_feedback().pressures, actual, atol=HALF_COUNT * 2)
+    assert bus.health is BusHealth.OK
+
+
+def test_feedback_above_the_limit_is_counted_per_channel(rig):
+    bus, emu, _ = rig(feedback_limit=0.16)
+    rig.feed(bus, [0.0] * 10)
+    actual = [0.1] * 8 + [0.19, 0.1]
+    assert emu.send_feedback(actual) == 3
+    assert wait_until(lambda: bus.status().feedback_frames >= 3, 2.0)
+    status = bus.status()
+    assert status.feedback_over_limit == 1
+    actuator, value = status.last_over_limit
+    assert actuator == 8 and value == pytest.approx(0.19, abs=HALF_COUNT * 2)
+    bus.feedback_limit = 0.05                      # the driver sets it live
+    assert emu.send_feedback(actual) == 3
+    assert wait_until(lambda: bus.status().feedback_over_limit == 11, 2.0)
+
+
 def test_undecodable_datagrams_leave_both_sides_receiving(udp):
     """
     A datagram on the udp_multicast group that is not a frame: counted on both sides.
@@ -375,3 +451,18 @@ def test_undecodable_datagrams_leave_both_sides_receiving(udp):
     finally:
         bus.close()
         emu.close()
+
+
+def test_the_frames_of_the_protocol_doc_byte_by_byte(rig):
+    """docs/can_protocol.md, "On the wire": the RPDO of 0.1/0.05 MPa and the EMCY 0x8130."""
+    bus, emu, listener = rig(n=2, layout=CanopenLayout())
+    feeder = rig.feed(bus, [0.1, 0.05])
+    assert wait_until(lambda: listener.ids(0x202), 2.0)
+    rpdo = listener.ids(0x202)[-1]
+    assert (rpdo.dlc, bytes(rpdo.data).hex(' ')) == (4, '00 40 00 20')
+    assert bytes(listener.ids(0x77F)[-1].data) == b'\x05'
+    feeder.stop()
+    assert wait_until(lambda: listener.ids(0x82), 2.0)
+    emcy = listener.ids(0x82)[0]
+    assert (emcy.dlc, bytes(emcy.data).hex(' ').upper()) == (8, '30 81 11 7F 00 00 00 00')
+    assert wait_until(lambda: bytes(listener.ids(0x702)[-1].data) == b'\x7f', 2.0)

@@ -20,11 +20,12 @@ thread) is counted and reported (:attr:`BusStatus.receive_errors`) and never sto
 While the bus is down every :meth:`ValveBus.send` still tries (with a zero timeout), and the
 first send that goes out brings the bus back up.
 
-The bus also listens on its own command IDs: a frame there that this bus did not send is
-counted as a foreign sender (:attr:`BusStatus.foreign_sender_frames`) — CAN has no
-authentication and the regulators obey any sender. Interfaces that deliver a bus's own frames
-back to it (``udp_multicast``, or ``receive_own_messages``) are matched against a record of
-the frames sent.
+The bus also listens on its own IDs (the raw layout's command frames; the canopen layout's
+RPDOs and the PC's heartbeat): a frame there that this bus did not send is counted as a
+foreign sender (:attr:`BusStatus.foreign_sender_frames`) — CAN has no authentication and the
+regulators obey any sender. Interfaces that deliver a bus's own frames back to it
+(``udp_multicast``, or ``receive_own_messages``) are matched against a record of the frames
+sent (:meth:`CanBusOutput._send_frame`, :meth:`CanBusOutput._on_own_id_frame`).
 
 Nothing here imports rclpy.
 """
@@ -153,6 +154,8 @@ class ValveOutput(abc.ABC):
     n_channels: int
     #: largest pressure the output can encode, MPa (the driver's p_max must not exceed it)
     full_scale_mpa: float
+    #: fed-back values above this are counted (MPa; the driver sets it, also live)
+    feedback_limit: float
 
     @abc.abstractmethod
     def open(self) -> None:  # noqa: A003
@@ -242,7 +245,12 @@ class CanBusOutput(ValveOutput):
     layout's receive filter and a :class:`can.Notifier` whose receive errors are counted, never
     fatal (:meth:`open`), tears both down (:meth:`close`), reopens with exponential backoff
     (:meth:`maybe_reconnect`) and keeps health, counters and the latest feedback for
-    :meth:`status` and :meth:`latest_feedback`. ``clock`` stamps feedback and receive errors.
+    :meth:`status` and :meth:`latest_feedback`. ``clock`` stamps feedback, receive errors and
+    foreign frames. ``feedback_limit`` (MPa): feedback values above it are counted
+    (:attr:`BusStatus.feedback_over_limit`). ``loopback``: the interface delivers this bus's
+    own frames back to it (None: ``udp_multicast``, or ``receive_own_messages`` in
+    ``bus_kwargs``); the frames it sends through :meth:`_send_frame` are then recorded, so a
+    frame on one of its own IDs is told from another sender's (:meth:`_on_own_id_frame`).
 
     A layout supplies the IDs it receives (:meth:`_receive_ids`), how its receive thread
     starts on the open bus (:meth:`_start_receiving`), what it configures on the devices
@@ -259,6 +267,7 @@ class CanBusOutput(ValveOutput):
                  *, send_timeout: float = 0.01, backoff_initial: float = 0.5,
                  backoff_max: float = 8.0, notifier_timeout: float = 0.1,
                  clock: Callable[[], float] = time.monotonic,
+                 feedback_limit: Optional[float] = None, loopback: Optional[bool] = None,
                  bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
         if not isinstance(interface, str) or not interface:
             raise ValueError(f'interface must be a python-can interface name, got {interface!r}')
@@ -309,6 +318,17 @@ class CanBusOutput(ValveOutput):
         self._fb_pressures = np.full(n_channels, np.nan)
         self._fb_stamps = np.full(n_channels, np.nan)
         self._receive_filter = ''
+        if feedback_limit is not None and not (isinstance(feedback_limit, (int, float))
+                                               and math.isfinite(feedback_limit)):
+            raise ValueError(f'feedback_limit must be a finite number (MPa), got '
+                             f'{feedback_limit!r}')
+        self.feedback_limit = math.inf if feedback_limit is None else float(feedback_limit)
+        if loopback is None:
+            loopback = (interface in LOOPBACK_INTERFACES
+                        or bool(self.bus_kwargs.get('receive_own_messages', False)))
+        self.loopback = bool(loopback)
+        #: frames sent whose loopback is still awaited (only with ``loopback``)
+        self._sent: collections.deque = collections.deque(maxlen=SENT_RECORD)
 
     # -- what a layout supplies --------------------------------------------------------------
     @abc.abstractmethod
@@ -392,6 +412,7 @@ class CanBusOutput(ValveOutput):
             self._generation += 1
             generation = self._generation
             self._receive_filter = receive_filter
+            self._sent.clear()
         wake = threading.Event()
         try:
             notifier = self._start_receiving(bus, _ReceiveListener(self, generation, wake))
@@ -417,6 +438,65 @@ class CanBusOutput(ValveOutput):
             except (can.CanError, OSError) as exc:
                 with self._lock:
                     self._last_error = self._last_error or f'shutdown: {exc}'
+
+    # -- the layouts' shared send and receive parts -------------------------------------------
+    def _send_frame(self, bus: can.BusABC, msg: can.Message, timeout: float) -> None:
+        """
+        Send ``msg`` on ``bus``, recorded first with ``loopback``; raise what the send raises.
+
+        The record is what :meth:`_on_own_id_frame` matches looped-back frames against (the
+        loopback may arrive before ``send`` returns); a frame that did not go out leaves it.
+        """
+        if not self.loopback:
+            bus.send(msg, timeout=timeout)
+            return
+        with self._lock:
+            self._sent.append(msg)
+        try:
+            bus.send(msg, timeout=timeout)
+        except BaseException:
+            with self._lock:
+                if self._sent and self._sent[-1] is msg:
+                    self._sent.pop()
+            raise
+
+    def _on_own_id_frame(self, msg: can.Message) -> None:
+        """Take a frame on one of this output's own IDs: ours looped back, or another sender's."""
+        with self._lock:
+            sent = self._sent
+            if self.loopback and sent:
+                if _same_frame(sent[0], msg):   # the usual case: in the order sent
+                    sent.popleft()
+                    return
+                for i, mine in enumerate(sent):
+                    if _same_frame(mine, msg):
+                        for _ in range(i + 1):   # the ones before it were lost on the way
+                            sent.popleft()
+                        return
+            self._foreign_sender += 1
+            self._foreign_sender_id = msg.arbitration_id
+        stamp = self._clock()
+        with self._lock:
+            self._foreign_sender_time = stamp
+
+    def _count_malformed(self, kind: str) -> None:
+        """Count a frame on one of the layout's receive IDs that the layout cannot take."""
+        with self._lock:
+            self._malformed += 1
+            self._malformed_by_kind[kind] = self._malformed_by_kind.get(kind, 0) + 1
+
+    def _store_feedback(self, channels: Iterable[Tuple[int, float]]) -> None:
+        """Keep ``(actuator, MPa)`` of a feedback frame, stamped now; count those over limit."""
+        stamp = self._clock()
+        limit = self.feedback_limit
+        with self._lock:
+            for actuator, value in channels:
+                self._fb_pressures[actuator] = value
+                self._fb_stamps[actuator] = stamp
+                if value > limit:
+                    self._over_limit += 1
+                    self._last_over_limit = (actuator, value)
+            self._feedback_frames += 1
 
     # -- recovery ----------------------------------------------------------------------------
     def maybe_reconnect(self, now: float) -> bool:
@@ -541,16 +621,8 @@ class ValveBus(CanBusOutput):
         super().__init__(self.codec.n_channels, interface, channel, bitrate, bus_kwargs,
                          send_timeout=send_timeout, backoff_initial=backoff_initial,
                          backoff_max=backoff_max, notifier_timeout=notifier_timeout,
-                         clock=clock, bus_factory=bus_factory)
-        if feedback_limit is not None and not (isinstance(feedback_limit, (int, float))
-                                               and math.isfinite(feedback_limit)):
-            raise ValueError(f'feedback_limit must be a finite number (MPa), got '
-                             f'{feedback_limit!r}')
-        self.feedback_limit = math.inf if feedback_limit is None else float(feedback_limit)
-        if loopback is None:
-            loopback = (interface in LOOPBACK_INTERFACES
-                        or bool(self.bus_kwargs.get('receive_own_messages', False)))
-        self.loopback = bool(loopback)
+                         clock=clock, feedback_limit=feedback_limit, loopback=loopback,
+                         bus_factory=bus_factory)
         n = self.codec.n_frames
         fb0 = self.codec.layout.feedback_base_id
         #: arbitration IDs the feedback decoder accepts (empty: feedback disabled)
@@ -558,7 +630,6 @@ class ValveBus(CanBusOutput):
         c0 = self.codec.layout.command_base_id
         #: this bus's command IDs: a frame there that it did not send is a foreign sender
         self._command_ids = frozenset(range(c0, c0 + n))
-        self._sent: collections.deque = collections.deque(maxlen=SENT_RECORD)
 
     def describe(self) -> str:
         """Return e.g. ``socketcan 'can0' (7 frames from 0x200)``."""
@@ -569,11 +640,6 @@ class ValveBus(CanBusOutput):
         # Exact IDs, standard and extended alike: a wrong ID type still reaches the decoder
         # and is counted.
         return self._feedback_ids | self._command_ids
-
-    def _start_receiving(self, bus: can.BusABC, listener: can.Listener) -> can.Notifier:
-        with self._lock:
-            self._sent.clear()
-        return super()._start_receiving(bus, listener)
 
     # -- commands ----------------------------------------------------------------------------
     def send(self, pressures: Sequence[float]) -> bool:
@@ -594,17 +660,12 @@ class ValveBus(CanBusOutput):
                 return False
             down = self._health is not BusHealth.OK
             timeout = 0.0 if down else self.send_timeout
-            loopback, sent, lock = self.loopback, self._sent, self._lock
+            lock = self._lock
             for i, msg in enumerate(frames):
-                if loopback:
-                    with lock:   # recorded first: the loopback may arrive before send returns
-                        sent.append(msg)
                 try:
-                    bus.send(msg, timeout=timeout)
+                    self._send_frame(bus, msg, timeout)
                 except (can.CanError, OSError) as exc:
                     with lock:
-                        if loopback and sent and sent[-1] is msg:
-                            sent.pop()
                         self._frames_sent += i
                         self._send_failures += 1
                     self._set_error(f'send of frame 0x{msg.arbitration_id:X} failed: '
@@ -624,7 +685,7 @@ class ValveBus(CanBusOutput):
         aid = msg.arbitration_id
         if not msg.is_error_frame and aid not in self._feedback_ids:
             if aid in self._command_ids:
-                self._on_command_frame(msg)
+                self._on_own_id_frame(msg)
             else:   # other traffic (an interface that cannot filter)
                 with self._lock:
                     self._foreign += 1
@@ -632,40 +693,10 @@ class ValveBus(CanBusOutput):
         try:
             frame = self.codec.decode_feedback(msg)
         except ProtocolError as exc:
-            with self._lock:
-                if exc.kind == KIND_UNKNOWN_ID:
+            if exc.kind == KIND_UNKNOWN_ID:
+                with self._lock:
                     self._foreign += 1
-                else:
-                    self._malformed += 1
-                    kinds = self._malformed_by_kind
-                    kinds[exc.kind] = kinds.get(exc.kind, 0) + 1
+            else:
+                self._count_malformed(exc.kind)
             return
-        stamp = self._clock()
-        limit = self.feedback_limit
-        with self._lock:
-            for actuator, value in frame.channels:
-                self._fb_pressures[actuator] = value
-                self._fb_stamps[actuator] = stamp
-                if value > limit:
-                    self._over_limit += 1
-                    self._last_over_limit = (actuator, value)
-            self._feedback_frames += 1
-
-    def _on_command_frame(self, msg: can.Message) -> None:
-        # A frame on a command ID: our own looped back, or a foreign sender's.
-        with self._lock:
-            sent = self._sent
-            if self.loopback and sent:
-                if _same_frame(sent[0], msg):   # the usual case: in the order sent
-                    sent.popleft()
-                    return
-                for i, mine in enumerate(sent):
-                    if _same_frame(mine, msg):
-                        for _ in range(i + 1):   # the ones before it were lost on the way
-                            sent.popleft()
-                        return
-            self._foreign_sender += 1
-            self._foreign_sender_id = msg.arbitration_id
-        stamp = self._clock()
-        with self._lock:
-            self._foreign_sender_time = stamp
+        self._store_feedback(frame.channels)

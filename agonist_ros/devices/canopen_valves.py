@@ -22,7 +22,14 @@ driver uses of an output, :class:`~agonist_ros.devices.can_bus.ValveOutput` (``o
   that reports another NMT state than the one commanded (a reboot, its own error reaction),
   sets the health to ERROR and vents every module at once; EMCY frames are decoded
   (``canopen.emcy.EmcyError``: code, register, vendor bytes) into :meth:`modules`; the
-  analogue inputs ``0x6401`` come back by TPDO as :meth:`latest_feedback`.
+  analogue inputs ``0x6401`` come back by TPDO as :meth:`latest_feedback` (values above
+  ``feedback_limit`` counted); a frame on a TPDO's COB-ID that is not that TPDO (another ID
+  type, a remote, error or FD frame, another length) is counted as malformed by kind and
+  dropped, as on the raw layout;
+* foreign senders: a frame on one of this driver's own IDs (the modules' RPDOs, the PC's
+  heartbeat) that it did not send is counted (``foreign_sender_frames``), as on the raw
+  layout: the modules obey such setpoints, and another producer of the PC's heartbeat keeps
+  them from venting when this driver dies.
 
 No rclpy here. Nothing clamps: :meth:`send` refuses values outside ``[0, full_scale_mpa]``
 (the safety gate clamps first).
@@ -35,6 +42,8 @@ import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from agonist_ros.devices.can_bus import BusHealth, CanBusOutput, DeviceConfigError
+from agonist_ros.devices.can_codec import KIND_DLC, KIND_ERROR_FRAME, KIND_FD, KIND_ID_TYPE, \
+    KIND_REMOTE
 from agonist_ros.devices.canopen_layout import (
     CanopenLayout, HeartbeatWatch, ModulePlan, OBJ_ANALOG_INPUT_16, OBJ_ANALOG_OUTPUT_16,
     PdoPlan, plan_modules, SdoWrite)
@@ -109,7 +118,8 @@ class CanopenValveBus(CanBusOutput):
     The ``canopen`` layout's modules on one python-can bus (see the module docstring).
 
     ``interface``/``channel``/``bitrate``/``bus_kwargs`` go to :func:`can.Bus`. ``clock``
-    stamps heartbeats and feedback (pass the node clock's seconds, as to ``ValveBus``).
+    stamps heartbeats, feedback and foreign frames (pass the node clock's seconds, as to
+    ``ValveBus``); ``feedback_limit`` and ``loopback`` are ``ValveBus``'s too.
     The bus, its receive thread, receive errors, the backoff of :meth:`maybe_reconnect`, the
     status and the feedback are :class:`~agonist_ros.devices.can_bus.CanBusOutput`'s. Each
     open configures every module by SDO: :meth:`open` asks a module that does not answer yet
@@ -126,13 +136,15 @@ class CanopenValveBus(CanBusOutput):
                  *, send_timeout: float = 0.01, backoff_initial: float = 0.5,
                  backoff_max: float = 8.0, notifier_timeout: float = 0.1,
                  sdo_timeout: float = 0.3, clock: Callable[[], float] = time.monotonic,
+                 feedback_limit: Optional[float] = None, loopback: Optional[bool] = None,
                  bus_factory: Optional[Callable[..., can.BusABC]] = None) -> None:
         if not isinstance(layout, CanopenLayout):
             raise ValueError(f'layout must be a CanopenLayout, got {type(layout).__name__}')
         super().__init__(int(n_channels), interface, channel, bitrate, bus_kwargs,
                          send_timeout=send_timeout, backoff_initial=backoff_initial,
                          backoff_max=backoff_max, notifier_timeout=notifier_timeout,
-                         clock=clock, bus_factory=bus_factory)
+                         clock=clock, feedback_limit=feedback_limit, loopback=loopback,
+                         bus_factory=bus_factory)
         self.sdo_timeout = require_positive('sdo_timeout', sdo_timeout)
         self.layout = layout
         try:
@@ -140,6 +152,11 @@ class CanopenValveBus(CanBusOutput):
         except (OSError, KeyError) as exc:
             raise ValueError(f'canopen.eds: cannot read an EDS: {exc}') from exc
         self.plans: Tuple[ModulePlan, ...] = plan_modules(layout, self.n_channels, self._ods)
+        #: this driver's own IDs: a frame there that it did not send is a foreign sender
+        self._own_ids = frozenset([0x700 + layout.pc_node_id]
+                                  + [r.cob_id for p in self.plans for r in p.rpdos])
+        #: TPDO COB-ID -> (the driver's copy of the TPDO, its data length); set at configure
+        self._tpdo_maps: Dict[int, Tuple[Any, int]] = {}
         self._network: Optional[canopen.Network] = None
         self._last_beat = -math.inf             # time.monotonic() of the last PC heartbeat
         self._active = False
@@ -182,7 +199,7 @@ class CanopenValveBus(CanBusOutput):
         for plan in self.plans:
             n = plan.node_id
             ids += [0x580 + n, 0x700 + n, 0x80 + n] + [t.cob_id for t in plan.tpdos]
-        return ids
+        return ids + sorted(self._own_ids)
 
     def _start_receiving(self, bus: can.BusABC, listener: can.Listener) -> can.Notifier:
         network = ReadingNetwork(bus)   # the listener counts every receive error
@@ -214,6 +231,7 @@ class CanopenValveBus(CanBusOutput):
         with self._lock:
             for key in self._watch.watched():
                 self._watch.forget(key)
+            self._tpdo_maps = {}
         super()._teardown()
 
     # -- configure (SDO) ---------------------------------------------------------------------
@@ -237,6 +255,7 @@ class CanopenValveBus(CanBusOutput):
 
     def _configure(self) -> None:
         self._nmt_all('PRE-OPERATIONAL')
+        tpdo_maps = {}
         for state in self._modules.values():
             node = state.node
             for write in state.plan.writes:
@@ -247,7 +266,10 @@ class CanopenValveBus(CanBusOutput):
             for pdo in state.plan.tpdos:
                 pdo_map = _map_pdo(node.tpdo[pdo.number], pdo, OBJ_ANALOG_INPUT_16)
                 pdo_map.callbacks = [self._feedback_callback(pdo.actuators)]
-                pdo_map.subscribe()
+                # not subscribed to the network: _on_frame checks each frame first
+                tpdo_maps[pdo.cob_id] = (pdo_map, 2 * len(pdo.subindices))
+        with self._lock:
+            self._tpdo_maps = tpdo_maps
         now = self._clock()
         with self._lock:
             for node_id in self._modules:
@@ -310,7 +332,7 @@ class CanopenValveBus(CanBusOutput):
         msg = can.Message(arbitration_id=0x700 + self.layout.pc_node_id,
                           data=bytes([PC_STATE_OPERATIONAL]), is_extended_id=False)
         try:
-            bus.send(msg, timeout=self.send_timeout)
+            self._send_frame(bus, msg, self.send_timeout)
         except (can.CanError, OSError) as exc:
             self._set_error(f'send of the heartbeat 0x{msg.arbitration_id:X} failed: '
                             f'{type(exc).__name__}: {exc}')
@@ -387,7 +409,28 @@ class CanopenValveBus(CanBusOutput):
         finally:
             self._io_lock.release()
 
-    # -- EMCY, feedback (the Notifier thread) ------------------------------------------------
+    # -- EMCY, feedback, foreign senders (the Notifier thread) --------------------------------
+    def _on_frame(self, msg: can.Message) -> None:
+        """Check each frame of the receive filter before canopen's decoding of a TPDO."""
+        aid = msg.arbitration_id
+        if msg.is_error_frame:
+            self._count_malformed(KIND_ERROR_FRAME)
+            return
+        if aid in self._own_ids:
+            self._on_own_id_frame(msg)
+            return
+        with self._lock:
+            tpdo = self._tpdo_maps.get(aid)
+        if tpdo is None:
+            return   # SDO, heartbeat, EMCY: canopen's listener takes them
+        pdo_map, length = tpdo
+        kind = (KIND_ID_TYPE if msg.is_extended_id else KIND_REMOTE if msg.is_remote_frame
+                else KIND_FD if msg.is_fd else KIND_DLC if len(msg.data) != length else None)
+        if kind is not None:
+            self._count_malformed(kind)
+            return
+        pdo_map.on_message(aid, msg.data, msg.timestamp)   # canopen decodes the TPDO
+
     def _emcy_callback(self, state: _ModuleState) -> Callable[[EmcyError], None]:
         def on_emcy(entry: EmcyError) -> None:
             text = (f'0x{entry.code:04X} {entry.get_desc() or "unknown"}, register '
@@ -401,13 +444,8 @@ class CanopenValveBus(CanBusOutput):
 
     def _feedback_callback(self, actuators: Sequence[int]) -> Callable[[Any], None]:
         def on_tpdo(pdo_map: Any) -> None:
-            stamp = self._clock()
             values = [self.layout.from_input_counts(var.raw) for var in pdo_map.map]
-            with self._lock:
-                for actuator, value in zip(actuators, values):
-                    self._fb_pressures[actuator] = value
-                    self._fb_stamps[actuator] = stamp
-                self._feedback_frames += 1
+            self._store_feedback(zip(actuators, values))
         return on_tpdo
 
     # -- commands ----------------------------------------------------------------------------
@@ -443,7 +481,7 @@ class CanopenValveBus(CanBusOutput):
                 msg = can.Message(arbitration_id=pdo_map.cob_id, data=bytes(pdo_map.data),
                                   is_extended_id=False)
                 try:
-                    bus.send(msg, timeout=self.send_timeout)
+                    self._send_frame(bus, msg, self.send_timeout)
                 except (can.CanError, OSError) as exc:
                     with self._lock:
                         self._frames_sent += sent

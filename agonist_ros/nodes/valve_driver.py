@@ -178,7 +178,7 @@ class ValveDriverNode(Node):
                                    + ' (takes effect at configure)')
             return
         core.reconfigure(self._now(), changes)
-        if hasattr(output, 'feedback_limit'):
+        if output is not None:
             output.feedback_limit = core.config.feedback_limit
         self._log_events()
         self._arm(reset=False)
@@ -228,7 +228,7 @@ class ValveDriverNode(Node):
                 output = CanopenValveBus(bus['layout'], len(config.actuators),
                                          bus['interface'], bus['channel'],
                                          bitrate=bus['bitrate'], bus_kwargs=bus['bus_kwargs'],
-                                         clock=self._now)
+                                         clock=self._now, feedback_limit=config.feedback_limit)
             else:
                 output = ValveBus(bus['layout'], len(config.actuators), bus['interface'],
                                   bus['channel'], bitrate=bus['bitrate'],

@@ -1,16 +1,18 @@
 """
 Run the fault suite (test/test_faults.py) several times and report the spread of its bounds.
 
-Every run of the suite keeps the delays it measured (vent after kill -9 of the controller,
-feedforward after kill -9 of the bridge, the regulators' own vent after kill -9 of the
-driver, ...) and appends them as one JSON line to ``$AGONIST_FAULT_RECORD``. This script
-sets that file, runs ``pytest test/test_faults.py`` ``--runs`` times (each run builds the
-package with colcon and starts its own graph, about 1.5 min on the 2-core VM) and prints, per
-measurement, the number of values, min, median and max, plus which runs passed: the
-"measured" column of docs/safety.md.
+Every run of the suite keeps the delays it measured on each regulator layout (vent after
+kill -9 of the controller, feedforward after kill -9 of the bridge, the regulators' own vent
+and the held joint letting go after kill -9 of the driver, ...) and appends them as one JSON
+line per layout to ``$AGONIST_FAULT_RECORD``. This script sets that file, runs ``pytest
+test/test_faults.py`` ``--runs`` times (each run builds the package with colcon and starts
+one graph per layout, raw and canopen, about 2.5 min on the 2-core VM) and prints, per
+layout and measurement, the number of values, min, median and max, plus which runs passed:
+the "measured" column of docs/safety.md.
 
     .venv/bin/python bench/fault_repeats.py --runs 5 --markdown
     .venv/bin/python bench/fault_repeats.py --runs 3 -- -k kill_9     # pytest arguments
+    .venv/bin/python bench/fault_repeats.py --runs 3 -- -k canopen    # one layout
     .venv/bin/python bench/fault_repeats.py --summarise record.jsonl   # no new runs
 """
 
@@ -36,35 +38,43 @@ def run_suite(record: str, extra: list) -> int:
 
 
 def summarise(path: str) -> dict:
-    """Return {measurement: [values over every run in the record]} and the run count."""
+    """
+    Return {(layout, measurement): [values over every run]}, runs and totals per layout.
+
+    A line without a layout (a record of the raw-only suite) counts as ``raw``.
+    """
     values = collections.defaultdict(list)
-    counts = collections.Counter()
-    runs = 0
+    counts = collections.defaultdict(collections.Counter)
+    runs = collections.Counter()
     with open(path, encoding='utf-8') as f:
         for line in f:
             if not line.strip():
                 continue
             entry = json.loads(line)
-            runs += 1
+            layout = entry.get('layout', 'raw')
+            runs[layout] += 1
             for name, vals in entry['measured'].items():
-                values[name].extend(vals)
-            counts.update(entry.get('counts', {}))
-    return {'runs': runs, 'values': dict(values), 'counts': dict(counts)}
+                values[(layout, name)].extend(vals)
+            counts[layout].update(entry.get('counts', {}))
+    return {'runs': dict(runs), 'values': dict(values),
+            'counts': {k: dict(v) for k, v in counts.items()}}
 
 
 def table(summary: dict, markdown: bool) -> str:
-    """Format the summary: one row per measurement (n, min, median, max)."""
-    rows = [(name, len(v), min(v), statistics.median(v), max(v))
-            for name, v in sorted(summary['values'].items())]
+    """Format the summary: one row per layout and measurement (n, min, median, max)."""
+    rows = [(layout, name, len(v), min(v), statistics.median(v), max(v))
+            for (layout, name), v in sorted(summary['values'].items())]
     if markdown:
-        out = ['| measurement | n | min | median | max |', '|---|---|---|---|---|']
-        out += [f'| `{n}` | {k} | {lo:.4g} | {med:.4g} | {hi:.4g} |'
-                for n, k, lo, med, hi in rows]
+        out = ['| layout | measurement | n | min | median | max |',
+               '|---|---|---|---|---|---|']
+        out += [f'| {lay} | `{n}` | {k} | {lo:.4g} | {med:.4g} | {hi:.4g} |'
+                for lay, n, k, lo, med, hi in rows]
     else:
-        out = [f'{n:45s} n={k:3d}  min {lo:9.4g}  median {med:9.4g}  max {hi:9.4g}'
-               for n, k, lo, med, hi in rows]
-    out.append(f'runs recorded: {summary["runs"]}; totals: '
-               + ', '.join(f'{k} {v}' for k, v in sorted(summary['counts'].items())))
+        out = [f'{lay:8s} {n:45s} n={k:3d}  min {lo:9.4g}  median {med:9.4g}  max {hi:9.4g}'
+               for lay, n, k, lo, med, hi in rows]
+    for layout, runs in sorted(summary['runs'].items()):
+        out.append(f'{layout}: runs recorded {runs}; totals: ' + ', '.join(
+            f'{k} {v}' for k, v in sorted(summary['counts'].get(layout, {}).items())))
     return '\n'.join(out)
 
 

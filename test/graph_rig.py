@@ -8,8 +8,10 @@ Shared by ``test_graph.py`` and the fault suite ``test_faults.py``:
   host) with a group and port of its own; it kills, restarts and reports them.
 * :class:`BusListener` watches that bus with a socket of its own and decodes every frame from
   ``docs/can_protocol.md`` (the ``raw`` layout with its defaults), not with the package's
-  codec: a bug in the codec cannot hide itself. Frames are timed by their kernel receive
-  stamps, so a pause of the test process does not move them.
+  codec: a bug in the codec cannot hide itself. :class:`CanopenBusListener` does the same for
+  the ``canopen`` layout with its defaults (RPDO setpoints, TPDO feedback, heartbeats, NMT,
+  EMCY; from the doc's "On the wire" table, not with the ``canopen`` package). Frames are
+  timed by their kernel receive stamps, so a pause of the test process does not move them.
 * :class:`BusInjector` plays a second sender on the bus: frames (marked, so the listener can
   tell them from the driver's) and arbitrary datagrams; :class:`Junk` sends the datagrams
   python-can cannot decode (a receive-side fault, docs/safety.md) at a rate.
@@ -51,6 +53,24 @@ CHANNELS_PER_FRAME = 4
 FULL_SCALE_MPA = 0.2
 COUNTS_MAX = 0xFFFF
 DATA_LENGTH = 2 * CHANNELS_PER_FRAME
+# The canopen layout of docs/can_protocol.md with its defaults (canopen.* unset): one module,
+# node 2, the actuators on 0x6411:1, 2 ... in order.
+CO_NODE = 2
+CO_RPDO1 = 0x200 + CO_NODE
+CO_RPDO2 = 0x300 + CO_NODE        # the generic EDS's second RPDO: unused, disabled
+CO_TPDO1 = 0x180 + CO_NODE
+CO_PC_HEARTBEAT = 0x700 + 127
+CO_NMT = 0x000
+#: NMT command specifiers (CiA 301): start, stop, pre-operational, reset node, reset comm.
+CO_NMT_COMMANDS = frozenset({0x01, 0x02, 0x80, 0x81, 0x82})
+CO_COUNTS_PER_MPA = 163835.0
+CO_INPUT_COUNTS_PER_MPA = 163835.0
+CO_ZERO_COUNTS = 0
+CO_OUTPUTS_PER_PDO = 4
+#: NMT state in a heartbeat: boot-up, stopped, operational, pre-operational.
+NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
+#: EMCY error code of a heartbeat consumer timeout (CiA 301).
+EMCY_HEARTBEAT = 0x8130
 #: ``channel`` field of the frames :class:`BusInjector` sends (the driver's frames carry none).
 INJECTOR_MARK = 'fault-injector'
 
@@ -161,20 +181,19 @@ class Frame(NamedTuple):
         return decode_counts(self.data)
 
 
-class BusListener:
+class _Listener:
     """
-    An independent observer of the CAN bus: every frame, decoded from the protocol doc.
+    A socket of its own on the bus's group: every frame with its kernel receive stamp.
 
-    ``since(t0)`` keeps the interface of the graph tests: ``(t, MPa of the first
-    n_actuators slots)`` of every command frame 0 a node of the graph sent. ``commands``,
-    ``feedback`` and ``frames`` hold more; :meth:`violations` lists what breaks the doc or the
-    ``[0, p_max]`` bound.
+    Subclasses decode a layout from ``docs/can_protocol.md`` (:meth:`_take`, under the lock)
+    and say what breaks it (:meth:`violations`). ``since(t0)`` is ``(t, MPa of the first
+    n_actuators actuators)`` of every setpoint frame a node of the graph sent.
     """
+
+    #: MPa of one count of a setpoint (the listener's resolution)
+    mpa_per_count = math.nan
 
     def __init__(self, group: str, port: int, n_actuators: int):
-        if not 1 <= n_actuators <= CHANNELS_PER_FRAME:
-            raise ValueError(f'BusListener decodes one frame: 1..{CHANNELS_PER_FRAME} '
-                             f'actuators, got {n_actuators}')
         self.n_actuators = n_actuators
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -189,9 +208,9 @@ class BusListener:
         self._lock = threading.Lock()
         #: every frame in python-can's udp_multicast encoding, in order of arrival
         self.frames: List[Frame] = []
-        #: (t, MPa of the first n_actuators slots) of command frame 0 sent by the graph
+        #: (t, MPa of the first n_actuators actuators) of the setpoint frames the graph sent
         self.commands: List[Tuple[float, Tuple[float, ...]]] = []
-        #: (t, MPa of the first n_actuators slots) of feedback frame 0 sent by the graph
+        #: (t, MPa of the first n_actuators actuators) of the feedback frames the graph sent
         self.feedback: List[Tuple[float, Tuple[float, ...]]] = []
         #: how many datagrams on the group were not a frame in that encoding, and when
         self.undecodable = 0
@@ -225,17 +244,19 @@ class BusListener:
                     self.undecodable_times.append(t)
                     continue
                 self.frames.append(frame)
-                if frame.injected or len(frame.data) != DATA_LENGTH or frame.remote \
-                        or frame.error or frame.extended:
-                    continue
-                values = counts_to_mpa(frame.counts[:self.n_actuators])
-                if frame.arbitration_id == COMMAND_BASE_ID:
-                    self.commands.append((t, values))
-                elif frame.arbitration_id == FEEDBACK_BASE_ID:
-                    self.feedback.append((t, values))
+                if not (frame.injected or frame.remote or frame.error or frame.extended
+                        or frame.fd):
+                    self._take(frame)
+
+    def _take(self, frame: 'Frame') -> None:
+        """Sort a well-flagged frame a node of the graph sent into the lists (lock held)."""
+
+    def violations(self, t0: float, p_max: float) -> List[str]:
+        """Return what the graph's frames at t >= t0 do against the doc and ``p_max``."""
+        raise NotImplementedError
 
     def since(self, t0: float):
-        """Return (t, MPa per actuator) of the graph's command frames at t >= t0."""
+        """Return (t, MPa per actuator) of the graph's setpoint frames at t >= t0."""
         with self._lock:
             return since(self.commands, t0)
 
@@ -244,10 +265,52 @@ class BusListener:
         with self._lock:
             return since(self.feedback, t0)
 
-    def frames_since(self, t0: float) -> List[Frame]:
+    def frames_since(self, t0: float) -> List['Frame']:
         """Return every frame (the graph's and injected ones) at t >= t0."""
         with self._lock:
             return since(self.frames, t0)
+
+    def close(self):
+        """Stop the thread and close the socket."""
+        self._run = False
+        self._thread.join(timeout=2.0)
+        self._sock.close()
+
+
+def _flags(f: 'Frame') -> Optional[str]:
+    """Return what is wrong with the flags of a frame of the graph (None: a data frame)."""
+    if f.extended or f.remote or f.error or f.fd:
+        return f'extended={f.extended} remote={f.remote} error={f.error} fd={f.fd}'
+    return None
+
+
+class BusListener(_Listener):
+    """
+    An independent observer of the raw layout: every frame, decoded from the protocol doc.
+
+    ``since(t0)`` keeps the interface of the graph tests: ``(t, MPa of the first
+    n_actuators slots)`` of every command frame 0 a node of the graph sent. ``commands``,
+    ``feedback`` and ``frames`` hold more; :meth:`violations` lists what breaks the doc or the
+    ``[0, p_max]`` bound.
+    """
+
+    layout = 'raw'
+    mpa_per_count = FULL_SCALE_MPA / COUNTS_MAX
+
+    def __init__(self, group: str, port: int, n_actuators: int):
+        if not 1 <= n_actuators <= CHANNELS_PER_FRAME:
+            raise ValueError(f'BusListener decodes one frame: 1..{CHANNELS_PER_FRAME} '
+                             f'actuators, got {n_actuators}')
+        super().__init__(group, port, n_actuators)
+
+    def _take(self, frame):
+        if len(frame.data) != DATA_LENGTH:
+            return
+        values = counts_to_mpa(frame.counts[:self.n_actuators])
+        if frame.arbitration_id == COMMAND_BASE_ID:
+            self.commands.append((frame.t, values))
+        elif frame.arbitration_id == FEEDBACK_BASE_ID:
+            self.feedback.append((frame.t, values))
 
     def violations(self, t0: float, p_max: float, n_frames: int = 1) -> List[str]:
         """
@@ -264,9 +327,8 @@ class BusListener:
             if f.injected or not 0 <= k < n_frames:
                 continue
             where = f'0x{f.arbitration_id:X} at t={f.t:.3f}'
-            if f.extended or f.remote or f.error or f.fd:
-                out.append(f'{where}: extended={f.extended} remote={f.remote} '
-                           f'error={f.error} fd={f.fd}')
+            if _flags(f):
+                out.append(f'{where}: {_flags(f)}')
                 continue
             if f.dlc != DATA_LENGTH or len(f.data) != DATA_LENGTH:
                 out.append(f'{where}: dlc {f.dlc}, {len(f.data)} data bytes (expected 8)')
@@ -281,11 +343,102 @@ class BusListener:
                                f'{c * FULL_SCALE_MPA / COUNTS_MAX:.6f} MPa > p_max {p_max}')
         return out
 
-    def close(self):
-        """Stop the thread and close the socket."""
-        self._run = False
-        self._thread.join(timeout=2.0)
-        self._sock.close()
+
+class CanopenBusListener(_Listener):
+    """
+    An independent observer of the canopen layout with its defaults, decoded from the doc.
+
+    ``docs/can_protocol.md``, "The canopen layout": the actuators fill the outputs
+    ``0x6411:1..n`` of module :data:`CO_NODE` in order, carried by RPDO1 (COB-ID ``0x200 +
+    node``, one INTEGER16 little-endian per output in ascending sub-index, ``2 n`` data
+    bytes), ``counts = zero_counts + p x counts_per_mpa``; the inputs ``0x6401`` come back the
+    same way by TPDO1 (``0x180 + node``); heartbeats on ``0x700 + node`` (one byte, the NMT
+    state), the PC's on ``0x700 + pc_node_id``; NMT commands on ``0x000`` (command, node);
+    EMCY on ``0x80 + node`` (code u16, error register, 5 vendor bytes). ``since(t0)`` is the
+    RPDO setpoints, ``feedback`` the TPDO inputs, ``heartbeats`` ``(t, node, state)``,
+    ``emcy`` ``(t, node, code, register, vendor bytes)``, ``nmt`` ``(t, command, node)``.
+    """
+
+    layout = 'canopen'
+    mpa_per_count = 1.0 / CO_COUNTS_PER_MPA
+
+    def __init__(self, group: str, port: int, n_actuators: int):
+        if not 1 <= n_actuators <= CO_OUTPUTS_PER_PDO:
+            raise ValueError(f'CanopenBusListener decodes RPDO1: 1..{CO_OUTPUTS_PER_PDO} '
+                             f'actuators, got {n_actuators}')
+        self.heartbeats: List[Tuple[float, int, int]] = []
+        self.emcy: List[Tuple[float, int, int, int, bytes]] = []
+        self.nmt: List[Tuple[float, int, int]] = []
+        super().__init__(group, port, n_actuators)
+
+    def _values(self, data: bytes, counts_per_mpa: float) -> Tuple[float, ...]:
+        counts = struct.unpack(f'<{len(data) // 2}h', data[:len(data) // 2 * 2])
+        return tuple((c - CO_ZERO_COUNTS) / counts_per_mpa for c in counts[:self.n_actuators])
+
+    def _take(self, frame):
+        aid, data = frame.arbitration_id, frame.data
+        if aid == CO_RPDO1 and len(data) == 2 * self.n_actuators:
+            self.commands.append((frame.t, self._values(data, CO_COUNTS_PER_MPA)))
+        elif aid == CO_TPDO1 and len(data) == 2 * self.n_actuators:
+            self.feedback.append((frame.t, self._values(data, CO_INPUT_COUNTS_PER_MPA)))
+        elif 0x701 <= aid <= 0x77F and len(data) == 1:
+            self.heartbeats.append((frame.t, aid - 0x700, data[0] & 0x7F))
+        elif 0x81 <= aid <= 0xFF and len(data) == 8:
+            self.emcy.append((frame.t, aid - 0x80, int.from_bytes(data[:2], 'little'),
+                              data[2], bytes(data[3:])))
+        elif aid == CO_NMT and len(data) == 2:
+            self.nmt.append((frame.t, data[0], data[1]))
+
+    def heartbeats_of(self, node: int, t0: float = -math.inf) -> List[Tuple[float, int]]:
+        """Return (t, NMT state) of the heartbeats of ``node`` at t >= t0."""
+        with self._lock:
+            return [(t, s) for t, n, s in since(self.heartbeats, t0) if n == node]
+
+    def emcy_since(self, t0: float, node: int = CO_NODE):
+        """Return (t, code, register, vendor bytes) of the EMCY frames of ``node`` at t >= t0."""
+        with self._lock:
+            return [(t, c, r, v) for t, n, c, r, v in since(self.emcy, t0) if n == node]
+
+    def violations(self, t0: float, p_max: float) -> List[str]:
+        """
+        Return what the driver's frames at t >= t0 do against the doc and ``p_max``.
+
+        For every frame no injector sent: the RPDO1 of the module is a standard data frame of
+        ``2 n`` bytes whose every output lies in ``[zero_counts, zero_counts + p_max x
+        counts_per_mpa]`` (to the nearest count; nothing below the vent value); the module's
+        other RPDO (unused, disabled) carries nothing; the PC heartbeat is one byte 0x05; an
+        NMT command is two bytes, a CiA 301 command to the module or to all.
+        """
+        limit = int(round(CO_ZERO_COUNTS + p_max * CO_COUNTS_PER_MPA))
+        out = []
+        for f in self.frames_since(t0):
+            aid = f.arbitration_id
+            if f.injected or aid not in (CO_RPDO1, CO_RPDO2, CO_PC_HEARTBEAT, CO_NMT):
+                continue
+            where = f'0x{aid:X} at t={f.t:.3f}'
+            if _flags(f):
+                out.append(f'{where}: {_flags(f)}')
+            elif aid == CO_RPDO2:
+                out.append(f'{where}: a frame on the unused RPDO2 ({f.data.hex(" ")})')
+            elif aid == CO_RPDO1:
+                if f.dlc != 2 * self.n_actuators or len(f.data) != f.dlc:
+                    out.append(f'{where}: dlc {f.dlc}, {len(f.data)} data bytes (expected '
+                               f'{2 * self.n_actuators})')
+                    continue
+                counts = struct.unpack(f'<{self.n_actuators}h', f.data)
+                for k, c in enumerate(counts):
+                    if not CO_ZERO_COUNTS <= c <= limit:
+                        out.append(f'{where}: 0x6411:{k + 1} = {c} counts = '
+                                   f'{(c - CO_ZERO_COUNTS) / CO_COUNTS_PER_MPA:.6f} MPa outside '
+                                   f'[0, p_max {p_max}]')
+            elif aid == CO_PC_HEARTBEAT:
+                if f.data != bytes([0x05]):
+                    out.append(f'{where}: PC heartbeat {f.data.hex(" ")} (expected 05)')
+            elif len(f.data) != 2 or f.data[0] not in CO_NMT_COMMANDS \
+                    or f.data[1] not in (0, CO_NODE):
+                out.append(f'{where}: NMT {f.data.hex(" ")} (expected a command of '
+                           f'{sorted(CO_NMT_COMMANDS)} to node 0 or {CO_NODE})')
+        return out
 
 
 _SO_TIMESTAMPNS = 35   # <asm-generic/socket.h>; Python's socket module does not export it

@@ -4,29 +4,37 @@ Fault injection against the whole graph: every attack of the safety issue, from 
 The installed executables of the colcon-built package run as separate processes (plant_sim,
 valve_driver, sensor_bridge, ar_ac_controller, as ``ros2 launch agonist_ros sim.launch.py``
 starts them) in a ROS domain of their own, on a ``udp_multicast`` CAN bus of their own. An
-independent listener (``graph_rig.BusListener``) decodes every frame on that bus from
-``docs/can_protocol.md``; the attacks come from this test process, as a stray node, a second
-CAN sender and a second UDP sender would.
+independent listener decodes every frame on that bus from ``docs/can_protocol.md``; the
+attacks come from this test process, as a stray node, a second CAN sender and a second UDP
+sender would.
 
-The graph is started once for the module; before each test it is brought back to its
-working state (dead processes restarted, lifecycle nodes active, the one-DOF joint settled at
-its -30 deg target in feedback mode) without touching anything inside a node, which is itself
-the check "recovery after restart without manual steps". After each test, for the time the
-test ran, the fixture ``invariants`` asserts:
+The graph runs once per regulator layout (the module-scoped ``rig`` is parametrized): ``raw``
+(``graph_rig.BusListener``) and ``canopen`` (plant_sim and valve_driver with ``layout.protocol:
+canopen`` and the default ``canopen.*``: one emulated CiA 401 module, node 2;
+``graph_rig.CanopenBusListener`` decodes its RPDOs, TPDOs, heartbeats, NMT and EMCY frames).
+Every attack runs on both; where a layout answers an attack its own way (the canopen driver
+watches its module's heartbeat, the modules watch the driver's), the test asserts that
+layout's behaviour and bound.
 
-* no command frame of the graph outside ``[0, p_max]`` or off the doc's layout. The graph runs
-  with ``p_max`` = 0.15 MPa, below the 0.2 MPa full scale of the wire, so a value the clamp
-  let through would be visible on the wire (counts are finite by construction);
+Before each test the graph is brought back to its working state (dead processes restarted,
+lifecycle nodes active, the one-DOF joint settled at its -30 deg target in feedback mode)
+without touching anything inside a node, which is itself the check "recovery after restart
+without manual steps". After each test, for the time the test ran, the fixture
+``invariants`` asserts:
+
+* no setpoint frame of the graph outside ``[0, p_max]`` or off the doc's layout. The graph
+  runs with ``p_max`` = 0.15 MPa, below the 0.2 MPa full scale of both layouts, so a value
+  the clamp let through would be visible on the wire (counts are finite by construction);
 * no process ended that the test did not kill, and no Python traceback in any log.
 
 Bounds are judged on the kernel's receive stamps of the CAN frames and on the nodes' own
-stamps (diagnostics headers), and a delay is measured from a reference taken after the
-fault was injected (after ``kill`` returned): a pause of this test process can only make a
-measured delay shorter, never turn a correct bound into a failure.
+stamps (diagnostics and /joint_states headers), and a delay is measured from a reference
+taken after the fault was injected (after ``kill`` returned): a pause of this test process
+can only make a measured delay shorter, never turn a correct bound into a failure.
 
-Measured delays are kept per run; with ``AGONIST_FAULT_RECORD=<file>`` they are appended to
-that file as one JSON line per run (``bench/fault_repeats.py`` runs the suite several times
-and prints the spread; ``docs/safety.md`` reports it).
+Measured delays are kept per run and layout; with ``AGONIST_FAULT_RECORD=<file>`` they are
+appended to that file as one JSON line per run and layout (``bench/fault_repeats.py`` runs the
+suite several times and prints the spread; ``docs/safety.md`` reports it).
 """
 
 import collections
@@ -40,9 +48,10 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
-from graph_rig import (BEST_EFFORT, BusInjector, BusListener, COMMAND_BASE_ID, COUNTS_MAX,
-                       FEEDBACK_BASE_ID, FULL_SCALE_MPA, Junk, Observer, Processes, since,
-                       wait_for)
+from graph_rig import (BEST_EFFORT, BusInjector, BusListener, CanopenBusListener, CO_NODE,
+                       CO_PC_HEARTBEAT, CO_RPDO1, CO_TPDO1, COMMAND_BASE_ID, COUNTS_MAX,
+                       EMCY_HEARTBEAT, FEEDBACK_BASE_ID, FULL_SCALE_MPA, Junk, NMT_BOOT,
+                       NMT_PRE_OPERATIONAL, Observer, Processes, since, wait_for)
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 import pytest
@@ -60,11 +69,16 @@ P_MAX = 0.15
 COMMAND_TIMEOUT = 0.1     # valve_driver, config/one_dof.yaml
 STALE_TIMEOUT = 0.1       # ar_ac_controller, config/one_dof.yaml
 DEVICE_TIMEOUT = 0.25     # plant_sim's regulators (docs/can_protocol.md, the default)
+CONSUMER_TIMEOUT = 0.1    # canopen.consumer_timeout (default): the modules' watch of the PC
+MODULE_TIMEOUT = 0.1      # canopen.module_timeout (default): the driver's watch of a module
 SLACK = 0.05              # the issue's margin on every bound
 TARGET = -30 * DEG        # joint.hinge.target of config/one_dof.yaml
 #: eq. 3-5 for -30 deg at Ac 0.15 MPa: Ar = 1/3, Pf = 0.1, Pe = 0.05 (actuators flexor, extensor)
 FEEDFORWARD = (0.1, 0.05)
-ONE_COUNT = FULL_SCALE_MPA / COUNTS_MAX
+#: The regulator layouts the graph runs on (docs/can_protocol.md); the rig is parametrized.
+LAYOUTS = ('raw', 'canopen')
+#: The CAN parameters of each layout, given to plant_sim and valve_driver alike.
+LAYOUT_PARAMETERS = {'raw': {}, 'canopen': {'layout.protocol': 'canopen'}}
 NODES = Processes.NAMES
 LIFECYCLE_NODES = ('valve_driver', 'sensor_bridge')
 #: The glove packet of docs/sensor_stream.md: magic, version, unit, count, sequence, time.
@@ -93,11 +107,6 @@ def glove_packet(sequence, device_time, values, unit=0, magic=b'AGLV', version=1
 def is_vent(values) -> bool:
     """Return True for a frame that vents every actuator."""
     return max(values) == 0.0
-
-
-def is_feedforward(values) -> bool:
-    """Return True for a frame that carries the feedforward pressures (to a count)."""
-    return all(abs(a - b) <= 1.5 * ONE_COUNT for a, b in zip(values, FEEDFORWARD))
 
 
 def first(entries, predicate):
@@ -132,11 +141,18 @@ def status_values(status) -> dict:
 class Rig:
     """The graph under attack: processes, bus listener, observer node, and what was measured."""
 
-    def __init__(self, procs, listener, obs):
+    def __init__(self, layout, procs, listener, obs):
+        self.layout = layout
         self.procs, self.listener, self.obs = procs, listener, obs
         self.measured = collections.defaultdict(list)
         self.counts = collections.Counter()
         self.status_time = math.nan
+        self._torque = None
+
+    def is_feedforward(self, values) -> bool:
+        """Return True for setpoints that carry the feedforward pressures (to a count)."""
+        tolerance = 1.5 * self.listener.mpa_per_count
+        return all(abs(a - b) <= tolerance for a, b in zip(values, FEEDFORWARD))
 
     # -- what was measured ---------------------------------------------------------------
     def measure(self, name, value):
@@ -149,8 +165,8 @@ class Rig:
         if not path:
             return
         with open(path, 'a', encoding='utf-8') as f:
-            f.write(json.dumps({'time': time.time(), 'measured': self.measured,
-                                'counts': self.counts}) + '\n')
+            f.write(json.dumps({'time': time.time(), 'layout': self.layout,
+                                'measured': self.measured, 'counts': self.counts}) + '\n')
 
     # -- ROS-side helpers ----------------------------------------------------------------
     def call(self, srv_type, name, request, timeout=5.0):
@@ -210,7 +226,8 @@ class Rig:
     def in_feedback(self, window=0.2) -> bool:
         """Return True if the frames of the last ``window`` s are the PID's (no eq. 5, no vent)."""
         frames = self.listener.since(time.monotonic() - window)
-        return len(frames) >= 10 and not any(is_feedforward(v) or is_vent(v) for _, v in frames)
+        return len(frames) >= 10 and not any(self.is_feedforward(v) or is_vent(v)
+                                             for _, v in frames)
 
     def pressurised(self, window=0.3) -> bool:
         """Return True if the driver sent a frame with pressure within ``window`` s."""
@@ -264,23 +281,36 @@ class Rig:
             if clear is not None:
                 self.measure('two_publishers_warn_after_bridge_restart_s', clear - t_restart)
 
+    def push_torque(self, torque):
+        """Publish a steady external torque on the hinge to plant_sim (N m, + extends)."""
+        if self._torque is None:
+            self._torque = self.obs.node.create_publisher(
+                Float64MultiArray, '/plant_sim/external_torque', 10)
+        assert wait_for(lambda: self._torque.get_subscription_count() > 0, 10.0), \
+            'plant_sim does not subscribe /plant_sim/external_torque'
+        self._torque.publish(Float64MultiArray(data=[float(torque)]))
+
     def log_sizes(self):
         """Return {node: characters logged so far}."""
         return {name: len(self.procs.log_text(name)) for name in NODES}
 
 
-@pytest.fixture(scope='module')
-def rig(colcon_install, installed_env, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp('faults')
+@pytest.fixture(scope='module', params=LAYOUTS)
+def rig(request, colcon_install, installed_env, tmp_path_factory):
+    """Start the graph on one regulator layout, once for the module's tests on it."""
+    layout = request.param
+    tmp = tmp_path_factory.mktemp(f'faults_{layout}')
     domain = fault_domain()
     # ROS_HOME of its own: anything a node keeps there (the stop latch) stays in this run.
     env = dict(installed_env, ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp / 'ros_home'))
+    can = LAYOUT_PARAMETERS[layout]
     procs = Processes(colcon_install, env, tmp,
-                      extra={'valve_driver': {'p_max': P_MAX},
+                      extra={'valve_driver': {'p_max': P_MAX, **can}, 'plant_sim': can,
                              'ar_ac_controller': {'p_max': P_MAX}})
-    listener = BusListener(procs.group, procs.port, 2)
+    listener = (BusListener if layout == 'raw' else CanopenBusListener)(
+        procs.group, procs.port, 2)
     obs = Observer(domain)
-    rig = Rig(procs, listener, obs)
+    rig = Rig(layout, procs, listener, obs)
     procs.start(*NODES)
     try:
         yield rig
@@ -338,7 +368,7 @@ def test_malformed_out_of_range_and_bursts_of_commands_never_reach_a_valve(rig):
         time.sleep(0.02)
     rig.counts['commands_injected'] += 20 * len(bad + over)
     clamped = (P_MAX, P_MAX)
-    assert wait_for(lambda: any(v == pytest.approx(clamped, abs=ONE_COUNT)
+    assert wait_for(lambda: any(v == pytest.approx(clamped, abs=rig.listener.mpa_per_count)
                                 for _, v in rig.listener.since(t0)), 2.0), \
         'no command above p_max reached the wire at p_max'
     # Counted: all that reached the driver. A burst can overflow the command subscription's
@@ -362,7 +392,7 @@ def test_a_command_with_another_layout_label_is_refused(rig):
         return msg
 
     def seen(t0):
-        return any(v == pytest.approx(distinct, abs=ONE_COUNT)
+        return any(v == pytest.approx(distinct, abs=rig.listener.mpa_per_count)
                    for _, v in rig.listener.since(t0))
 
     t0 = time.monotonic()
@@ -548,7 +578,7 @@ def test_a_future_stamped_measurement_does_not_revive_feedback(rig):
     on the frozen value, and its diagnostics do not say "running".
     """
     t_kill = rig.procs.kill('sensor_bridge')
-    assert held_since(lambda: rig.listener.commands, is_feedforward, t_kill) is not None
+    assert held_since(lambda: rig.listener.commands, rig.is_feedforward, t_kill) is not None
     pub = rig.obs.node.create_publisher(JointState, '/joint_states', BEST_EFFORT)
     try:
         msg = JointState(name=['hinge'], position=[-0.2])
@@ -559,7 +589,7 @@ def test_a_future_stamped_measurement_does_not_revive_feedback(rig):
         pub.publish(msg)
         rig.counts['measurements_injected'] += 1
         time.sleep(1.0)
-        moved = [(t - t_pub, v) for t, v in rig.listener.since(t_pub) if not is_feedforward(v)]
+        moved = [(t - t_pub, v) for t, v in rig.listener.since(t_pub) if not rig.is_feedforward(v)]
         assert not moved, ('the controller left feedforward on a measurement stamped 30 s in '
                            f'the future (s after it, MPa): {moved[:5]}')
         # the controller's next 1 Hz report after the message
@@ -617,6 +647,8 @@ def test_undecodable_datagrams_on_the_can_group_do_not_block_the_vent(rig):
     Defect 1: 200 undecodable datagrams a second on the group, then kill -9 the controller.
 
     The command frames keep their rate, and the vent comes within command_timeout + 50 ms.
+    Both ends count the datagrams as receive errors and read on (the regulators: plant_sim's
+    diagnostics; canopen: the module sends no EMCY, it kept hearing the PC's heartbeat).
     """
     junk = Junk(rig.procs.group, rig.procs.port, rate=200.0)   # the issue's 38-byte datagrams
     t_base = time.monotonic()
@@ -652,19 +684,42 @@ def test_undecodable_datagrams_on_the_can_group_do_not_block_the_vent(rig):
                              lambda s: int(status_values(s).get('receive_errors', 0)) > 0,
                              t_g, 3.0)
     assert status.level < DiagnosticStatus.ERROR or 'receive' not in status.message
+    rig.wait_status('plant_sim', lambda s: int(status_values(s).get('receive_errors', 0)) > 0,
+                    t_g, 3.0)
+    if rig.layout == 'canopen':
+        emcy = rig.listener.emcy_since(t_g)
+        assert not emcy, f'the module reported an error under the datagrams: {emcy[:3]}'
     rig.procs.restart('ar_ac_controller')
 
 
+def _setpoint_frame(rig, mpa):
+    """Return (ID, data) of a setpoint frame of the rig's layout: ``mpa`` on both actuators."""
+    if rig.layout == 'raw':
+        counts = round(mpa / FULL_SCALE_MPA * COUNTS_MAX)
+        return COMMAND_BASE_ID, struct.pack('<4H', counts, counts, 0, 0)
+    counts = round(mpa / rig.listener.mpa_per_count)
+    return CO_RPDO1, struct.pack('<2h', counts, counts)
+
+
+def _feedback_id(rig):
+    """Return the ID of the regulators' feedback: the raw feedback frame 0, or TPDO1."""
+    return FEEDBACK_BASE_ID if rig.layout == 'raw' else CO_TPDO1
+
+
 def test_foreign_frames_on_the_command_ids_are_reported(rig):
-    """A second sender on 0x200 (the boards obey it: CAN has no authentication): ERROR."""
+    """
+    A second sender on the setpoint ID (the boards obey it: CAN has no authentication): ERROR.
+
+    raw: command frame 0x200; canopen: the module's RPDO1, 0x202. The same ERROR wording.
+    """
     injector = BusInjector(rig.procs.group, rig.procs.port)
-    counts = struct.pack('<4H', 3277, 3277, 0, 0)          # 0.01 MPa, 0.01 MPa
-    sender = _Sender(lambda: injector.frame(COMMAND_BASE_ID, counts), 1.0 / 50.0)
+    can_id, data = _setpoint_frame(rig, 0.01)
+    sender = _Sender(lambda: injector.frame(can_id, data), 1.0 / 50.0)
     t0 = time.monotonic()
     try:
         sender.start()
         rig.wait_status('valve_driver', lambda s: s.level == DiagnosticStatus.ERROR
-                        and 'foreign sender on 0x200' in s.message, t0, 4.0)
+                        and f'foreign sender on 0x{can_id:X}' in s.message, t0, 4.0)
     finally:
         sender.stop()
         rig.counts['can_frames_injected'] += sender.sent
@@ -672,17 +727,19 @@ def test_foreign_frames_on_the_command_ids_are_reported(rig):
 
 
 def test_malformed_feedback_frames_are_counted_and_the_driver_keeps_sending(rig):
+    """3 data bytes, an extended ID, a remote frame, an error frame on the feedback ID."""
     injector = BusInjector(rig.procs.group, rig.procs.port)
     before = rig.wait_status('valve_driver', lambda s: 'malformed_frames' in status_values(s),
                              time.monotonic() - 1.5, 3.0)
     malformed0 = int(status_values(before)['malformed_frames'])
     t0 = time.monotonic()
-    bad = [{'data': bytes(3)}, {'data': bytes(8), 'is_extended_id': True},
-           {'is_remote_frame': True, 'dlc': 8}, {'is_error_frame': True, 'data': bytes(8)}]
+    size = 8 if rig.layout == 'raw' else 4
+    bad = [{'data': bytes(3)}, {'data': bytes(size), 'is_extended_id': True},
+           {'is_remote_frame': True, 'dlc': size}, {'is_error_frame': True, 'data': bytes(size)}]
     try:
         for _ in range(10):
             for kwargs in bad:
-                injector.frame(FEEDBACK_BASE_ID, **kwargs)
+                injector.frame(_feedback_id(rig), **kwargs)
             time.sleep(0.01)
         rig.counts['can_frames_injected'] += 10 * len(bad)
     finally:
@@ -695,12 +752,16 @@ def test_malformed_feedback_frames_are_counted_and_the_driver_keeps_sending(rig)
 
 
 def test_feedback_above_p_max_is_counted_and_warned(rig):
-    """A feedback frame reporting 0.2 MPa (> p_max 0.15 + tolerance): counted, WARN."""
+    """Feedback reporting 0.2 MPa (> p_max 0.15 + tolerance): counted, WARN."""
     injector = BusInjector(rig.procs.group, rig.procs.port)
+    if rig.layout == 'raw':
+        data = struct.pack('<4H', COUNTS_MAX, COUNTS_MAX, 0, 0)
+    else:
+        data = struct.pack('<2h', 0x7FFF, 0x7FFF)   # 32767 counts = 0.2 MPa
     t0 = time.monotonic()
     try:
         for _ in range(20):
-            injector.frame(FEEDBACK_BASE_ID, struct.pack('<4H', COUNTS_MAX, COUNTS_MAX, 0, 0))
+            injector.frame(_feedback_id(rig), data)
             time.sleep(0.01)
         rig.counts['can_frames_injected'] += 20
     finally:
@@ -730,7 +791,7 @@ def _fallback_report(rig, t0, t_ff) -> str:
     """
     samples = [t for t, _ in rig.obs.joint_stamps if t <= t0 + 0.02]
     pubs = [(t, v) for t, v in rig.obs.command_publications if t >= t0 - 0.2]
-    t_pub = next((t for t, v in pubs if t >= t0 and is_feedforward(v)), math.nan)
+    t_pub = next((t for t, v in pubs if t >= t0 and rig.is_feedforward(v)), math.nan)
     last = max(samples, default=math.nan)
     ts = [t for t, _ in pubs if t <= t_pub]
     gap = max((b - a for a, b in zip(ts, ts[1:])), default=math.nan)
@@ -762,7 +823,7 @@ def test_kill_9_of_the_controller_vents_within_command_timeout_and_recovers(rig)
 
 def test_kill_9_of_the_sensor_bridge_falls_back_to_feedforward_and_recovers(rig):
     t_kill = rig.procs.kill('sensor_bridge')
-    t_ff = held_since(lambda: rig.listener.commands, is_feedforward, t_kill)
+    t_ff = held_since(lambda: rig.listener.commands, rig.is_feedforward, t_kill)
     assert t_ff is not None, 'no feedforward after the kill\n' + rig.procs.logs()
     rig.measure('feedforward_after_kill_bridge_s', t_ff - t_kill)
     assert t_ff - t_kill <= STALE_TIMEOUT + SLACK, (
@@ -772,38 +833,89 @@ def test_kill_9_of_the_sensor_bridge_falls_back_to_feedforward_and_recovers(rig)
     t_restart = time.monotonic()
     rig.procs.restart('sensor_bridge')
     # feedback again: the PID's pressures, not eq. 5's, and a status that is not stale
-    assert wait_for(lambda: sum(not is_feedforward(v)
+    assert wait_for(lambda: sum(not rig.is_feedforward(v)
                                 for _, v in rig.listener.since(t_restart)) > 20, 20.0)
     rig.wait_status('ar_ac_controller', lambda s: 'stale' not in s.message, t_restart, 20.0)
     rig.measure('recovery_after_bridge_restart_s', time.monotonic() - t_restart)
 
 
+def _canopen_module_lost(rig, t_kill):
+    """
+    Check the canopen layout's answer to a dead module: the driver vents and waits for it.
+
+    The module's heartbeat stops with plant_sim.
+
+    The driver's watch of the module (canopen.module_timeout) sets ERROR ``module 2
+    heartbeat lost`` and vents (an RPDO of 0 counts) within module_timeout + 50 ms of the
+    module's last heartbeat on the wire (an upper bound only: a stall of the machine may vent
+    earlier, by the watchdog; the ERROR says the loss was seen). From then on it sends no
+    setpoint until the module is back.
+    """
+    listener = rig.listener
+    assert wait_for(lambda: first(listener.since(t_kill), is_vent), 2.0), (
+        'no vent after the module fell silent\n' + rig.procs.logs())
+    t_vent, _ = first(listener.since(t_kill), is_vent)
+    last_beat = listener.heartbeats_of(CO_NODE)[-1][0]
+    assert last_beat <= t_kill + 0.005, 'the module heartbeat outlived the kill'
+    rig.measure('driver_vents_after_module_heartbeat_lost_s', t_vent - last_beat)
+    assert t_vent - last_beat <= MODULE_TIMEOUT + SLACK, (
+        f'vent {t_vent - last_beat:.3f} s after the module last beat; '
+        + _driver_pause(rig, last_beat, t_vent))
+    rig.wait_status('valve_driver', lambda s: s.level == DiagnosticStatus.ERROR
+                    and f'module {CO_NODE} heartbeat lost' in s.message, t_kill, 3.0)
+    time.sleep(0.3)
+    pressed = [(round(t - t_kill, 3), v) for t, v in listener.since(t_vent) if not is_vent(v)]
+    assert not pressed, f'setpoints to a module that is gone (s after the kill): {pressed[:5]}'
+
+
 def test_kill_9_of_plant_sim_falls_back_to_feedforward_and_recovers(rig):
-    """The regulators and the glove are gone at once: eq. 5 on stale measurements."""
+    """
+    The regulators and the glove are gone at once: eq. 5 on stale measurements.
+
+    raw: the feedforward frames on the wire within stale_timeout + 50 ms. canopen: the
+    driver vents for the lost module (no setpoint goes out until it is back) and the
+    controller's published commands turn to eq. 5 within the same bound. Both come back to
+    work after the restart (canopen: the driver configures the rebooted module again).
+    """
     t_kill = rig.procs.kill('plant_sim')
-    t_ff = held_since(lambda: rig.listener.commands, is_feedforward, t_kill)
-    assert t_ff is not None, 'no feedforward after the kill\n' + rig.procs.logs()
+    if rig.layout == 'raw':
+        t_ff = held_since(lambda: rig.listener.commands, rig.is_feedforward, t_kill)
+        where = 'on the wire'
+    else:
+        _canopen_module_lost(rig, t_kill)
+        t_ff = held_since(lambda: rig.obs.command_publications, rig.is_feedforward, t_kill)
+        where = 'published'
+    assert t_ff is not None, f'no feedforward {where} after the kill\n' + rig.procs.logs()
     rig.measure('feedforward_after_kill_plant_sim_s', t_ff - t_kill)
     assert t_ff - t_kill <= STALE_TIMEOUT + SLACK, (
-        f'feedforward after {t_ff - t_kill:.3f} s: ' + _fallback_report(rig, t_kill, t_ff))
+        f'feedforward {where} after {t_ff - t_kill:.3f} s: '
+        + _fallback_report(rig, t_kill, t_ff))
     t_restart = time.monotonic()
     rig.procs.restart('plant_sim')
     assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_restart), 30.0), \
         'the joint does not return to its target\n' + \
         rig.procs.logs()
     rig.measure('recovery_after_plant_sim_restart_s', time.monotonic() - t_restart)
+    if rig.layout == 'canopen':
+        boots = [t for t, s in rig.listener.heartbeats_of(CO_NODE, t_restart) if s == NMT_BOOT]
+        assert boots, 'the restarted module sent no boot-up message'
 
 
 def test_kill_9_of_plant_sim_reports_the_feedback_loss(rig):
     """
     Defect 6: the regulators' feedback stops while the driver commands.
 
-    The driver's /diagnostics leave OK within a few seconds (WARN, then ERROR), and
-    /pressure_states stops showing numbers as if measured; both come back after a restart.
+    The driver's /diagnostics leave OK within a few seconds (raw: WARN, then ERROR, naming
+    the feedback; canopen: ERROR, the module's heartbeat lost), and /pressure_states stops
+    showing numbers as if measured; both come back after a restart.
     """
     t_kill = rig.procs.kill('plant_sim')
-    rig.wait_status('valve_driver', lambda s: s.level >= DiagnosticStatus.WARN
-                    and 'feedback' in s.message, t_kill, 4.0)
+    if rig.layout == 'raw':
+        rig.wait_status('valve_driver', lambda s: s.level >= DiagnosticStatus.WARN
+                        and 'feedback' in s.message, t_kill, 4.0)
+    else:
+        rig.wait_status('valve_driver', lambda s: s.level == DiagnosticStatus.ERROR
+                        and f'module {CO_NODE} heartbeat lost' in s.message, t_kill, 4.0)
     rig.measure('feedback_loss_reported_s', rig.status_time - t_kill)
     time.sleep(0.5)
     t_late = time.monotonic()
@@ -820,16 +932,15 @@ def test_kill_9_of_plant_sim_reports_the_feedback_loss(rig):
                                 for _, v in since(rig.obs.pressure_states, t_restart)), 20.0)
 
 
-def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(rig):
+def _raw_boards_vent(rig, t_kill):
     """
-    Defect 5: the regulators vent on their own when no command frame comes.
+    Check the raw boards' own vent: their setpoints go to 0 within device_timeout + 50 ms.
 
-    Their setpoints go to 0 within device_timeout + 50 ms of the last command frame on the
-    wire (plant_sim's own log stamp of that moment against the frame's kernel stamp), and the
-    wire shows it: their feedback (the measured muscle pressure) then falls below the last
-    setpoint with the valve's lag, and the muscles empty.
+    Of the last command frame on the wire (plant_sim's own log stamp of that moment against
+    the frame's kernel stamp), and the wire shows it: their feedback (the measured muscle
+    pressure) then falls below the last setpoint with the valve's lag, and the muscles
+    empty. Returns when they vented (plant_sim's stamp).
     """
-    t_kill = rig.procs.kill('valve_driver')
     # once the listener has read a feedback frame sent after the kill, it has read every
     # command frame before it (one socket's datagrams come in order)
     assert wait_for(lambda: rig.listener.feedback_since(t_kill + 0.01), 3.0)
@@ -872,10 +983,105 @@ def test_kill_9_of_the_valve_driver_vents_the_regulators_within_device_timeout(r
         f'the pressure fell {t_vent - t_fall:.3f} s before the logged vent'
     assert wait_for(lambda: any(max(v) < 0.01 for _, v in rig.listener.feedback_since(t_fall)),
                     3.0), 'the muscles do not empty'
+    return t_vent
+
+
+def _canopen_modules_vent(rig, t_kill):
+    """
+    Check the canopen module's own vent: it misses the PC's heartbeat and vents by itself.
+
+    Its EMCY 0x8130 (heartbeat consumer error, docs/can_protocol.md) comes within
+    canopen.consumer_timeout + 50 ms of the kill and no sooner than consumer_timeout after
+    the PC's last heartbeat on the wire; it then reports itself pre-operational (error
+    behaviour 0), so it takes no setpoint until the driver configures and starts it again.
+    Returns when it vented (the EMCY's kernel stamp).
+    """
+    listener = rig.listener
+    assert wait_for(lambda: listener.emcy_since(t_kill), 2.0), (
+        'no EMCY from the module after the driver died\n' + rig.procs.logs())
+    t_vent, code, register, vendor = listener.emcy_since(t_kill)[0]
+    assert code == EMCY_HEARTBEAT, f'EMCY 0x{code:04X} register 0x{register:02X}, expected ' \
+        f'0x{EMCY_HEARTBEAT:04X} (heartbeat consumer)'
+    beats = [t for t, _ in listener.heartbeats_of(CO_PC_HEARTBEAT - 0x700) if t <= t_vent]
+    assert beats, 'no PC heartbeat on the wire before the kill'
+    last_beat = beats[-1]
+    assert last_beat <= t_kill + 0.005, 'the PC heartbeat outlived the kill'
+    rig.measure('modules_vent_after_driver_death_s', t_vent - t_kill)
+    rig.measure('modules_vent_after_last_pc_heartbeat_s', t_vent - last_beat)
+    assert t_vent - last_beat >= CONSUMER_TIMEOUT - 0.002, \
+        f'vented {t_vent - last_beat:.3f} s after the last PC heartbeat: too early'
+    assert t_vent - t_kill <= CONSUMER_TIMEOUT + SLACK, (
+        f'the module vented {t_vent - t_kill:.3f} s after the kill (the PC heartbeat last '
+        f'{t_kill - last_beat:.3f} s before it)\n' + rig.procs.logs())
+    assert wait_for(lambda: listener.heartbeats_of(CO_NODE, t_vent + 0.001), 1.0)
+    state = listener.heartbeats_of(CO_NODE, t_vent + 0.001)[-1][1]
+    assert state == NMT_PRE_OPERATIONAL, f'module heartbeat state 0x{state:02X} after the vent'
+    return t_vent
+
+
+#: Steady external torque on the hinge in the kill -9 of the driver, N m (towards extension):
+#: the PID holds the joint against it; with both muscles vented it swings the joint away.
+HOLD_TORQUE = 0.01
+#: How far the held joint may stand off its target under HOLD_TORQUE.
+HOLD_TOLERANCE = 3.0 * DEG
+#: How far from the target "lets go" is.
+LET_GO = 20.0 * DEG
+
+
+def test_kill_9_of_the_valve_driver_vents_the_regulators_and_the_held_joint_lets_go(rig):
+    """
+    Defect 5: the regulators vent on their own when the driver dies, and the joint lets go.
+
+    The joint is held at -30 deg by the PID against a steady external torque; the driver is
+    killed. The regulators keep their last setpoints (the joint stays) until they vent by
+    themselves: raw, after ``device_timeout`` without a command frame; canopen, after the
+    consumer heartbeat time without the PC's heartbeat. Then the joint leaves -30 deg by more
+    than 20 deg, as /joint_states (the bridge's stamps) shows: before the vent it had not.
+    The torque is removed and the restarted driver brings the joint back.
+    """
+    try:
+        t_push = time.monotonic()
+        rig.push_torque(HOLD_TORQUE)
+
+        def held():
+            recent = [s['hinge'] for t, s in since(rig.obs.truth, time.monotonic() - 0.5)]
+            return (time.monotonic() > t_push + 1.0 and len(recent) >= 20
+                    and all(abs(a - TARGET) < HOLD_TOLERANCE for a in recent))
+        assert wait_for(held, 10.0), (
+            f'the PID does not hold the joint within {math.degrees(HOLD_TOLERANCE):.0f} deg of '
+            f'-30 deg against {HOLD_TORQUE} N m: ' + ', '.join(
+                f'{math.degrees(s["hinge"]):.1f}'
+                for _, s in since(rig.obs.truth, time.monotonic() - 0.5)[::10]) + ' deg')
+        rig.measure('hold_deflection_under_torque_deg', max(
+            abs(math.degrees(s['hinge'] - TARGET)) for _, s in since(rig.obs.truth, t_push)))
+        t_kill = rig.procs.kill('valve_driver')
+        t_vent = (_raw_boards_vent if rig.layout == 'raw' else _canopen_modules_vent)(
+            rig, t_kill)
+
+        def let_go():
+            return next(((t, p['hinge']) for t, p in rig.obs.joint_stamps
+                         if t >= t_vent and p['hinge'] - TARGET > LET_GO), None)
+        assert wait_for(let_go, 3.0), (
+            'the joint did not let go after the vent; /joint_states since: ' + ', '.join(
+                f'{math.degrees(p["hinge"]):.1f}'
+                for t, p in rig.obs.joint_stamps[-300::20]) + ' deg')
+        t_go, angle = let_go()
+        rig.measure('joint_lets_go_after_vent_s', t_go - t_vent)
+        rig.measure('joint_lets_go_after_kill_s', t_go - t_kill)
+        before = [(t - t_kill, math.degrees(p['hinge'])) for t, p in rig.obs.joint_stamps
+                  if t_kill - 0.2 <= t < t_vent]
+        assert before, 'no /joint_states between the kill and the vent'
+        moved = [(round(t, 3), round(a, 1)) for t, a in before
+                 if abs(a - math.degrees(TARGET)) >= math.degrees(HOLD_TOLERANCE)]
+        assert not moved, ('the joint moved before the regulators vented (s after the kill, '
+                           f'deg): {moved[:5]}')
+    finally:
+        rig.push_torque(0.0)
     t_restart = time.monotonic()
     rig.procs.restart('valve_driver')
     assert wait_for(rig.pressurised, 20.0), 'the restarted driver does not drive the valves'
-    assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_restart), 20.0)
+    assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_restart), 30.0), \
+        'the joint does not return to its target\n' + rig.procs.logs()
     rig.measure('recovery_after_driver_restart_s', time.monotonic() - t_restart)
 
 
@@ -986,7 +1192,7 @@ def test_lifecycle_cycling_and_invalid_requests(rig):
     for cycle in range(2):
         assert rig.change('sensor_bridge', Transition.TRANSITION_DEACTIVATE)
         t_res = time.monotonic()
-        t_ff = held_since(lambda: rig.listener.commands, is_feedforward, t_res)
+        t_ff = held_since(lambda: rig.listener.commands, rig.is_feedforward, t_res)
         assert t_ff is not None, 'no feedforward after the deactivate'
         assert t_ff - t_res <= STALE_TIMEOUT + SLACK, (
             f'feedforward {t_ff - t_res:.3f} s after the deactivate answered: '
@@ -996,7 +1202,7 @@ def test_lifecycle_cycling_and_invalid_requests(rig):
             assert rig.change('sensor_bridge', Transition.TRANSITION_CONFIGURE)
         t_act = time.monotonic()
         assert rig.change('sensor_bridge', Transition.TRANSITION_ACTIVATE)
-        assert wait_for(lambda: sum(not is_feedforward(v)
+        assert wait_for(lambda: sum(not rig.is_feedforward(v)
                                     for _, v in rig.listener.since(t_act)) > 20, 5.0)
     rig.counts['lifecycle_requests'] += 2 * len(_INVALID_WHILE_ACTIVE) + 3 * 4 + 4 + 2 * 2 + 2
     for node in LIFECYCLE_NODES:

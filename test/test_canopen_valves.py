@@ -466,3 +466,30 @@ def test_the_frames_of_the_protocol_doc_byte_by_byte(rig):
     emcy = listener.ids(0x82)[0]
     assert (emcy.dlc, bytes(emcy.data).hex(' ').upper()) == (8, '30 81 11 7F 00 00 00 00')
     assert wait_until(lambda: bytes(listener.ids(0x702)[-1].data) == b'\x7f', 2.0)
+
+
+def test_a_module_that_reboots_has_no_active_emcy(rig):
+    """
+    Its EMCY of before the reboot is history: a rebooted module sends no EMCY reset for it.
+
+    (Found by the fault suite: a module that vented on a stall of the driver and was then
+    power-cycled kept the driver's diagnostics at WARN "module 2 EMCY" for good.)
+    """
+    layout = CanopenLayout()
+    bus, emu, _ = rig(n=2, layout=layout)
+    feeder = rig.feed(bus, [0.1, 0.05])
+    time.sleep(0.05)
+    feeder.stop()                                # the module misses the PC: EMCY 0x8130
+    assert wait_until(lambda: bus.modules()[2]['emcy_active'], 2.0)
+    emu.close()                                  # power off, and on again
+    again = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': bus.channel}, layout,
+                                     2, clock=time.time)
+    try:
+        assert wait_until(lambda: bus.modules()[2]['boot_ups'] == 1, 2.0)
+        assert bus.modules()[2]['emcy_active'] is False
+        assert bus.health is BusHealth.ERROR     # (heartbeat lost while it was off)
+        assert wait_until(lambda: bus.maybe_reconnect(time.time()), 3.0)   # after backoff
+        assert again.wait_for(lambda: again.nmt_state(2) == 'OPERATIONAL', 2.0)
+        assert bus.modules()[2]['emcy_active'] is False
+    finally:
+        again.close()

@@ -351,7 +351,11 @@ class CanopenValveBus(CanBusOutput):
         with self._lock:
             self._watch.beat(node_id, now, state)
             if state == 0:
-                self._modules[node_id].boot_ups += 1
+                module = self._modules[node_id]
+                module.boot_ups += 1
+                # a module that booted has no active error: it sends no EMCY reset for the
+                # errors of its life before (CiA 301), so its last EMCY is history now
+                module.emcy_active = False
                 fault = f'module {node_id} rebooted (boot-up message): its configuration is lost'
             elif (self._active and now - self._nmt_time > self.layout.module_timeout
                   and state != _STATE_CODE[self._expected]):

@@ -809,7 +809,8 @@ def test_kill_9_of_the_controller_vents_within_command_timeout_and_recovers(rig)
     t_vent, _ = first(rig.listener.since(t_kill), is_vent)
     rig.measure('vent_after_kill_controller_s', t_vent - t_kill)
     assert t_vent - t_kill <= COMMAND_TIMEOUT + SLACK, (
-        f'vent after {t_vent - t_kill:.3f} s; ' + _driver_pause(rig, t_kill - 0.05, t_vent))
+        f'vent after {t_vent - t_kill:.3f} s; ' + _driver_pause(rig, t_kill - 0.05, t_vent)
+        + '\n' + rig.procs.logs())
     time.sleep(0.5)
     revived = [(t - t_kill, v) for t, v in rig.listener.since(t_vent) if not is_vent(v)]
     assert not revived, f'pressure after the vent: {revived[:5]}\n' + rig.procs.logs()

@@ -4,27 +4,32 @@ The lab PC's graph: regulators on the real CAN bus, the real glove or tracker.
     ros2 launch agonist_ros hardware.launch.py config:=index_finger
     ros2 launch agonist_ros hardware.launch.py config:=$HOME/calibrated_one_dof.yaml \
         can_channel:=can1 glove_port:=50001
+    ros2 launch agonist_ros hardware.launch.py config:=one_dof_tracker \
+        overlay:=hinge_calibration.yaml
     ros2 launch agonist_ros hardware.launch.py --show-args
 
 Starts ar_ac_controller, valve_driver and sensor_bridge, one process each, with one
 parameters YAML: ``config:=`` is a shipped name (share/agonist_ros/config/<name>.yaml) or
-the path of a YAML (a calibrated or lab-edited copy). The devices are the YAML's own
-``can.*`` (valve_driver) and ``glove.*`` (sensor_bridge) parameters unless an argument
-below gives one; a given argument is passed as ``-p <node>:<parameter>:=<value>``, which
-beats the YAML's node block (docs/architecture.md, "Parameter precedence"). No parameter
-file is written: launch_ros would write a dict of parameters into a file in the system temp
-directory and never remove it.
+the path of a YAML (a calibrated or lab-edited copy), and ``overlay:=`` an optional second
+YAML applied after it (e.g. the tracker calibration that calibrate_tracker writes). The
+devices are the YAML's own ``can.*`` (valve_driver) and ``glove.*`` / ``tracker.*``
+(sensor_bridge) parameters unless an argument below gives one. The arguments given go to
+the nodes in one parameters file after the config and the overlay, addressed to each node
+by name, so they beat the YAML's node blocks; the file is removed when the launch shuts down
+(agonist_ros.nodes.launch_support says why a ``-p`` would not do).
 """
 
 import os
 
+from agonist_ros.nodes import launch_support
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler
+from launch.event_handlers import OnShutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-CONFIGS = ['one_dof', 'index_finger', 'squse_hand']
+CONFIGS = ['one_dof', 'one_dof_tracker', 'index_finger', 'squse_hand']
 #: launch argument -> (node, parameter, description); '' (the default) keeps the YAML's value.
 OVERRIDES = {
     'can_interface': ('valve_driver', 'can.interface',
@@ -38,46 +43,41 @@ OVERRIDES = {
     'glove_host': ('sensor_bridge', 'glove.host',
                    'address sensor_bridge listens on for the glove stream (0.0.0.0: all)'),
     'glove_port': ('sensor_bridge', 'glove.port', 'UDP port of the glove stream'),
+    'tracker_library': ('sensor_bridge', 'tracker.library',
+                        'ATC3DG library of the 3D Guidance tracker (backend atc3dg): a file '
+                        'name the loader finds or a path'),
     'mode': ('ar_ac_controller', 'mode',
              'controller mode at start: feedforward | feedback | feedforward_feedback'),
 }
 
 
-def config_file(value: str) -> str:
-    """Return the YAML of ``config:=``: a shipped name's share file or an existing path."""
-    if value in CONFIGS:
-        return os.path.join(get_package_share_directory('agonist_ros'), 'config',
-                            value + '.yaml')
-    path = os.path.abspath(os.path.expanduser(value))
-    if not os.path.isfile(path):
-        raise RuntimeError(f'config:={value}: no such parameters file (shipped configs: '
-                           f'{", ".join(CONFIGS)}, or give the path of a YAML)')
-    return path
-
-
-def ros_arguments(node: str, context) -> list:
-    """Return ``-p <node>:<name>:=<value>`` for every non-empty argument of ``node``."""
-    args = ['--log-level', LaunchConfiguration('log_level').perform(context)]
+def given_values(context) -> dict:
+    """Return {node: {parameter: value}} of every non-empty argument, typed as rcl types -p."""
+    values = {'valve_driver': {}, 'sensor_bridge': {}, 'ar_ac_controller': {}}
     for arg, (owner, name, _) in OVERRIDES.items():
-        value = LaunchConfiguration(arg).perform(context)
-        if owner == node and value != '':
-            args += ['-p', f'{node}:{name}:={value}']
-    return args
+        text = LaunchConfiguration(arg).perform(context)
+        if text != '':
+            values[owner][name] = launch_support.argument_value(text)
+    return values
 
 
 def _nodes(context):
     """Create the three nodes once the arguments are known."""
-    params = config_file(LaunchConfiguration('config').perform(context))
+    share = os.path.join(get_package_share_directory('agonist_ros'), 'config')
+    params = launch_support.config_file(LaunchConfiguration('config').perform(context), share)
+    overlays = launch_support.overlay_files(LaunchConfiguration('overlay').perform(context))
+    wiring = launch_support.write_launch_parameters(given_values(context))
+    files = launch_support.parameter_files(params, overlays, wiring)
+    log_level = ['--log-level', LaunchConfiguration('log_level').perform(context)]
     return [
         Node(package='agonist_ros', executable='valve_driver', name='valve_driver',
-             output='screen', emulate_tty=True, parameters=[params],
-             ros_arguments=ros_arguments('valve_driver', context)),
+             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level),
         Node(package='agonist_ros', executable='sensor_bridge', name='sensor_bridge',
-             output='screen', emulate_tty=True, parameters=[params],
-             ros_arguments=ros_arguments('sensor_bridge', context)),
+             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level),
         Node(package='agonist_ros', executable='ar_ac_controller', name='ar_ac_controller',
-             output='screen', emulate_tty=True, parameters=[params],
-             ros_arguments=ros_arguments('ar_ac_controller', context)),
+             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level),
+        RegisterEventHandler(OnShutdown(
+            on_shutdown=lambda event, ctx: launch_support.remove_launch_files(wiring))),
     ]
 
 
@@ -87,6 +87,9 @@ def generate_launch_description():
         DeclareLaunchArgument('config', default_value='one_dof',
                               description='Which hand: ' + ' | '.join(CONFIGS)
                               + ', or the path of a parameters YAML'),
+        DeclareLaunchArgument('overlay', default_value='',
+                              description='a parameters YAML applied after config (e.g. '
+                                          "calibrate_tracker's output; '' for none)"),
         *[DeclareLaunchArgument(arg, default_value='', description=text
                                 + " (default '': the config's value)")
           for arg, (_, _, text) in OVERRIDES.items()],

@@ -3,32 +3,38 @@ Simulated graph, one process per node: the real driver and bridge against plant_
 
     ros2 launch agonist_ros sim.launch.py config:=one_dof
     ros2 launch agonist_ros sim.launch.py config:=$HOME/calibrated_one_dof.yaml
+    ros2 launch agonist_ros sim.launch.py config:=one_dof_tracker
     ros2 launch agonist_ros sim.launch.py --show-args
 
 Starts ar_ac_controller, valve_driver, sensor_bridge and plant_sim with one parameters YAML
 (``config:=``: a shipped name, share/agonist_ros/config/<name>.yaml, or the path of a
-YAML). The CAN bus between valve_driver and plant_sim is ``udp_multicast`` (python-can);
-both nodes open it with hop_limit 0, so no frame leaves this host. Each launch picks its
-own multicast port and glove-stream port (free ports, unless given as arguments), so
-parallel launches never see each other's frames.
+YAML) and, if given, a second one applied after it (``overlay:=``). The CAN bus between
+valve_driver and plant_sim is ``udp_multicast`` (python-can); both nodes open it with
+hop_limit 0, so no frame leaves this host. Each launch picks its own multicast port and
+glove-stream port (free ports, unless given as arguments), so parallel launches never see
+each other's frames. A config whose sensor_bridge reads ``backend: atc3dg``
+(``one_dof_tracker``) is measured by the simulated 3D Guidance tracker, as ``bringup`` runs
+it: the ATC3DG stand-in is built with the C compiler (once, into ~/.cache/agonist_ros),
+sensor_bridge loads it and plant_sim sends it the sensor poses.
 
-The wiring is passed as ``-p <node>:<parameter>:=<value>`` ROS arguments, which beat the
-YAML's node block (docs/architecture.md, "Parameter precedence"); no parameter file is
-written (launch_ros would write a dict of parameters into a file in the system temp
-directory and never remove it).
+The wiring goes to the nodes in one parameters file after the config, addressed to each
+node by name, so it beats the config's node blocks; the file is removed when the launch
+shuts down (agonist_ros.nodes.launch_support says why a ``-p`` would not do).
 """
 
 import os
 import random
 import socket
 
+from agonist_ros.nodes import launch_support
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler
+from launch.event_handlers import OnShutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-CONFIGS = ['one_dof', 'index_finger', 'squse_hand']
+CONFIGS = ['one_dof', 'one_dof_tracker', 'index_finger', 'squse_hand']
 
 
 def _free_udp_port() -> int:
@@ -37,29 +43,11 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def config_file(value: str) -> str:
-    """Return the YAML of ``config:=``: a shipped name's share file or an existing path."""
-    if value in CONFIGS:
-        return os.path.join(get_package_share_directory('agonist_ros'), 'config',
-                            value + '.yaml')
-    path = os.path.abspath(os.path.expanduser(value))
-    if not os.path.isfile(path):
-        raise RuntimeError(f'config:={value}: no such parameters file (shipped configs: '
-                           f'{", ".join(CONFIGS)}, or give the path of a YAML)')
-    return path
-
-
-def _overrides(node: str, values: dict) -> list:
-    """Return ``-p <node>:<name>:=<value>`` ROS arguments (node-specific: they win)."""
-    args = []
-    for name, value in values.items():
-        args += ['-p', f'{node}:{name}:={value}']
-    return args
-
-
 def _nodes(context):
     """Create the four nodes once the arguments are known (ports chosen per launch)."""
-    params = config_file(LaunchConfiguration('config').perform(context))
+    share = os.path.join(get_package_share_directory('agonist_ros'), 'config')
+    params = launch_support.config_file(LaunchConfiguration('config').perform(context), share)
+    overlays = launch_support.overlay_files(LaunchConfiguration('overlay').perform(context))
     can_port = int(LaunchConfiguration('can_port').perform(context))
     if can_port == 0:
         can_port = random.randint(20000, 60000)
@@ -69,25 +57,27 @@ def _nodes(context):
     can_bus = {'can.interface': 'udp_multicast',
                'can.channel': LaunchConfiguration('can_group').perform(context),
                'can.port': can_port}
+    glove = {'glove.host': '127.0.0.1', 'glove.port': glove_port}
+    tracker_sim, tracker_bridge, tracker_env = launch_support.tracker_wiring(params)
+    wiring = launch_support.write_launch_parameters({
+        'plant_sim': {'config': params, 'real_time_factor': 1.0, **glove, **can_bus,
+                      **tracker_sim},
+        'valve_driver': {**can_bus},
+        'sensor_bridge': {**glove, **tracker_bridge},
+    })
+    files = launch_support.parameter_files(params, overlays, wiring)
     return [
         Node(package='agonist_ros', executable='plant_sim', name='plant_sim',
-             output='screen', emulate_tty=True, parameters=[params],
-             ros_arguments=_overrides('plant_sim', {
-                 'config': params,
-                 'real_time_factor': 1.0,
-                 'glove.host': '127.0.0.1',
-                 'glove.port': glove_port,
-                 **can_bus})),
+             output='screen', emulate_tty=True, parameters=files),
         Node(package='agonist_ros', executable='valve_driver', name='valve_driver',
-             output='screen', emulate_tty=True, parameters=[params],
-             ros_arguments=_overrides('valve_driver', {**can_bus})),
+             output='screen', emulate_tty=True, parameters=files),
         Node(package='agonist_ros', executable='sensor_bridge', name='sensor_bridge',
-             output='screen', emulate_tty=True, parameters=[params],
-             ros_arguments=_overrides('sensor_bridge', {'glove.host': '127.0.0.1',
-                                                        'glove.port': glove_port})),
+             output='screen', emulate_tty=True, parameters=files,
+             additional_env=tracker_env),
         Node(package='agonist_ros', executable='ar_ac_controller', name='ar_ac_controller',
-             output='screen', emulate_tty=True, parameters=[params],
-             ros_arguments=_overrides('ar_ac_controller', {})),
+             output='screen', emulate_tty=True, parameters=files),
+        RegisterEventHandler(OnShutdown(
+            on_shutdown=lambda event, ctx: launch_support.remove_launch_files(wiring))),
     ]
 
 
@@ -97,6 +87,9 @@ def generate_launch_description():
         DeclareLaunchArgument('config', default_value='one_dof',
                               description='Which hand: ' + ' | '.join(CONFIGS)
                               + ', or the path of a parameters YAML'),
+        DeclareLaunchArgument('overlay', default_value='',
+                              description='a parameters YAML applied after config (e.g. '
+                                          "calibrate_tracker's output; '' for none)"),
         DeclareLaunchArgument('can_group', default_value='239.74.163.2',
                               description='Multicast group of the simulated CAN bus'),
         DeclareLaunchArgument('can_port', default_value='0',

@@ -109,9 +109,15 @@ def get_parameter(node_name, name, timeout=20.0):
     try:
         client = AsyncParameterClient(node, node_name)
         assert client.wait_for_services(timeout_sec=timeout), f'{node_name} did not appear'
-        future = client.get_parameters([name])
-        executor.spin_until_future_complete(future, timeout_sec=10.0)
-        return parameter_value_to_python(future.result().values[0])
+        # A request sent before the service matched this client is never answered (the
+        # discovery data of a node of that name that just ended can make wait_for_services
+        # succeed early): ask again, up to three times.
+        for _ in range(3):
+            future = client.get_parameters([name])
+            executor.spin_until_future_complete(future, timeout_sec=5.0)
+            if future.done():
+                return parameter_value_to_python(future.result().values[0])
+        raise AssertionError(f'{node_name} did not answer get_parameters({name!r})')
     finally:
         executor.shutdown()
         node.destroy_node()

@@ -1,17 +1,23 @@
 """
-The launch files, checked statically (launch/launch_ros are not installed here).
+The launch files, checked without launch/launch_ros (not installed here).
 
-They must compile, start only real executables of setup.py, declare every launch argument
-they use, load the config YAML from the package share, and override only parameters the
-started node really declares (read from the node's source), so they cannot rot unnoticed.
+They must compile, start only real executables of setup.py and declare every launch argument
+they use (read from their source), and, run through ``launch_emulation`` (the launch and
+launch_ros classes they use, recorded), give every node the config YAML from the package
+share, then the overlay, then their own parameters file addressed to each node by name,
+holding only parameters the node really declares (read from the node's source); the file is
+removed at shutdown. The precedence rules of rcl they rely on are checked with rclpy.
 """
 
 import ast
 import pathlib
 
 from agonist_ros.core.params import CONFIG_NAMES
+from agonist_ros.nodes import launch_support
 from conftest import executables, REPO
+import launch_emulation
 import pytest
+import yaml
 
 LAUNCH_FILES = {'sim.launch.py': {'ar_ac_controller', 'valve_driver', 'sensor_bridge',
                                   'plant_sim'},
@@ -45,28 +51,6 @@ def _const(node):
     return node.value if isinstance(node, ast.Constant) else None
 
 
-def _dict_assignments(tree):
-    """Name -> ast.Dict for every ``name = {...}`` in the file."""
-    out = {}
-    for node in ast.walk(tree):
-        if (isinstance(node, ast.Assign) and len(node.targets) == 1
-                and isinstance(node.targets[0], ast.Name) and isinstance(node.value, ast.Dict)):
-            out[node.targets[0].id] = node.value
-    return out
-
-
-def _override_keys(dict_node, assignments):
-    keys = set()
-    for k, v in zip(dict_node.keys, dict_node.values):
-        if k is None:   # **spread
-            assert isinstance(v, ast.Name) and v.id in assignments, ast.dump(v)
-            keys |= _override_keys(assignments[v.id], assignments)
-        else:
-            assert isinstance(k, ast.Constant) and isinstance(k.value, str), ast.dump(k)
-            keys.add(k.value)
-    return keys
-
-
 def declared_parameters(executable):
     """Parameter names a node's module declares: literal names and the shared tables it uses."""
     module = executables()[executable].split(':')[0]
@@ -97,6 +81,10 @@ def declared_parameters(executable):
     if 'declare_protocol(self)' in source:
         from agonist_ros.nodes.canopen_params import PARAMETERS
         names |= {'layout.protocol'} | {f'canopen.{p[0]}' for p in PARAMETERS}
+    # the atc3dg backend's tracker.* (declared with backend: atc3dg)
+    if 'def _declare_atc3dg' in source:
+        from agonist_ros.devices import atc3dg
+        names |= {f'tracker.{p[0]}' for p in atc3dg.PARAMETERS}
     return names
 
 
@@ -155,114 +143,154 @@ def test_launch_arguments_are_declared_and_described(name):
 
 def test_hardware_launch_has_the_arguments_a_lab_changes():
     declared = _declared_arguments(_tree('hardware.launch.py'))
-    assert {'config', 'can_interface', 'can_channel', 'can_bitrate', 'layout_protocol',
-            'glove_host', 'glove_port', 'log_level'} <= set(declared)
+    assert {'config', 'overlay', 'can_interface', 'can_channel', 'can_bitrate',
+            'layout_protocol', 'glove_host', 'glove_port', 'tracker_library',
+            'log_level'} <= set(declared)
 
 
-def _function(name, func, **globals_):
-    """Compile one function of a launch file on its own, with the given globals."""
-    tree = _tree(name)
-    node = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == func)
-    scope = dict(globals_)
-    exec(compile(ast.Module(body=[node], type_ignores=[]), name, 'exec'), scope)
-    return scope[func]
+def _wiring(launched):
+    """Return {node: {name: value}} of the launch's own parameters file (addressed /<node>)."""
+    files = {tuple(n.kwargs['parameters']) for n in launched.nodes.values()}
+    assert len(files) == 1, f'the nodes get different parameter files: {files}'
+    path = next(iter(files))[-1]
+    doc = yaml.safe_load(pathlib.Path(path).read_text())
+    assert all(key.startswith('/') for key in doc), doc    # addressed by full name: it wins
+    return path, {key[1:]: block['ros__parameters'] for key, block in doc.items()}
+
+
+@pytest.fixture
+def launched():
+    """Run launch files through the emulation; their shutdown handlers run afterwards."""
+    runs = []
+
+    def run(name, **arguments):
+        runs.append(launch_emulation.run(name, **arguments))
+        return runs[-1]
+
+    yield run
+    for r in runs:
+        r.shut_down()
 
 
 @pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
-def test_config_is_a_shipped_name_or_a_yaml_path(name, tmp_path, monkeypatch):
-    import os
-    share = tmp_path / 'share'
-    config_file = _function(name, 'config_file', os=os, CONFIGS=list(CONFIG_NAMES),
-                            get_package_share_directory=lambda pkg: str(share / pkg))
-    assert config_file('index_finger') == str(share / 'agonist_ros/config/index_finger.yaml')
+@pytest.mark.parametrize('config', [c for c in CONFIG_NAMES if c != 'one_dof_tracker'])
+def test_every_node_gets_the_config_then_the_launch_parameters(name, config, launched):
+    """Give each node [config YAML, the launch's file]; the file is removed at shutdown."""
+    run = launched(name, config=config)
+    assert set(run.nodes) == LAUNCH_FILES[name]
+    path, _ = _wiring(run)
+    for node in run.nodes.values():
+        assert node.kwargs['parameters'] == [str(REPO / 'config' / f'{config}.yaml'), path]
+    assert pathlib.Path(path).is_file()
+    run.shut_down()
+    assert not pathlib.Path(path).exists() and not pathlib.Path(path).parent.exists()
+
+
+@pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
+def test_an_overlay_comes_after_the_config(name, launched, tmp_path):
+    overlay = tmp_path / 'hinge_calibration.yaml'
+    overlay.write_text('sensor_bridge: {ros__parameters: {stale_timeout: 0.2}}\n')
+    run = launched(name, config='one_dof', overlay=str(overlay))
+    path, _ = _wiring(run)
+    for node in run.nodes.values():
+        assert node.kwargs['parameters'] == [str(REPO / 'config/one_dof.yaml'), str(overlay),
+                                             path]
+    with pytest.raises(RuntimeError, match='overlay:=.*no_such.yaml: no such parameters file'):
+        launch_emulation.run(name, config='one_dof', overlay=str(tmp_path / 'no_such.yaml'))
+
+
+@pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
+def test_config_is_a_shipped_name_or_a_yaml_path(name, tmp_path, monkeypatch, launched):
     lab = tmp_path / 'calibrated_one_dof.yaml'
-    lab.write_text('/**: {ros__parameters: {}}\n')
-    assert config_file(str(lab)) == str(lab)
-    monkeypatch.setenv('HOME', str(tmp_path))
-    assert config_file('~/calibrated_one_dof.yaml') == str(lab)
-    monkeypatch.chdir(tmp_path)
-    assert config_file('calibrated_one_dof.yaml') == str(lab)
-    with pytest.raises(RuntimeError, match='no such parameters file .*one_dof, index_finger'):
-        config_file('no_such_hand')
+    lab.write_text((REPO / 'config/one_dof.yaml').read_text())
+    for value in (str(lab), '~/calibrated_one_dof.yaml', 'calibrated_one_dof.yaml'):
+        monkeypatch.setenv('HOME', str(tmp_path))
+        monkeypatch.chdir(tmp_path)
+        run = launched(name, config=value)
+        assert {n.kwargs['parameters'][0] for n in run.nodes.values()} == {str(lab)}
+    with pytest.raises(RuntimeError, match='no such parameters file .*one_dof, one_dof_tracker'):
+        launch_emulation.run(name, config='no_such_hand')
 
 
 @pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
-def test_no_parameter_file_is_written(name):
-    """Only the config's path goes to `parameters`: launch_ros writes dicts to temp files."""
+def test_launch_parameters_exist_in_the_nodes(name, launched):
+    run = launched(name, config='one_dof')
+    _, wiring = _wiring(run)
+    for node, values in wiring.items():
+        assert node in run.nodes, f'{name}: a block for {node}, which it does not start'
+        declared = declared_parameters(node)
+        assert set(values) <= declared, f'{name}: {node} does not declare ' \
+            f'{set(values) - declared}'
     tree = _tree(name)
-    source = ast.unparse(tree)
-    assert 'tempfile' not in source and 'NamedTemporaryFile' not in source
-    assert not list(_calls(tree, 'open'))
-    for call in _calls(tree, 'Node'):
-        params = _keyword(call, 'parameters')
-        assert isinstance(params, ast.List) and [ast.unparse(e) for e in params.elts] == \
-            ['params'], ast.unparse(params)
-
-
-def _ros_argument_dicts(tree, exe):
-    """Yield the dicts given to ``_overrides('<exe>', {...})`` in a Node's ros_arguments."""
-    for call in _calls(tree, 'Node'):
-        if _const(_keyword(call, 'executable')) != exe:
-            continue
-        entry = _keyword(call, 'ros_arguments')
-        assert isinstance(entry, ast.Call), f'{exe}: no ros_arguments'
-        assert _const(entry.args[0]) == exe, \
-            f'{exe}: overrides addressed to {_const(entry.args[0])}'
-        if entry.func.id == '_overrides':
-            yield entry.args[1]
-
-
-@pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
-def test_overridden_parameters_exist_in_the_nodes(name):
-    tree = _tree(name)
-    assignments = _dict_assignments(tree)
-    for call in _calls(tree, 'Node'):
-        exe = _const(_keyword(call, 'executable'))
-        declared = declared_parameters(exe)
-        for entry in _ros_argument_dicts(tree, exe):
-            keys = _override_keys(entry, assignments)
-            assert keys <= declared, f'{name}: {exe} does not declare {keys - declared}'
     if name == 'hardware.launch.py':
         for arg, (node, param, _) in _module_value(tree, 'OVERRIDES').items():
             assert param in declared_parameters(node), f'{arg}: {node} has no {param}'
 
 
-def test_hardware_arguments_become_node_specific_ros_arguments():
-    """`-p <node>:<name>:=<value>` for every given argument, nothing for '' (the YAML's)."""
-    tree = _tree('hardware.launch.py')
-    given = {'log_level': 'warn', 'can_channel': 'can1', 'glove_port': '50001',
-             'can_interface': '', 'can_bitrate': '', 'layout_protocol': 'canopen',
-             'glove_host': '', 'mode': ''}
-
-    class Config:
-
-        def __init__(self, arg):
-            self.arg = arg
-
-        def perform(self, context):
-            return given[self.arg]
-
-    ros_arguments = _function('hardware.launch.py', 'ros_arguments', LaunchConfiguration=Config,
-                              OVERRIDES=_module_value(tree, 'OVERRIDES'))
-    assert ros_arguments('valve_driver', None) == [
-        '--log-level', 'warn', '-p', 'valve_driver:can.channel:=can1',
-        '-p', 'valve_driver:layout.protocol:=canopen']
-    assert ros_arguments('sensor_bridge', None) == [
-        '--log-level', 'warn', '-p', 'sensor_bridge:glove.port:=50001']
-    assert ros_arguments('ar_ac_controller', None) == ['--log-level', 'warn']
+def test_hardware_arguments_are_typed_as_rcl_types_a_p(launched):
+    """Every given argument lands in its node's block, typed by YAML rules; '' keeps the YAML."""
+    run = launched('hardware.launch.py', config='index_finger', log_level='warn',
+                   can_channel='can1', glove_port='50001', layout_protocol='canopen',
+                   can_bitrate='500000', glove_host='0.0.0.0', mode='')
+    _, wiring = _wiring(run)
+    assert wiring == {'valve_driver': {'can.channel': 'can1', 'layout.protocol': 'canopen',
+                                       'can.bitrate': 500000},
+                      'sensor_bridge': {'glove.port': 50001, 'glove.host': '0.0.0.0'}}
+    for node in run.nodes.values():
+        assert node.kwargs['ros_arguments'] == ['--log-level', 'warn']
+    _, defaults = _wiring(launched('hardware.launch.py'))
+    assert defaults == {}     # nothing given: every value is the YAML's
 
 
-def test_sim_bus_is_multicast_and_shared_by_driver_and_plant():
-    tree = _tree('sim.launch.py')
-    can_bus = _dict_assignments(tree)['can_bus']
-    values = {_const(k): v for k, v in zip(can_bus.keys, can_bus.values)}
-    assert _const(values['can.interface']) == 'udp_multicast'
-    assert {'can.channel', 'can.port'} <= set(values)
-    for call in _calls(tree, 'Node'):
-        exe = _const(_keyword(call, 'executable'))
-        spreads = {v.id for d in _ros_argument_dicts(tree, exe)
-                   for k, v in zip(d.keys, d.values) if k is None}
-        assert ('can_bus' in spreads) == (exe in ('valve_driver', 'plant_sim')), exe
+def test_sim_bus_is_multicast_and_shared_by_driver_and_plant(launched):
+    run = launched('sim.launch.py', config='index_finger', can_port='47001')
+    _, wiring = _wiring(run)
+    bus = {k: v for k, v in wiring['valve_driver'].items() if k.startswith('can.')}
+    assert bus == {'can.interface': 'udp_multicast', 'can.channel': '239.74.163.2',
+                   'can.port': 47001}
+    assert {k: wiring['plant_sim'][k] for k in bus} == bus
+    glove = wiring['sensor_bridge']
+    assert glove['glove.host'] == '127.0.0.1'
+    assert wiring['plant_sim']['glove.port'] == glove['glove.port'] > 0
+    assert wiring['plant_sim']['config'] == str(REPO / 'config/index_finger.yaml')
+    # each launch its own ports (unless given)
+    other = _wiring(launched('sim.launch.py', config='index_finger'))[1]
+    assert other['valve_driver']['can.port'] != 47001 or \
+        other['sensor_bridge']['glove.port'] != glove['glove.port']
+
+
+def test_the_launch_parameters_win_in_launch_ros_order(tmp_path, launched):
+    """
+    In the command line launch_ros builds, the launch's file beats the config's node block.
+
+    A ``-p valve_driver:can.interface:=...`` in ``ros_arguments`` would not: launch_ros puts
+    ros_arguments before the parameter files (checked here as the control).
+    """
+    import rclpy
+    from rclpy.node import Node
+    run = launched('sim.launch.py', config='one_dof')
+    node = run.nodes['valve_driver']
+    cmd = node.command('/nowhere')
+    assert cmd[1:4] == ['--ros-args', '-r', '__node:=valve_driver'] and \
+        cmd[4::2] == ['--params-file'] * 2
+
+    def value(args):
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, args=args)
+        try:
+            n = Node('valve_driver', context=ctx,
+                     automatically_declare_parameters_from_overrides=True)
+            v = n.get_parameter('can.interface').value
+            n.destroy_node()
+        finally:
+            rclpy.shutdown(context=ctx)
+        return v
+
+    assert value(cmd) == 'udp_multicast'
+    files = node.kwargs['parameters'][:1]     # the config alone, the wiring as a -p instead
+    with_p = launch_support.launch_command(
+        '/nowhere', 'valve_driver', ['-p', 'valve_driver:can.interface:=udp_multicast'], files)
+    assert value(with_p) == 'socketcan'
 
 
 def test_declared_parameter_reader_sees_the_node_parameters():

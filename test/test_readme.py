@@ -5,19 +5,20 @@ The block after ``<!-- first-hour -->`` is read line by line: ``ros2 run agonist
 ARGS`` runs the installed ``lib/agonist_ros/EXE ARGS`` (what ``ros2 run`` executes),
 ``ros2 param set NODE NAME VALUE`` goes through the node's parameter service with the value
 typed as ``ros2 param set`` types it (YAML) and prints what ``ros2 param set`` prints,
-``ros2 launch`` is checked against the launch file's declared arguments and replaced by the
-same graph in one process (``bringup``), the colcon build is the session's colcon build.
+``ros2 launch`` runs the launch file through ``launch_emulation`` (its nodes started from the
+install with the command lines launch_ros builds), the colcon build is the session's colcon
+build.
 Every ``# ->`` line must appear in the output of the command before it (numbers may
 differ, ``<timestamp>`` is the trial folder printed).
 """
 
-import ast
 import re
 import shlex
 import subprocess
 import time
 
 from conftest import REPO
+import launch_emulation
 import pytest
 import yaml
 
@@ -77,13 +78,6 @@ def param_set(node_name, name, value_text):
     return 'Setting parameter failed' + (f': {result.reason}' if result.reason else '')
 
 
-def launch_arguments(launch_file):
-    tree = ast.parse((REPO / 'launch' / launch_file).read_text())
-    return {n.args[0].value for n in ast.walk(tree) if isinstance(n, ast.Call)
-            and getattr(n.func, 'id', None) == 'DeclareLaunchArgument'
-            and isinstance(n.args[0], ast.Constant)}
-
-
 def test_the_first_hour_runs_as_printed(colcon_install, installed_env, tmp_path):
     steps = first_hour_block()
     assert [c.split()[:2] for c, _ in steps][:3] == [['cd', '~/agonist_ws'],
@@ -100,16 +94,16 @@ def test_the_first_hour_runs_as_printed(colcon_install, installed_env, tmp_path)
             if words[:2] == ['ros2', 'launch']:
                 assert words[2] == 'agonist_ros'
                 args = dict(w.split(':=', 1) for w in words[4:])
-                assert set(args) <= launch_arguments(words[3]), args
-                graph = subprocess.Popen([str(lib / 'bringup'), '--config', args['config']],
-                                         env=installed_env, stdout=subprocess.PIPE,
-                                         stderr=subprocess.STDOUT, text=True)
-                lines = []
+                run = launch_emulation.run(words[3], share_dir=colcon_install
+                                           / 'share/agonist_ros', **args)
+                (tmp_path / 'launch').mkdir()
+                graph = launch_emulation.Processes(run, colcon_install, installed_env,
+                                                   tmp_path / 'launch')
                 deadline = time.monotonic() + 60.0
                 while time.monotonic() < deadline and not all(
-                        any(pattern(e).search(x) for x in lines) for e in expected):
-                    lines.append(graph.stdout.readline())
-                output = ''.join(lines)
+                        pattern(e).search(graph.text()) for e in expected):
+                    time.sleep(0.2)
+                output = graph.text()
             elif words[:3] == ['ros2', 'param', 'set']:
                 output = param_set(words[3], words[4], words[5])
             elif words[:3] == ['ros2', 'run', 'agonist_ros']:
@@ -128,12 +122,7 @@ def test_the_first_hour_runs_as_printed(colcon_install, installed_env, tmp_path)
         assert timestamp and (tmp_path / 'trials' / timestamp / 'bag_steps.png').is_file()
     finally:
         if graph is not None:
-            graph.send_signal(subprocess.signal.SIGINT)
-            try:
-                graph.communicate(timeout=20)
-            except subprocess.TimeoutExpired:
-                graph.kill()
-                graph.communicate()
+            graph.stop()
 
 
 def tune_block_param_sets():

@@ -13,7 +13,7 @@ from typing import Any, Dict, Mapping, Optional
 
 import yaml
 
-CONFIG_NAMES = ('one_dof', 'index_finger', 'squse_hand')
+CONFIG_NAMES = ('one_dof', 'one_dof_tracker', 'index_finger', 'squse_hand')
 
 
 def flatten(tree: Mapping[str, Any], prefix: str = '') -> Dict[str, Any]:
@@ -68,7 +68,7 @@ def config_dir() -> str:
 
 
 def config_path(name_or_path: str) -> str:
-    """Resolve ``one_dof`` / ``index_finger`` / ``squse_hand`` or a path to a YAML file."""
+    """Resolve a shipped config's name (:data:`CONFIG_NAMES`) or a path to a YAML file."""
     if os.path.sep in name_or_path or name_or_path.endswith('.yaml'):
         if not os.path.isfile(name_or_path):
             raise FileNotFoundError(f'parameters file {name_or_path!r} does not exist')

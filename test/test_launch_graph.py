@@ -1,0 +1,56 @@
+"""
+``ros2 launch agonist_ros sim.launch.py config:=...`` as separate processes, in launch_ros' way.
+
+The launch file runs through ``launch_emulation``; each of its Nodes is started from the
+colcon install with the command line launch_ros builds for it (``ros_arguments`` before the
+node name and the parameter files) and its ``additional_env``. The graph must then do what
+the lab sees after a launch: the joint at the config's -30 deg target (feedback mode)
+through the CAN bus and the sensor the config names, with no override the nodes ignored.
+"""
+
+import math
+import pathlib
+import random
+
+from graph_rig import graph_domain, Observer, settled_error, since, wait_for
+import launch_emulation
+import pytest
+
+pytestmark = pytest.mark.graph
+
+DEG = math.pi / 180.0
+
+
+@pytest.mark.parametrize('config', ['one_dof', 'one_dof_tracker'])
+def test_sim_launch_holds_minus_30_deg_with_the_configured_sensor(
+        config, colcon_install, installed_env, tmp_path, monkeypatch, request):
+    if config == 'one_dof_tracker':
+        request.getfixturevalue('atc3dg_standin')     # skips, with the reason, without cc
+        # the launch builds the stand-in into $XDG_CACHE_HOME/agonist_ros: this test's own
+        monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'cache'))
+    group = f'239.75.{random.randint(1, 254)}.{random.randint(1, 254)}'
+    run = launch_emulation.run('sim.launch.py', share_dir=colcon_install / 'share/agonist_ros',
+                               config=config, can_group=group)
+    wiring = pathlib.Path(run.nodes['valve_driver'].kwargs['parameters'][-1])
+    domain = graph_domain()
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp_path / 'ros_home'))
+    obs = Observer(domain)
+    procs = launch_emulation.Processes(run, colcon_install, env, tmp_path)
+    try:
+        ok = wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, 40.0)
+        assert ok, (f'{config}: true angle {math.degrees(settled_error(obs, -30 * DEG)):.2f} '
+                    'deg off -30 deg\n' + procs.text(tail=3000))
+        # the measurement the controller closed the loop on is the configured sensor's
+        measured = [s['hinge'] for _, s in obs.states[-50:] if 'hinge' in s]
+        assert measured and abs(sum(measured) / len(measured) + 30 * DEG) < 1.5 * DEG
+        bridge = [s for _, s in since(obs.diags, 0.0) if s.name.endswith('sensor_bridge')]
+        backend = 'atc3dg' if config == 'one_dof_tracker' else 'glove_stream'
+        assert bridge and any(kv.key == 'backend' and kv.value == backend
+                              for s in bridge for kv in s.values), procs.text(tail=3000)
+        text = procs.text()
+        assert 'has no effect' not in text and 'Traceback' not in text, text
+        assert procs.running(), procs.text(tail=3000)
+    finally:
+        procs.stop()
+        obs.close()
+    assert not wiring.parent.exists(), 'the launch left its parameters file behind'

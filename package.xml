@@ -19,11 +19,11 @@
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-can</exec_depend>
-  <!-- canopen, cantools: from PyPI where the distribution has no package (requirements.txt) -->
-  <exec_depend>python3-canopen</exec_depend>
-  <exec_depend>python3-cantools</exec_depend>
+  <!-- canopen, cantools and rosbags have no Ubuntu package and no rosdep key that installs
+       them: requirements-lab.txt lists them for pip (README, "On the lab PC") -->
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>launch</exec_depend>

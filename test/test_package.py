@@ -71,3 +71,49 @@ def test_installed_generic_eds_is_found_without_the_source_tree(colcon_install, 
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == str(colcon_install / 'share/agonist_ros/config'
                                       / 'cia401_analog_io.eds')
+
+
+def _pins(path):
+    """Return {name: version} of a requirements file's ``name==version`` lines."""
+    out = {}
+    for line in path.read_text().splitlines():
+        line = line.split('#', 1)[0].strip()
+        if '==' in line:
+            name, version = line.split('==', 1)
+            out[name.strip().lower()] = version.strip()
+    return out
+
+
+#: import name -> the package.xml key of the apt package that provides it
+APT_KEYS = {'numpy': 'python3-numpy', 'can': 'python3-can', 'yaml': 'python3-yaml',
+            'matplotlib': 'python3-matplotlib'}
+
+
+def test_every_third_party_import_is_installed_on_the_lab_pc():
+    """
+    Each module the package imports comes from package.xml (rosdep/apt) or requirements-lab.
+
+    canopen, cantools and rosbags have no Ubuntu package and no rosdep key that installs
+    them, so a package.xml key for them stops `rosdep install`; they are in
+    requirements-lab.txt, at the versions requirements.txt pins for the venv.
+    """
+    import ast
+    root = ET.parse(REPO / 'package.xml').getroot()
+    keys = {e.text for e in root.findall('exec_depend')}
+    lab = _pins(REPO / 'requirements-lab.txt')
+    imported = set()
+    for path in list((REPO / 'agonist_ros').rglob('*.py')) + list((REPO / 'launch').glob('*.py')):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                imported.add(node.module.split('.')[0])
+    third_party = imported - set(sys.stdlib_module_names) - {'agonist_ros'}
+    missing = {m for m in third_party
+               if APT_KEYS.get(m, m) not in keys and m not in lab}
+    assert not missing, f'imported but installed by neither package.xml nor ' \
+        f'requirements-lab.txt: {sorted(missing)}'
+    assert not {'python3-canopen', 'python3-cantools', 'python3-rosbags'} & keys
+    venv = _pins(REPO / 'requirements.txt')
+    assert lab and all(venv.get(name) == version for name, version in lab.items()), \
+        f'requirements-lab.txt {lab} differs from requirements.txt'

@@ -345,17 +345,27 @@ def plan_modules(layout: CanopenLayout, n_channels: int,
     """
     if isinstance(n_channels, bool) or not isinstance(n_channels, int) or n_channels < 1:
         raise ValueError(f'n_channels must be an integer >= 1, got {n_channels!r}')
-    n_out = {}
-    for node in layout.node_ids:
-        od = ods[node]
-        n_out[node] = _count(od, OBJ_ANALOG_OUTPUT_16)
-        if n_out[node] == 0:
-            raise ValueError(f'module {node}: its EDS has no analogue outputs 0x6411')
-        for obj in (OBJ_CONSUMER_HEARTBEAT, OBJ_PRODUCER_HEARTBEAT, OBJ_OUTPUT_ERROR_MODE,
-                    OBJ_OUTPUT_ERROR_VALUE, OBJ_RPDO_COMM, OBJ_RPDO_MAP):
-            if obj not in od:
-                raise ValueError(f'module {node}: its EDS lacks object 0x{obj:04X} (needed for '
-                                 'the fail-safe and the setpoint RPDOs)')
+    n_out = {node: _check_module(node, ods[node]) for node in layout.node_ids}
+    cmap = _channel_map(layout, n_channels, n_out)
+    return tuple(_plan_module(layout, node, ods[node], cmap) for node in layout.node_ids)
+
+
+def _check_module(node: int, od) -> int:
+    """Return the module's number of analogue outputs; refuse an EDS without the fail-safe."""
+    n_out = _count(od, OBJ_ANALOG_OUTPUT_16)
+    if n_out == 0:
+        raise ValueError(f'module {node}: its EDS has no analogue outputs 0x6411')
+    for obj in (OBJ_CONSUMER_HEARTBEAT, OBJ_PRODUCER_HEARTBEAT, OBJ_OUTPUT_ERROR_MODE,
+                OBJ_OUTPUT_ERROR_VALUE, OBJ_RPDO_COMM, OBJ_RPDO_MAP):
+        if obj not in od:
+            raise ValueError(f'module {node}: its EDS lacks object 0x{obj:04X} (needed for '
+                             'the fail-safe and the setpoint RPDOs)')
+    return n_out
+
+
+def _channel_map(layout: CanopenLayout, n_channels: int,
+                 n_out: Mapping[int, int]) -> List[Tuple[int, int]]:
+    """Return (node, 0x6411 sub-index) per actuator: the layout's map or the outputs in order."""
     if layout.channel_map is None:
         cmap = [(node, sub) for node in layout.node_ids for sub in range(1, n_out[node] + 1)]
         if n_channels > len(cmap):
@@ -371,64 +381,70 @@ def plan_modules(layout: CanopenLayout, n_channels: int,
         if sub > n_out[node]:
             raise ValueError(f'actuator {i}: output 0x6411:{sub:02X} does not exist on module '
                              f'{node} (its EDS has sub-indices 1..{n_out[node]})')
-    plans = []
-    for node in layout.node_ids:
-        od = ods[node]
-        outputs = tuple(sorted((sub, i) for i, (n, sub) in enumerate(cmap) if n == node))
-        step = ENTRIES_PER_PDO
-        groups = [outputs[k:k + step] for k in range(0, len(outputs), step)]
-        n_rpdo = _pdo_count(od, OBJ_RPDO_COMM)
-        if len(groups) > n_rpdo:
-            raise ValueError(f'module {node}: {len(outputs)} outputs need {len(groups)} RPDOs, '
-                             f'its EDS has {n_rpdo}')
-        writes = [
-            SdoWrite(OBJ_PRODUCER_HEARTBEAT, 0, _ms(layout.module_heartbeat_period),
-                     'producer heartbeat time, ms'),
-            SdoWrite(OBJ_CONSUMER_HEARTBEAT, 1,
-                     (layout.pc_node_id << 16) | _ms(layout.consumer_timeout),
-                     f'consumer heartbeat: node {layout.pc_node_id}, ms'),
-        ]
-        if OBJ_ERROR_BEHAVIOUR in od:
-            writes.append(SdoWrite(OBJ_ERROR_BEHAVIOUR, 1, layout.error_behaviour,
-                                   'error behaviour on a communication error: '
-                                   + ERROR_BEHAVIOURS[layout.error_behaviour]))
-        for sub, _ in outputs:
-            writes.append(SdoWrite(OBJ_OUTPUT_ERROR_MODE, sub, 1,
-                                   f'output {sub}: take the error value on an error'))
-            writes.append(SdoWrite(OBJ_OUTPUT_ERROR_VALUE, sub, layout.zero_counts,
-                                   f'output {sub}: error value = vent'))
-        rpdos = []
-        for k in range(n_rpdo):
-            cob = _default_cob_id(od, OBJ_RPDO_COMM + k, 0x200 + 0x100 * k + node)
-            if k < len(groups):
-                subs = tuple(s for s, _ in groups[k])
-                rpdos.append(PdoPlan(k + 1, cob, subs, tuple(a for _, a in groups[k])))
-                writes += _pdo_writes(OBJ_RPDO_COMM + k, OBJ_RPDO_MAP + k,
-                                      OBJ_ANALOG_OUTPUT_16, cob, subs, (), f'RPDO{k + 1}')
-            else:
-                writes.append(SdoWrite(OBJ_RPDO_COMM + k, 1, cob | PDO_DISABLED,
-                                       f'RPDO{k + 1}: unused, disabled'))
-        tpdos = []
-        n_tpdo = _pdo_count(od, OBJ_TPDO_COMM)
-        n_in = _count(od, OBJ_ANALOG_INPUT_16)
-        feedback = layout.feedback and n_in > 0 and n_tpdo > 0
-        for k in range(n_tpdo):
-            cob = _default_cob_id(od, OBJ_TPDO_COMM + k, 0x180 + 0x100 * k + node)
-            group = groups[k] if feedback and k < len(groups) else ()
-            group = tuple((s, a) for s, a in group if s <= n_in)
-            if group:
-                subs = tuple(s for s, _ in group)
-                tpdos.append(PdoPlan(k + 1, cob, subs, tuple(a for _, a in group)))
-                timer = [SdoWrite(OBJ_TPDO_COMM + k, 5, _ms(layout.feedback_period),
-                                  f'TPDO{k + 1}: event timer, ms')]
-                writes += _pdo_writes(OBJ_TPDO_COMM + k, OBJ_TPDO_MAP + k,
-                                      OBJ_ANALOG_INPUT_16, cob, subs, timer, f'TPDO{k + 1}')
-            else:
-                writes.append(SdoWrite(OBJ_TPDO_COMM + k, 1, cob | PDO_DISABLED,
-                                       f'TPDO{k + 1}: unused, disabled'))
-        plans.append(ModulePlan(node, layout.eds_of(node), outputs, tuple(rpdos), tuple(tpdos),
-                                tuple(writes)))
-    return tuple(plans)
+    return cmap
+
+
+def _plan_module(layout: CanopenLayout, node: int, od, cmap) -> ModulePlan:
+    """Plan one module: its outputs in RPDOs of ENTRIES_PER_PDO, feedback TPDOs, SDO writes."""
+    outputs = tuple(sorted((sub, i) for i, (n, sub) in enumerate(cmap) if n == node))
+    groups = [outputs[k:k + ENTRIES_PER_PDO] for k in range(0, len(outputs), ENTRIES_PER_PDO)]
+    n_rpdo = _pdo_count(od, OBJ_RPDO_COMM)
+    if len(groups) > n_rpdo:
+        raise ValueError(f'module {node}: {len(outputs)} outputs need {len(groups)} RPDOs, '
+                         f'its EDS has {n_rpdo}')
+    writes = _failsafe_writes(layout, od, outputs)
+    rpdos = []
+    for k in range(n_rpdo):
+        cob = _default_cob_id(od, OBJ_RPDO_COMM + k, 0x200 + 0x100 * k + node)
+        if k < len(groups):
+            subs = tuple(s for s, _ in groups[k])
+            rpdos.append(PdoPlan(k + 1, cob, subs, tuple(a for _, a in groups[k])))
+            writes += _pdo_writes(OBJ_RPDO_COMM + k, OBJ_RPDO_MAP + k,
+                                  OBJ_ANALOG_OUTPUT_16, cob, subs, (), f'RPDO{k + 1}')
+        else:
+            writes.append(SdoWrite(OBJ_RPDO_COMM + k, 1, cob | PDO_DISABLED,
+                                   f'RPDO{k + 1}: unused, disabled'))
+    tpdos = []
+    n_tpdo = _pdo_count(od, OBJ_TPDO_COMM)
+    n_in = _count(od, OBJ_ANALOG_INPUT_16)
+    feedback = layout.feedback and n_in > 0 and n_tpdo > 0
+    for k in range(n_tpdo):
+        cob = _default_cob_id(od, OBJ_TPDO_COMM + k, 0x180 + 0x100 * k + node)
+        group = groups[k] if feedback and k < len(groups) else ()
+        group = tuple((s, a) for s, a in group if s <= n_in)
+        if group:
+            subs = tuple(s for s, _ in group)
+            tpdos.append(PdoPlan(k + 1, cob, subs, tuple(a for _, a in group)))
+            timer = [SdoWrite(OBJ_TPDO_COMM + k, 5, _ms(layout.feedback_period),
+                              f'TPDO{k + 1}: event timer, ms')]
+            writes += _pdo_writes(OBJ_TPDO_COMM + k, OBJ_TPDO_MAP + k,
+                                  OBJ_ANALOG_INPUT_16, cob, subs, timer, f'TPDO{k + 1}')
+        else:
+            writes.append(SdoWrite(OBJ_TPDO_COMM + k, 1, cob | PDO_DISABLED,
+                                   f'TPDO{k + 1}: unused, disabled'))
+    return ModulePlan(node, layout.eds_of(node), outputs, tuple(rpdos), tuple(tpdos),
+                      tuple(writes))
+
+
+def _failsafe_writes(layout: CanopenLayout, od, outputs) -> List[SdoWrite]:
+    """Heartbeats (the module's own and its watch of the PC) and the outputs' error vent."""
+    writes = [
+        SdoWrite(OBJ_PRODUCER_HEARTBEAT, 0, _ms(layout.module_heartbeat_period),
+                 'producer heartbeat time, ms'),
+        SdoWrite(OBJ_CONSUMER_HEARTBEAT, 1,
+                 (layout.pc_node_id << 16) | _ms(layout.consumer_timeout),
+                 f'consumer heartbeat: node {layout.pc_node_id}, ms'),
+    ]
+    if OBJ_ERROR_BEHAVIOUR in od:
+        writes.append(SdoWrite(OBJ_ERROR_BEHAVIOUR, 1, layout.error_behaviour,
+                               'error behaviour on a communication error: '
+                               + ERROR_BEHAVIOURS[layout.error_behaviour]))
+    for sub, _ in outputs:
+        writes.append(SdoWrite(OBJ_OUTPUT_ERROR_MODE, sub, 1,
+                               f'output {sub}: take the error value on an error'))
+        writes.append(SdoWrite(OBJ_OUTPUT_ERROR_VALUE, sub, layout.zero_counts,
+                               f'output {sub}: error value = vent'))
+    return writes
 
 
 class HeartbeatWatch:

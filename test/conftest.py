@@ -8,10 +8,14 @@ import subprocess
 import sys
 import tempfile
 
+import domains
 import pytest
 
-# Set before anything initialises rclpy, so no run ever sees another run's nodes.
-os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+# Set before anything initialises rclpy, so no run ever sees another run's nodes: a block of
+# ROS domains reserved for this run alone (test/domains.py), its first for the run's nodes.
+if domains.ENV_BLOCK not in os.environ:
+    os.environ[domains.ENV_BLOCK] = str(domains.reserve())
+os.environ['ROS_DOMAIN_ID'] = str(domains.domain('run'))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('MPLBACKEND', 'Agg')
 # valve_driver keeps a ~/stop latch under $ROS_HOME (honoured at the next start): a test run

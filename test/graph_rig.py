@@ -20,7 +20,6 @@ Deadlines everywhere; no bare sleep decides an outcome.
 
 import bisect
 import math
-import os
 import random
 import signal
 import socket
@@ -33,6 +32,7 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 from agonist_ros.core.params import config_path
 import can
 from diagnostic_msgs.msg import DiagnosticArray
+import domains
 import msgpack
 from node_harness import Graph, undecodable_datagram
 import rclpy
@@ -40,7 +40,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
-from waiting import wait_until
+from waiting import end_processes, wait_until
 
 BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
 
@@ -113,10 +113,10 @@ def graph_domain() -> int:
     """
     Return the ROS domain of this run's graph tests: not the one of the other tests.
 
-    conftest gives the run ``1 + pid % 100``; in a domain of their own, no node another test
-    of the run leaves behind can reach these graphs' valve drivers.
+    In a domain of their own (test/domains.py), no node another test of the run leaves
+    behind can reach these graphs' valve drivers, nor can another run's.
     """
-    return 101 + (int(os.environ['ROS_DOMAIN_ID']) % 100)
+    return domains.domain('graph')
 
 
 def settled_error(obs, target, window=1.0, joint='hinge'):
@@ -473,17 +473,7 @@ class Processes:
 
     def stop(self):
         """SIGINT every running process, wait for each (SIGKILL after 10 s), close the logs."""
-        every = list(self.procs.values()) + self.ended
-        for proc, _ in every:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc, log in every:
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            log.close()
+        end_processes(list(self.procs.values()) + self.ended)
 
 
 class Observer:

@@ -14,13 +14,13 @@ exactly that.
 
 import importlib.util
 import pathlib
-import signal
 import subprocess
 import sys
 import types
 from typing import Dict, List
 
 from agonist_ros.nodes.launch_support import launch_command
+from waiting import end_processes
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -206,14 +206,5 @@ class Processes:
 
     def stop(self) -> None:
         """SIGINT every process (Ctrl-C of ros2 launch), wait, then the shutdown handlers."""
-        for proc, _ in self.procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc, log in self.procs.values():
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            log.close()
+        end_processes(list(self.procs.values()))
         self.launched.shut_down()

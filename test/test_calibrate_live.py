@@ -11,13 +11,13 @@ angle on ``/plant_sim/ground_truth``.
 """
 
 import math
-import os
 import re
 import subprocess
 import threading
 import time
 
 from agonist_ros.core.params import load_parameters
+import domains
 import pytest
 import yaml
 
@@ -27,7 +27,7 @@ ROW = re.compile(r'^\| (-?\d+) \| (\w+) \| ([+-]\d+\.\d+) \| ([+-]\d+\.\d+) \|',
 
 
 def _domain(offset):
-    return str(150 + (int(os.environ['ROS_DOMAIN_ID']) + offset) % 80)
+    return str(domains.domain(('calibrate_one_dof', 'calibrate_finger')[offset]))
 
 
 class Pair:

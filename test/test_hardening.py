@@ -18,6 +18,7 @@ import time
 from agonist_ros.core.params import config_path
 import can
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import domains
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from node_harness import Graph
@@ -34,7 +35,7 @@ pytestmark = pytest.mark.graph
 
 NODES = ('valve_driver', 'sensor_bridge', 'ar_ac_controller', 'plant_sim')
 #: A ROS domain for this module's processes alone (another run's nodes cannot answer).
-DOMAIN = 201 + os.getpid() % 30
+DOMAIN = domains.domain('hardening')
 
 
 @pytest.fixture(scope='module')

@@ -266,31 +266,17 @@ def test_the_launch_parameters_win_in_launch_ros_order(tmp_path, launched):
     A ``-p valve_driver:can.interface:=...`` in ``ros_arguments`` would not: launch_ros puts
     ros_arguments before the parameter files (checked here as the control).
     """
-    import rclpy
-    from rclpy.node import Node
     run = launched('sim.launch.py', config='one_dof')
     node = run.nodes['valve_driver']
     cmd = node.command('/nowhere')
     assert cmd[1:4] == ['--ros-args', '-r', '__node:=valve_driver'] and \
         cmd[4::2] == ['--params-file'] * 2
 
-    def value(args):
-        ctx = rclpy.Context()
-        rclpy.init(context=ctx, args=args)
-        try:
-            n = Node('valve_driver', context=ctx,
-                     automatically_declare_parameters_from_overrides=True)
-            v = n.get_parameter('can.interface').value
-            n.destroy_node()
-        finally:
-            rclpy.shutdown(context=ctx)
-        return v
-
-    assert value(cmd) == 'udp_multicast'
+    assert _can_interface(cmd) == 'udp_multicast'
     files = node.kwargs['parameters'][:1]     # the config alone, the wiring as a -p instead
     with_p = launch_support.launch_command(
         '/nowhere', 'valve_driver', ['-p', 'valve_driver:can.interface:=udp_multicast'], files)
-    assert value(with_p) == 'socketcan'
+    assert _can_interface(with_p) == 'socketcan'
 
 
 def test_declared_parameter_reader_sees_the_node_parameters():
@@ -309,23 +295,11 @@ def test_the_parameter_precedence_the_launch_overrides_rely_on(tmp_path, overrid
     ``/**`` block (what launch_ros makes of a plain dict) does not, because the config names
     ``/**`` first. This is why the launch files address their overrides to the node.
     """
-    import rclpy
-    from rclpy.node import Node
-    import yaml
     override = tmp_path / 'override.yaml'
     override.write_text(yaml.safe_dump(
         {override_key: {'ros__parameters': {'can.interface': 'udp_multicast'}}}))
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, args=['--ros-args', '--params-file',
-                                  str(REPO / 'config' / 'one_dof.yaml'),
-                                  '--params-file', str(override)])
-    try:
-        node = Node('valve_driver', context=ctx,
-                    automatically_declare_parameters_from_overrides=True)
-        value = node.get_parameter('can.interface').value
-        node.destroy_node()
-    finally:
-        rclpy.shutdown(context=ctx)
+    value = _can_interface(['--ros-args', '--params-file', str(REPO / 'config' / 'one_dof.yaml'),
+                            '--params-file', str(override)])
     assert value == ('udp_multicast' if wins else 'socketcan')
 
 
@@ -333,16 +307,22 @@ def test_the_parameter_precedence_the_launch_overrides_rely_on(tmp_path, overrid
                                             ('can.interface:=udp_multicast', False)])
 def test_the_precedence_of_a_node_specific_p_over_the_params_file(override, wins):
     """
-    A ``-p <node>:<name>:=<value>`` beats the config's ``<node>:`` block; a plain one does not.
+    A ``-p <node>:<name>:=<value>`` after the config beats its ``<node>:`` block; a plain one not.
 
-    The launch files pass their wiring and arguments this way (no parameter file written),
-    and README's override examples rely on it.
+    README's ``ros2 run ... --params-file $CFG -p valve_driver:...`` examples rely on it (in
+    a launch, launch_ros puts ``ros_arguments`` before the files: the test above).
     """
+    value = _can_interface(['--ros-args', '--params-file', str(REPO / 'config' / 'one_dof.yaml'),
+                            '-p', override])
+    assert value == ('udp_multicast' if wins else 'socketcan')
+
+
+def _can_interface(args):
+    """Return the can.interface a node named valve_driver gets from command line ``args``."""
     import rclpy
     from rclpy.node import Node
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, args=['--ros-args', '--params-file',
-                                  str(REPO / 'config' / 'one_dof.yaml'), '-p', override])
+    rclpy.init(context=ctx, args=args)
     try:
         node = Node('valve_driver', context=ctx,
                     automatically_declare_parameters_from_overrides=True)
@@ -350,4 +330,4 @@ def test_the_precedence_of_a_node_specific_p_over_the_params_file(override, wins
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
-    assert value == ('udp_multicast' if wins else 'socketcan')
+    return value

@@ -37,16 +37,28 @@ def test_sim_launch_holds_minus_30_deg_with_the_configured_sensor(
     obs = Observer(domain)
     procs = launch_emulation.Processes(run, colcon_install, env, tmp_path)
     try:
+        names = {f'/{name}' for name in run.nodes}
+        assert wait_for(lambda: names <= {s.name for _, s in obs.diags}, 30.0), \
+            f'not all of {sorted(names)} report in /diagnostics\n' + procs.text(tail=3000)
         ok = wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, 40.0)
         assert ok, (f'{config}: true angle {math.degrees(settled_error(obs, -30 * DEG)):.2f} '
                     'deg off -30 deg\n' + procs.text(tail=3000))
-        # the measurement the controller closed the loop on is the configured sensor's
-        measured = [s['hinge'] for _, s in obs.states[-50:] if 'hinge' in s]
-        assert measured and abs(sum(measured) / len(measured) + 30 * DEG) < 1.5 * DEG
-        bridge = [s for _, s in since(obs.diags, 0.0) if s.name.endswith('sensor_bridge')]
+
+        def measured_error():
+            # the measurement the controller closes the loop on: the configured sensor's
+            values = [s['hinge'] for _, s in obs.states[-50:] if 'hinge' in s]
+            return abs(sum(values) / len(values) + 30 * DEG) if values else math.inf
+
+        assert wait_for(lambda: measured_error() < 1.5 * DEG, 5.0), \
+            f'/joint_states {math.degrees(measured_error()):.2f} deg off -30 deg'
         backend = 'atc3dg' if config == 'one_dof_tracker' else 'glove_stream'
-        assert bridge and any(kv.key == 'backend' and kv.value == backend
-                              for s in bridge for kv in s.values), procs.text(tail=3000)
+
+        def reported():
+            return any(kv.key == 'backend' and kv.value == backend
+                       for _, s in since(obs.diags, 0.0) if s.name.endswith('sensor_bridge')
+                       for kv in s.values)
+
+        assert wait_for(reported, 5.0), procs.text(tail=3000)    # /diagnostics at 1 Hz
         text = procs.text()
         assert 'has no effect' not in text and 'Traceback' not in text, text
         assert procs.running(), procs.text(tail=3000)

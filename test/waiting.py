@@ -1,5 +1,7 @@
-"""Deadline polling shared by every test layer (no ROS import: the pure tests use it too)."""
+"""Deadline polling and process ending shared by every test layer (no ROS import)."""
 
+import signal
+import subprocess
 import time
 
 
@@ -12,3 +14,21 @@ def wait_until(predicate, timeout=2.0, period=0.002):
             return value
         time.sleep(period)
     return predicate()
+
+
+def end_processes(pairs, timeout=10.0):
+    """
+    End the ``(Popen, log file)`` pairs: SIGINT to each still running, then wait for each.
+
+    A process still running ``timeout`` s after its SIGINT gets SIGKILL; the logs are closed.
+    """
+    for proc, _ in pairs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    for proc, log in pairs:
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()

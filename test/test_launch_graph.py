@@ -1,5 +1,5 @@
 """
-``ros2 launch agonist_ros sim.launch.py config:=...`` as separate processes, in launch_ros' way.
+``ros2 launch agonist_ros sim.launch.py`` / ``hardware.launch.py`` as separate processes.
 
 The launch file runs through ``launch_emulation``; each of its Nodes is started from the
 colcon install with the command line launch_ros builds for it (``ros_arguments`` before the
@@ -12,7 +12,7 @@ import math
 import pathlib
 import random
 
-from graph_rig import graph_domain, Observer, settled_error, since, wait_for
+from graph_rig import graph_domain, Observer, Processes, settled_error, since, wait_for
 import launch_emulation
 import pytest
 
@@ -66,3 +66,39 @@ def test_sim_launch_holds_minus_30_deg_with_the_configured_sensor(
         procs.stop()
         obs.close()
     assert not wiring.parent.exists(), 'the launch left its parameters file behind'
+
+
+def test_hardware_launch_arguments_and_overlay_reach_the_nodes(colcon_install, installed_env,
+                                                               tmp_path):
+    """
+    hardware.launch.py against a simulated rig: its arguments and overlay decide the devices.
+
+    plant_sim plays the rig (regulators on a udp_multicast group, the glove stream); the
+    launch gets the bus and the glove port only through ``can_interface``, ``can_channel``,
+    ``glove_host``, ``glove_port`` and an ``overlay`` with ``can.port`` (the config says
+    socketcan can0 and port 50000), and the joint must reach the config's -30 deg.
+    """
+    domain = graph_domain()
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp_path / 'ros_home'))
+    rig = Processes(colcon_install, env, tmp_path)
+    overlay = tmp_path / 'lab_bus.yaml'
+    overlay.write_text(f'valve_driver:\n  ros__parameters:\n    can.port: {rig.port}\n')
+    run = launch_emulation.run(
+        'hardware.launch.py', share_dir=colcon_install / 'share/agonist_ros', config='one_dof',
+        overlay=str(overlay), can_interface='udp_multicast', can_channel=rig.group,
+        glove_host='127.0.0.1', glove_port=str(rig.glove_port), mode='feedback')
+    obs = Observer(domain)
+    rig.start('plant_sim')
+    (tmp_path / 'launch').mkdir()
+    procs = launch_emulation.Processes(run, colcon_install, env, tmp_path / 'launch')
+    try:
+        ok = wait_for(lambda: settled_error(obs, -30 * DEG) < 1.0 * DEG, 40.0)
+        assert ok, (f'true angle {math.degrees(settled_error(obs, -30 * DEG)):.2f} deg off '
+                    '-30 deg\n' + procs.text(tail=3000) + rig.logs())
+        text = procs.text()
+        assert f"udp_multicast '{rig.group}'" in text, text
+        assert 'has no effect' not in text and 'Traceback' not in text, text
+    finally:
+        procs.stop()
+        rig.stop()
+        obs.close()

@@ -301,3 +301,74 @@ plant_sim:
     feedback_rate_hz: 100.0         # regulator pressure-feedback frames
     layout.protocol: raw            # as valve_driver's (canopen: emulated CiA 401 modules)
     device_timeout: 0.25            # raw: s without a command frame -> the boards vent (0 = hold)
+
+# Named postures (rad) of the fingers and the thumb (the wrist keeps its target), each sent
+# as one command, confirmed from /ar_ac_controller/state:
+#   ros2 run agonist_ros send_targets --config squse_hand --posture power_grasp
+send_targets:
+  ros__parameters:
+    posture:
+      open:                     # all fingers and the thumb extended
+        index_dip: 0.0
+        index_pip: 0.0
+        index_mp: 0.0
+        middle_dip: 0.0
+        middle_pip: 0.0
+        middle_mp: 0.0
+        ring_dip: 0.0
+        ring_pip: 0.0
+        ring_mp: 0.0
+        little_pip: 0.0
+        little_mp: 0.0
+        thumb_ip: 0.0
+        thumb_mp: 0.0
+        thumb_cmc: 0.0
+        thumb_cmc_rot: 0.0
+      power_grasp:              # fingers wrapped round a handle, the thumb over them
+        index_dip: -0.8726646259971648
+        index_pip: -1.2217304763960306
+        index_mp: -1.0471975511965976
+        middle_dip: -0.8726646259971648
+        middle_pip: -1.2217304763960306
+        middle_mp: -1.0471975511965976
+        ring_dip: -0.8726646259971648
+        ring_pip: -1.2217304763960306
+        ring_mp: -1.0471975511965976
+        little_pip: -1.2217304763960306
+        little_mp: -1.0471975511965976
+        thumb_ip: -0.6981317007977318
+        thumb_mp: -0.6981317007977318
+        thumb_cmc: -0.7853981633974483
+        thumb_cmc_rot: 0.5235987755982988
+      pinch:                    # index tip against the thumb tip, the other fingers open
+        index_dip: -0.5235987755982988
+        index_pip: -0.7853981633974483
+        index_mp: -0.6108652381980153
+        middle_dip: 0.0
+        middle_pip: 0.0
+        middle_mp: 0.0
+        ring_dip: 0.0
+        ring_pip: 0.0
+        ring_mp: 0.0
+        little_pip: 0.0
+        little_mp: 0.0
+        thumb_ip: -0.3490658503988659
+        thumb_mp: -0.5235987755982988
+        thumb_cmc: -0.6981317007977318
+        thumb_cmc_rot: 0.5235987755982988
+      point:                    # index extended, the other fingers flexed, the thumb over them
+        index_dip: 0.0
+        index_pip: 0.0
+        index_mp: 0.0
+        middle_dip: -0.8726646259971648
+        middle_pip: -1.2217304763960306
+        middle_mp: -1.0471975511965976
+        ring_dip: -0.8726646259971648
+        ring_pip: -1.2217304763960306
+        ring_mp: -1.0471975511965976
+        little_pip: -1.2217304763960306
+        little_mp: -1.0471975511965976
+        thumb_ip: -0.6981317007977318
+        thumb_mp: -0.6981317007977318
+        thumb_cmc: -0.7853981633974483
+        thumb_cmc_rot: 0.3490658503988659

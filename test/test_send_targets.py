@@ -68,6 +68,23 @@ def test_postures_of_the_shipped_finger_config():
                                                 'mp': -40 * DEG})
 
 
+@pytest.mark.parametrize('config', ['one_dof', 'index_finger', 'squse_hand'])
+def test_every_shipped_posture_names_joints_of_its_config_within_their_range(config):
+    from agonist_ros.core.params import config_path, load_parameters
+    path = config_path(config)
+    named = targets.postures(load_parameters(path, 'send_targets'))
+    controller = load_parameters(path, 'ar_ac_controller')
+    assert named, f'{config}: no named postures'
+    for name, posture in named.items():
+        assert set(posture) <= set(controller['joints']), (config, name)
+        for joint, angle in posture.items():
+            lo = controller[f'joint.{joint}.theta_min']
+            hi = controller[f'joint.{joint}.theta_max']
+            assert lo <= angle <= hi, (config, name, joint, angle, lo, hi)
+    if config == 'squse_hand':
+        assert {'open', 'power_grasp', 'pinch', 'point'} <= set(named)
+
+
 # -- the live graph ----------------------------------------------------------------------
 class Watcher:
     """Recorder of /joint_targets and observer of ~/state, in a context of its own."""

@@ -87,3 +87,23 @@ def test_bad_options_are_refused(colcon_install, installed_env, tmp_path):
     proc = subprocess.run([exe, '--out', str(tmp_path), '--frequency', '0'], env=installed_env,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and '--frequency = 0.0 must be > 0' in proc.stderr
+
+
+def test_a_graph_without_angles_is_named_not_waited_for_forever(
+        colcon_install, installed_env, tmp_path):
+    """A controller without a sensor_bridge: trial_runner says what it misses, within --timeout."""
+    lib = colcon_install / 'lib/agonist_ros'
+    cfg = colcon_install / 'share/agonist_ros/config/one_dof.yaml'
+    controller = subprocess.Popen([str(lib / 'ar_ac_controller'), '--ros-args', '--params-file',
+                                   str(cfg)], env=installed_env, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
+    try:
+        proc = subprocess.run([str(lib / 'trial_runner'), '--out', str(tmp_path), '--no-bag',
+                               '--timeout', '4'], env=installed_env, capture_output=True,
+                              text=True, timeout=120)
+    finally:
+        controller.send_signal(subprocess.signal.SIGINT)
+        controller.wait(timeout=20)
+    assert proc.returncode != 0
+    assert 'no angles of hinge on /joint_states within 4 s (is sensor_bridge running' in \
+        proc.stderr, proc.stdout + proc.stderr

@@ -119,6 +119,19 @@ class TrialRunner(Node):
         except TargetError as exc:
             raise TrialError(f'{exc} (or use --launch-sim)') from None
 
+    def wait_for_angles(self, joint: str, timeout: float) -> None:
+        """Wait until ``joint``'s angle arrives on the angle topic (its publisher matched)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                if self._samples and joint in self._samples[-1][1]:
+                    return
+            if time.monotonic() > deadline:
+                raise TrialError(f'no angles of {joint} on {self.angle_topic} within '
+                                 f'{timeout:g} s (is sensor_bridge running and is {joint} a '
+                                 'joint?)')
+            time.sleep(0.05)
+
     def get(self, name: str):
         """Return the controller's parameter value."""
         (value,) = self._wait(self.targets.params.get_parameters([name]), 3.0,
@@ -400,7 +413,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help='start `bringup --config CONFIG --sim` first and stop it at the end '
                         '(one_dof | index_finger | squse_hand | a YAML path)')
     p.add_argument('--timeout', type=float, default=30.0,
-                   help='seconds to wait for the controller to appear')
+                   help="seconds to wait for the controller, then for the joint's angles "
+                        'on /joint_states, to appear')
 
 
 EPILOG = """Examples:
@@ -485,6 +499,7 @@ class Session:
                              f'({joints})')
         if opts.ac is None:
             opts.ac = 0.2 if opts.protocol == 'finger_posture' else 0.15
+        self.runner.wait_for_angles(opts.joint, opts.timeout)
         print(f'controller up after {time.monotonic() - t_start:.1f} s; protocol '
               f'{opts.protocol}', flush=True)
         self.runs = RUNNERS[opts.protocol](self.runner, opts)

@@ -238,8 +238,11 @@ def test_hardware_arguments_are_typed_as_rcl_types_a_p(launched):
                       'sensor_bridge': {'glove.port': 50001, 'glove.host': '0.0.0.0'}}
     for node in run.nodes.values():
         assert node.kwargs['ros_arguments'] == ['--log-level', 'warn']
-    _, defaults = _wiring(launched('hardware.launch.py'))
+    plain = launched('hardware.launch.py')
+    _, defaults = _wiring(plain)
     assert defaults == {}     # nothing given: every value is the YAML's
+    # and rcl takes the launch's (empty) file: the node gets the config's socketcan
+    assert _can_interface(plain.nodes['valve_driver'].command('/nowhere')) == 'socketcan'
 
 
 def test_sim_bus_is_multicast_and_shared_by_driver_and_plant(launched):

@@ -48,6 +48,7 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
+import domains
 from graph_rig import (BEST_EFFORT, BusInjector, BusListener, CanopenBusListener, CO_NODE,
                        CO_PC_HEARTBEAT, CO_RPDO1, CO_TPDO1, COMMAND_BASE_ID, COUNTS_MAX,
                        EMCY_HEARTBEAT, FEEDBACK_BASE_ID, FULL_SCALE_MPA, Junk, NMT_BOOT,
@@ -89,12 +90,12 @@ IN_FLIGHT = 8
 
 def fault_domain() -> int:
     """
-    Return the ROS domain of this module's graph: not the one of any other test of the run.
+    Return the ROS domain of this module's graphs: not the one of any other test or run.
 
-    conftest gives the run ``d = 1 + pid % 100`` and the graph tests ``101 + d % 100``; this
-    graph gets ``101 + (d + 50) % 100``.
+    The ``fault`` domain of the run's block (test/domains.py); the raw and the canopen graph
+    use it one after the other (each is stopped before the next starts).
     """
-    return 101 + (int(os.environ['ROS_DOMAIN_ID']) + 50) % 100
+    return domains.domain('fault')
 
 
 def glove_packet(sequence, device_time, values, unit=0, magic=b'AGLV', version=1, count=None):

@@ -7,6 +7,8 @@ independent listener on the same bus sees every frame with the bus's send stamp.
 """
 
 import math
+import random
+import socket
 import threading
 import time
 import uuid
@@ -14,8 +16,10 @@ import uuid
 from agonist_ros.devices.can_bus import BusHealth, ValveBusError
 from agonist_ros.devices.canopen_layout import CanopenLayout
 from agonist_ros.devices.canopen_valves import CanopenConfigError, CanopenValveBus
+from agonist_ros.nodes.bringup import free_udp_port
 from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator, EMCY_HEARTBEAT
 import can
+from node_harness import undecodable_datagram
 import numpy as np
 import pytest
 from waiting import wait_until
@@ -301,3 +305,191 @@ def test_an_unknown_interface_is_a_clear_error(rig):
     with pytest.raises(ValveBusError, match='no_such_interface'):
         bus.open()
     bus.close()
+
+
+@pytest.fixture
+def udp():
+    """``can.Bus`` arguments of a fresh udp_multicast bus that never leaves the host."""
+    return {'interface': 'udp_multicast', 'hop_limit': 0, 'port': free_udp_port(),
+            'channel': f'239.74.{random.randint(1, 254)}.{random.randint(1, 254)}'}
+
+
+def _on_udp(udp, layout, n):
+    """Modules and an active driver on the udp_multicast bus ``udp`` (loops frames back)."""
+    emu = CanopenRegulatorEmulator(udp, layout, n)
+    bus = CanopenValveBus(layout, n, 'udp_multicast', udp['channel'],
+                          bus_kwargs={'hop_limit': 0, 'port': udp['port']})
+    try:
+        bus.open()
+        bus.activate()
+        assert emu.wait_for(lambda: all(s == 'OPERATIONAL' for s in emu.stats()['nmt'].values()),
+                            3.0)
+    except BaseException:
+        bus.close()
+        emu.close()
+        raise
+    return bus, emu
+
+
+@pytest.mark.parametrize('interface', ['udp_multicast', 'virtual'])
+def test_a_foreign_sender_on_an_rpdo_or_the_pc_heartbeat_is_counted(rig, udp, interface):
+    """
+    As on the raw layout: the modules obey another sender's RPDO; the driver tells.
+
+    Another producer of the PC's heartbeat would keep the modules from venting when the
+    driver dies: it is counted too. udp_multicast loops the driver's own frames back to it:
+    those are not foreign.
+    """
+    layout = CanopenLayout()
+    if interface == 'virtual':
+        bus, emu, _ = rig(n=2, layout=layout)
+        args = {'interface': 'virtual', 'channel': bus.channel}
+    else:
+        bus, emu = _on_udp(udp, layout, 2)
+        args = udp
+    feeder = Feeder(bus, [0.1, 0.05])   # the driver's loop: setpoints and heartbeats
+    try:
+        time.sleep(0.5)
+        assert bus.status().frames_sent >= 20
+        assert bus.status().foreign_sender_frames == 0, bus.status()
+        with can.Bus(**args) as intruder:
+            intruder.send(can.Message(arbitration_id=0x202, data=bytes(4),
+                                      is_extended_id=False))
+            assert wait_until(lambda: bus.status().foreign_sender_frames == 1, 2.0)
+            status = bus.status()
+            assert status.last_foreign_sender_id == 0x202
+            assert math.isfinite(status.last_foreign_sender_time)
+            intruder.send(can.Message(arbitration_id=0x77F, data=b'\x05', is_extended_id=False))
+            assert wait_until(lambda: bus.status().last_foreign_sender_id == 0x77F, 2.0)
+        assert bus.status().foreign_sender_frames == 2
+        assert bus.health is BusHealth.OK
+    finally:
+        feeder.stop()
+        if interface == 'udp_multicast':
+            bus.close()
+            emu.close()
+
+
+def test_malformed_tpdos_are_counted_by_kind_and_dropped(rig):
+    """Another ID type, a remote, an error frame, another length on a TPDO's COB-ID."""
+    bus, emu, _ = rig()
+    rig.feed(bus, [0.0] * 10)
+    actual = np.linspace(0.01, 0.19, 10)
+    assert emu.send_feedback(actual) == 3
+    assert wait_until(lambda: bus.status().feedback_frames >= 3, 2.0)
+    with can.Bus(interface='virtual', channel=bus.channel) as intruder:
+        for kwargs in ({'data': bytes(3)}, {'data': bytes(8), 'is_extended_id': True},
+                       {'is_remote_frame': True, 'dlc': 8},
+                       {'is_error_frame': True, 'data': bytes(8)}, {'data': bytes(7)}):
+            kwargs.setdefault('is_extended_id', False)
+            intruder.send(can.Message(arbitration_id=0x182, **kwargs))
+        assert wait_until(lambda: bus.status().malformed_frames == 5, 2.0), bus.status()
+    status = bus.status()
+    assert status.malformed_by_kind == {'dlc': 2, 'id_type': 1, 'remote_frame': 1,
+                                        'error_frame': 1}
+    assert status.feedback_frames == 3            # none of them taken as feedback
+    np.testing.assert_allclose(bus.latest_feedback().pressures, actual, atol=HALF_COUNT * 2)
+    assert bus.health is BusHealth.OK
+
+
+def test_feedback_above_the_limit_is_counted_per_channel(rig):
+    bus, emu, _ = rig(feedback_limit=0.16)
+    rig.feed(bus, [0.0] * 10)
+    actual = [0.1] * 8 + [0.19, 0.1]
+    assert emu.send_feedback(actual) == 3
+    assert wait_until(lambda: bus.status().feedback_frames >= 3, 2.0)
+    status = bus.status()
+    assert status.feedback_over_limit == 1
+    actuator, value = status.last_over_limit
+    assert actuator == 8 and value == pytest.approx(0.19, abs=HALF_COUNT * 2)
+    bus.feedback_limit = 0.05                      # the driver sets it live
+    assert emu.send_feedback(actual) == 3
+    assert wait_until(lambda: bus.status().feedback_over_limit == 11, 2.0)
+
+
+def test_undecodable_datagrams_leave_both_sides_receiving(udp):
+    """
+    A datagram on the udp_multicast group that is not a frame: counted on both sides.
+
+    The emulated modules' receive thread (canopen's Notifier) reads on: they keep taking
+    setpoints and the PC's heartbeat, so they do not vent; the driver's sends go out.
+    """
+    bus, emu = _on_udp(udp, CanopenLayout(), 2)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            junk = [undecodable_datagram(0x202), undecodable_datagram(0x77F), b'not a frame']
+            for i in range(60):   # junk at about 300/s between sends at 100/s
+                for datagram in junk:
+                    raw.sendto(datagram, (udp['channel'], udp['port']))
+                assert bus.send([0.1 + 0.001 * (i % 2), 0.05]), bus.status()
+                time.sleep(0.01)
+        assert emu.wait_for(lambda: emu.commanded()[0][1] == pytest.approx(0.05, abs=1e-5),
+                            2.0)
+        stats = emu.stats()
+        assert stats['receive_errors'] >= 100, stats
+        assert 'could not unpack' in stats['last_receive_error']
+        assert stats['frames'] >= 55 and not emu.vent_events(), stats
+        assert stats['nmt'] == {2: 'OPERATIONAL'}
+        frames = stats['frames']
+        assert bus.send([0.12, 0.05])
+        assert emu.wait_for(lambda: emu.stats()['frames'] > frames, 2.0)   # still receiving
+        # and both still send through canopen (NMT, SDO, PDO): a handled receive error is no
+        # reason to refuse a send
+        assert emu.send_feedback([0.07, 0.03]) == 1
+        assert wait_until(lambda: bus.latest_feedback() is not None and
+                          bus.latest_feedback().pressures[0] == pytest.approx(0.07, abs=1e-4))
+        bus.deactivate()
+        assert emu.wait_for(lambda: emu.nmt_state(2) == 'PRE-OPERATIONAL', 2.0)
+        bus.activate()
+        assert emu.wait_for(lambda: emu.nmt_state(2) == 'OPERATIONAL', 2.0)
+        assert emu.read_object(2, 0x1017, 0) == 20
+        status = bus.status()
+        assert status.health is BusHealth.OK and status.receive_errors >= 100, status
+        assert status.foreign_sender_frames == 0
+        assert emu.stats()['errors'] == []
+    finally:
+        bus.close()
+        emu.close()
+
+
+def test_the_frames_of_the_protocol_doc_byte_by_byte(rig):
+    """docs/can_protocol.md, "On the wire": the RPDO of 0.1/0.05 MPa and the EMCY 0x8130."""
+    bus, emu, listener = rig(n=2, layout=CanopenLayout())
+    feeder = rig.feed(bus, [0.1, 0.05])
+    assert wait_until(lambda: listener.ids(0x202), 2.0)
+    rpdo = listener.ids(0x202)[-1]
+    assert (rpdo.dlc, bytes(rpdo.data).hex(' ')) == (4, '00 40 00 20')
+    assert bytes(listener.ids(0x77F)[-1].data) == b'\x05'
+    feeder.stop()
+    assert wait_until(lambda: listener.ids(0x82), 2.0)
+    emcy = listener.ids(0x82)[0]
+    assert (emcy.dlc, bytes(emcy.data).hex(' ').upper()) == (8, '30 81 11 7F 00 00 00 00')
+    assert wait_until(lambda: bytes(listener.ids(0x702)[-1].data) == b'\x7f', 2.0)
+
+
+def test_a_module_that_reboots_has_no_active_emcy(rig):
+    """
+    Its EMCY of before the reboot is history: a rebooted module sends no EMCY reset for it.
+
+    (Found by the fault suite: a module that vented on a stall of the driver and was then
+    power-cycled kept the driver's diagnostics at WARN "module 2 EMCY" for good.)
+    """
+    layout = CanopenLayout()
+    bus, emu, _ = rig(n=2, layout=layout)
+    feeder = rig.feed(bus, [0.1, 0.05])
+    time.sleep(0.05)
+    feeder.stop()                                # the module misses the PC: EMCY 0x8130
+    assert wait_until(lambda: bus.modules()[2]['emcy_active'], 2.0)
+    emu.close()                                  # power off, and on again
+    again = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': bus.channel}, layout,
+                                     2, clock=time.time)
+    try:
+        assert wait_until(lambda: bus.modules()[2]['boot_ups'] == 1, 2.0)
+        assert bus.modules()[2]['emcy_active'] is False
+        assert bus.health is BusHealth.ERROR     # (heartbeat lost while it was off)
+        assert wait_until(lambda: bus.maybe_reconnect(time.time()), 3.0)   # after backoff
+        assert again.wait_for(lambda: again.nmt_state(2) == 'OPERATIONAL', 2.0)
+        assert bus.modules()[2]['emcy_active'] is False
+    finally:
+        again.close()

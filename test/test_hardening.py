@@ -381,7 +381,7 @@ def test_a_node_whose_parent_dies_shuts_down_with_its_safe_output(colcon_install
 ])
 def test_a_configuration_the_node_cannot_use_ends_it_with_one_line(
         colcon_install, env, tmp_path, node, edit, expected):
-    """With autostart the lifecycle layer no longer swallows a configure failure."""
+    """With autostart a configure failure ends the node: one line naming the rule, exit 2."""
     text = open(config_path('one_dof')).read()
     assert edit[0] in text, f'{edit[0]!r} is not in one_dof.yaml'
     path = tmp_path / 'edited.yaml'

@@ -278,7 +278,7 @@ def test_the_boards_vent_when_the_command_frames_stop(one_dof):
 
     The measured pressure (the feedback frames) then falls with the valve's lag. (The
     simulated table has no gravity and the muscles no rest force: the joint stays where it
-    was, but nothing holds it any more.)
+    was, and no muscle force holds it.)
     """
     rig = one_dof
     assert wait_for(lambda: rig.truth, 2.0)

@@ -19,6 +19,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticStatus
 from graph_rig import (BEST_EFFORT, BusListener, free_udp_port, graph_domain, Junk, Observer,
                        Processes, settled_error, since, wait_for)
+from node_harness import Commander
 import pytest
 from sensor_msgs.msg import JointState
 
@@ -113,17 +114,7 @@ def test_stop_vents_within_one_cycle_and_holds_until_reset(graph):
     procs, listener, obs = graph
     procs.start('valve_driver')
     assert wait_for(lambda: obs.cmd_pub.get_subscription_count() > 0, 15.0), procs.logs()
-    feeding = threading.Event()
-    feeding.set()
-
-    def feed():
-        while feeding.is_set():
-            obs.publish([0.1, 0.1])
-            time.sleep(0.01)
-
-    feeder = threading.Thread(target=feed, daemon=True)
-    feeder.start()
-    try:
+    with Commander(obs.publish, [0.1, 0.1]):
         assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(0.0)), 5.0)
         t_req, res = obs.trigger(obs.stop_cli)
         assert res.success, res.message
@@ -137,9 +128,6 @@ def test_stop_vents_within_one_cycle_and_holds_until_reset(graph):
         t_reset, res = obs.trigger(obs.reset_cli)
         assert res.success, res.message
         assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(t_reset)), 1.0)
-    finally:
-        feeding.clear()
-        feeder.join(timeout=1.0)
 
 
 def test_sensor_stream_stopping_falls_back_to_feedforward_within_stale_timeout(graph):
@@ -204,15 +192,11 @@ def test_parameters_of_the_running_executable(graph):
     client = AsyncParameterClient(obs.node, 'ar_ac_controller')
     assert client.wait_for_services(timeout_sec=15.0), procs.logs()
     meas = obs.node.create_publisher(JointState, '/joint_states', BEST_EFFORT)
-    feeding = threading.Event()
-    feeding.set()
 
-    def feed():                       # a sensor holding the joint at -10 deg
-        while feeding.is_set():
-            msg = JointState(name=['hinge'], position=[-10 * DEG])
-            msg.header.stamp = obs.node.get_clock().now().to_msg()
-            meas.publish(msg)
-            time.sleep(0.01)
+    def measure(angle):               # a sensor holding the joint at -10 deg
+        msg = JointState(name=['hinge'], position=[angle])
+        msg.header.stamp = obs.node.get_clock().now().to_msg()
+        meas.publish(msg)
 
     def call(future):
         assert wait_for(future.done, 5.0), 'parameter service did not answer'
@@ -228,9 +212,7 @@ def test_parameters_of_the_running_executable(graph):
         assert wait_for(lambda: any(t > t0 + 0.05 for t, _ in obs.commands), 2.0)
         return next(v for t, v in obs.commands if t > t0 + 0.05)
 
-    feeder = threading.Thread(target=feed, daemon=True)
-    feeder.start()
-    try:
+    with Commander(measure, -10 * DEG):
         # P only, eq. 6-7: u = Kp e, e = -30 - (-10) deg, Ar = (u - theta_min)/range
         set_ok(mode='feedforward')      # a mode change resets the PID (integral 0)
         for kp in (0.51, 2.0):
@@ -254,9 +236,6 @@ def test_parameters_of_the_running_executable(graph):
                                                                   0.0])
         (desc,) = call(client.describe_parameters(['gains.hinge.p'])).descriptors
         assert desc.floating_point_range[0].from_value == 0.0 and desc.description
-    finally:
-        feeding.clear()
-        feeder.join(timeout=1.0)
 
 
 DEVICE_TIMEOUT = 0.25   # plant_sim's default (docs/can_protocol.md)
@@ -358,17 +337,7 @@ def test_a_stop_latch_survives_kill_9_and_a_restart_of_the_driver(graph):
     procs, listener, obs = graph
     procs.start('valve_driver')
     assert wait_for(lambda: obs.cmd_pub.get_subscription_count() > 0, 15.0), procs.logs()
-    feeding = threading.Event()
-    feeding.set()
-
-    def feed():
-        while feeding.is_set():
-            obs.publish([0.1, 0.1])
-            time.sleep(0.01)
-
-    feeder = threading.Thread(target=feed, daemon=True)
-    feeder.start()
-    try:
+    with Commander(obs.publish, [0.1, 0.1]):
         assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(0.0)), 5.0)
         _, res = obs.trigger(obs.stop_cli)
         assert res.success, res.message
@@ -392,9 +361,6 @@ def test_a_stop_latch_survives_kill_9_and_a_restart_of_the_driver(graph):
         t_reset, res = obs.trigger(obs.reset_cli)
         assert res.success, res.message
         assert wait_for(lambda: any(min(v) > 0.09 for _, v in listener.since(t_reset)), 2.0)
-    finally:
-        feeding.clear()
-        feeder.join(timeout=1.0)
 
 
 @pytest.fixture

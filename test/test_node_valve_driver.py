@@ -514,22 +514,10 @@ def test_feedback_lost_while_commanding_is_warn_then_error(rig):
     values = [0.1] * N
     with RegulatorEmulator({'interface': 'virtual', 'channel': r.channel}, RawLayout(),
                            N) as emulator, Commander(r.send, values):
-        feeding = threading.Event()
-        feeding.set()
-
-        def feed():
-            while feeding.is_set():
-                emulator.send_feedback(values)
-                time.sleep(0.01)
-        feeder = threading.Thread(target=feed, daemon=True)
-        feeder.start()
-        try:
+        with Commander(emulator.send_feedback, values):
             assert r.diag_where(lambda s: s.level == DiagnosticStatus.OK
                                 and values_of(s)['feedback_state'] == 'ok'
                                 and values_of(s)['gate_state'] == 'active')
-        finally:
-            feeding.clear()
-            feeder.join()
         t_lost = time.monotonic()   # the regulators stop reporting (plant_sim killed)
         warn = r.diag_where(lambda s: s.level == DiagnosticStatus.WARN
                             and 'feedback lost' in s.message, 3.0)

@@ -15,6 +15,7 @@ import time
 
 from agonist_ros.experiments import analyze, trial_report
 import pytest
+from waiting import stop_process
 
 pytestmark = pytest.mark.graph
 DEG = math.pi / 180.0
@@ -188,12 +189,7 @@ def recorded_bag(colcon_install, installed_env, tmp_path_factory):
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        graph.send_signal(subprocess.signal.SIGINT)
-        try:
-            graph.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            graph.kill()
-            graph.communicate()
+        stop_process(graph)
     return path
 
 

@@ -19,6 +19,7 @@ import time
 from agonist_ros.core.params import load_parameters
 import domains
 import pytest
+from waiting import stop_process
 import yaml
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
@@ -65,12 +66,7 @@ class Pair:
             self.cal.kill()
             self.cal.communicate()
         if self.graph.poll() is None:
-            self.graph.send_signal(subprocess.signal.SIGINT)
-            try:
-                self.graph.communicate(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.graph.kill()
-                self.graph.communicate()
+            stop_process(self.graph)
 
 
 def _true_angle_after_step(domain, target):

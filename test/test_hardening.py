@@ -29,7 +29,7 @@ from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomic
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
-from waiting import wait_until
+from waiting import stop_process, wait_until
 
 pytestmark = pytest.mark.graph
 
@@ -74,17 +74,6 @@ def _start(colcon_install, env, name, params_file, extra=()):
                             text=True)
 
 
-def _finish(proc, timeout=10.0):
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out
-
-
 def _call(graph, srv_type, name, request, timeout=5.0):
     cli = graph.helper.create_client(srv_type, name)
     try:
@@ -116,7 +105,7 @@ def test_an_invalid_lifecycle_request_is_refused_and_the_node_keeps_running(
         assert _change(client, node, Transition.TRANSITION_ACTIVATE) is False
         assert _change(client, node, 99) is False
         assert _change(client, node, label='explode') is False
-        assert proc.poll() is None, _finish(proc)
+        assert proc.poll() is None, stop_process(proc)
         assert _state(client, node) == State.PRIMARY_STATE_ACTIVE
         # still serving valid requests
         assert _change(client, node, Transition.TRANSITION_DEACTIVATE) is True
@@ -124,7 +113,7 @@ def test_an_invalid_lifecycle_request_is_refused_and_the_node_keeps_running(
         assert _change(client, node, Transition.TRANSITION_DEACTIVATE) is False
         assert _change(client, node, Transition.TRANSITION_ACTIVATE) is True
     finally:
-        out = _finish(proc)
+        out = stop_process(proc)
     assert proc.returncode == 0, out
     assert re.search(r'refused lifecycle transition id 3: not valid from state .active.; '
                      r'valid: .*deactivate \(4\)', out), out
@@ -173,7 +162,7 @@ def test_parameter_sets_name_the_undeclared_parameter_and_batches_are_all_or_not
         assert [r.successful for r in ok] == [True, True]
         assert _get(client, node, 'gains.hinge.i').double_value == 1.5
     finally:
-        out = _finish(proc)
+        out = stop_process(proc)
     assert 'Traceback' not in out, out
 
 
@@ -311,7 +300,7 @@ def test_the_bridge_starts_quietly_without_a_glove(colcon_install, env, client):
         assert proc.poll() is None
     finally:
         client.helper.destroy_subscription(sub)
-        out = _finish(proc)
+        out = stop_process(proc)
     assert proc.returncode == 0, out
     assert '[ERROR]' not in out and 'Traceback' not in out, out
 

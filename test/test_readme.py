@@ -20,6 +20,7 @@ import time
 from conftest import REPO
 import launch_emulation
 import pytest
+from waiting import stop_process
 import yaml
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
@@ -155,9 +156,4 @@ def test_the_tune_examples_do_what_their_comments_say(colcon_install, installed_
             else:
                 assert printed == 'Set parameter successful', (name, value, printed)
     finally:
-        graph.send_signal(subprocess.signal.SIGINT)
-        try:
-            graph.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            graph.kill()
-            graph.wait()
+        stop_process(graph)

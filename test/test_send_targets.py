@@ -15,6 +15,7 @@ import time
 
 from agonist_ros.core import targets
 import pytest
+from waiting import stop_process
 
 DEG = math.pi / 180.0
 FIELDS = 'target,measured,error,u,ar,ac,saturated,target_clamped,active'
@@ -138,12 +139,7 @@ def sim_graph(colcon_install, installed_env):
     finally:
         if watcher is not None:
             watcher.close()
-        proc.send_signal(subprocess.signal.SIGINT)
-        try:
-            proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
+        stop_process(proc)
 
 
 @pytest.mark.graph

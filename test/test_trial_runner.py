@@ -11,6 +11,7 @@ import subprocess
 from agonist_ros.experiments import trial_report
 from agonist_ros.experiments.bags import read_bag
 import pytest
+from waiting import stop_process
 
 pytestmark = [pytest.mark.graph, pytest.mark.slow]
 
@@ -37,12 +38,7 @@ def test_finger_posture_live_on_a_running_graph(colcon_install, installed_env, t
         out, trial = _run(colcon_install, installed_env, tmp_path, '--protocol',
                           'finger_posture', '--rest', '1', '--hold', '4')
     finally:
-        graph.send_signal(subprocess.signal.SIGINT)
-        try:
-            graph.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            graph.kill()
-            graph.wait()
+        stop_process(graph)
     runs = trial_report.runs_from_bag(trial / 'bag')
     assert [(r.mode, r.note, r.joint) for r in runs[::3]] == [
         ('feedforward', 'MP delay 0.5 s', 'dip'), ('feedforward', 'no MP delay', 'dip'),
@@ -102,8 +98,7 @@ def test_a_graph_without_angles_is_named_not_waited_for_forever(
                                '--timeout', '4'], env=installed_env, capture_output=True,
                               text=True, timeout=120)
     finally:
-        controller.send_signal(subprocess.signal.SIGINT)
-        controller.wait(timeout=20)
+        stop_process(controller)
     assert proc.returncode != 0
     assert 'no angles of hinge on /joint_states within 4 s (is sensor_bridge running' in \
         proc.stderr, proc.stdout + proc.stderr

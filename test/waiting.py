@@ -32,3 +32,19 @@ def end_processes(pairs, timeout=10.0):
             proc.kill()
             proc.wait()
         log.close()
+
+
+def stop_process(proc, timeout=20.0) -> str:
+    """
+    SIGINT ``proc`` if it still runs (Ctrl-C), wait ``timeout`` s, then SIGKILL; return its output.
+
+    The output is what its stdout pipe held ('' without one).
+    """
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out or ''

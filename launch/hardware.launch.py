@@ -69,13 +69,17 @@ def _nodes(context):
     wiring = launch_support.write_launch_parameters(given_values(context))
     files = launch_support.parameter_files(params, overlays, wiring)
     log_level = ['--log-level', LaunchConfiguration('log_level').perform(context)]
+    env = launch_support.dds_environment(LaunchConfiguration('dds_transport').perform(context))
     return [
         Node(package='agonist_ros', executable='valve_driver', name='valve_driver',
-             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level),
+             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level,
+             additional_env=env),
         Node(package='agonist_ros', executable='sensor_bridge', name='sensor_bridge',
-             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level),
+             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level,
+             additional_env=env),
         Node(package='agonist_ros', executable='ar_ac_controller', name='ar_ac_controller',
-             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level),
+             output='screen', emulate_tty=True, parameters=files, ros_arguments=log_level,
+             additional_env=env),
         RegisterEventHandler(OnShutdown(
             on_shutdown=lambda event, ctx: launch_support.remove_launch_files(wiring))),
     ]
@@ -96,5 +100,8 @@ def generate_launch_description():
         DeclareLaunchArgument('log_level', default_value='info',
                               description='log level of every node: debug | info | warn | '
                                           'error'),
+        DeclareLaunchArgument('dds_transport', default_value='udpv4',
+                              choices=list(launch_support.DDS_TRANSPORTS),
+                              description=launch_support.DDS_TRANSPORT_HELP),
         OpaqueFunction(function=_nodes),
     ])

@@ -66,16 +66,17 @@ def _nodes(context):
         'sensor_bridge': {**glove, **tracker_bridge},
     })
     files = launch_support.parameter_files(params, overlays, wiring)
+    env = launch_support.dds_environment(LaunchConfiguration('dds_transport').perform(context))
     return [
         Node(package='agonist_ros', executable='plant_sim', name='plant_sim',
-             output='screen', emulate_tty=True, parameters=files),
+             output='screen', emulate_tty=True, parameters=files, additional_env=env),
         Node(package='agonist_ros', executable='valve_driver', name='valve_driver',
-             output='screen', emulate_tty=True, parameters=files),
+             output='screen', emulate_tty=True, parameters=files, additional_env=env),
         Node(package='agonist_ros', executable='sensor_bridge', name='sensor_bridge',
              output='screen', emulate_tty=True, parameters=files,
-             additional_env=tracker_env),
+             additional_env={**env, **tracker_env}),
         Node(package='agonist_ros', executable='ar_ac_controller', name='ar_ac_controller',
-             output='screen', emulate_tty=True, parameters=files),
+             output='screen', emulate_tty=True, parameters=files, additional_env=env),
         RegisterEventHandler(OnShutdown(
             on_shutdown=lambda event, ctx: launch_support.remove_launch_files(wiring))),
     ]
@@ -98,5 +99,8 @@ def generate_launch_description():
         DeclareLaunchArgument('glove_port', default_value='0',
                               description='UDP port of the simulated glove stream (0: a '
                                           'free port, per launch)'),
+        DeclareLaunchArgument('dds_transport', default_value='udpv4',
+                              choices=list(launch_support.DDS_TRANSPORTS),
+                              description=launch_support.DDS_TRANSPORT_HELP),
         OpaqueFunction(function=_nodes),
     ])

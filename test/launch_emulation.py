@@ -26,10 +26,17 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 class DeclareLaunchArgument:
-    """A declared argument (name, default, description)."""
+    """A declared argument (name, default, description, the values it accepts)."""
 
-    def __init__(self, name, default_value=None, description='', **kwargs):
+    def __init__(self, name, default_value=None, description='', choices=None, **kwargs):
         self.name, self.default_value, self.description = name, default_value, description
+        self.choices = None if choices is None else list(choices)
+
+    def check(self, value: str) -> None:
+        """Refuse a value outside ``choices``, as launch's DeclareLaunchArgument.execute does."""
+        if self.choices is not None and value not in self.choices:
+            raise RuntimeError(f"Argument '{self.name}' provided value '{value}' is not valid. "
+                               f'Valid options are: {self.choices}')
 
 
 class OpaqueFunction:
@@ -164,6 +171,9 @@ def run(name: str, share_dir=None, **arguments) -> Launched:
     if unknown:
         raise KeyError(f'{name} declares no argument {sorted(unknown)}')
     args.update({k: str(v) for k, v in arguments.items()})
+    for entity in entities:
+        if isinstance(entity, DeclareLaunchArgument):
+            entity.check(args[entity.name])
     context = Context(args)
     nodes, shutdown = [], []
     pending = list(entities)

@@ -11,6 +11,7 @@ removed at shutdown. The precedence rules of rcl they rely on are checked with r
 
 import ast
 import pathlib
+import re
 
 from agonist_ros.core.params import CONFIG_NAMES
 from agonist_ros.nodes import launch_support
@@ -145,7 +146,22 @@ def test_hardware_launch_has_the_arguments_a_lab_changes():
     declared = _declared_arguments(_tree('hardware.launch.py'))
     assert {'config', 'overlay', 'can_interface', 'can_channel', 'can_bitrate',
             'layout_protocol', 'glove_host', 'glove_port', 'tracker_library',
-            'log_level'} <= set(declared)
+            'log_level', 'dds_transport'} <= set(declared)
+
+
+@pytest.mark.parametrize('name', sorted(LAUNCH_FILES))
+def test_every_node_runs_on_udp_only_unless_the_environment_is_asked_for(name, launched):
+    """dds_transport: udpv4 (default) for every node; environment adds nothing; else refused."""
+    for run, env in ((launched(name), {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}),
+                     (launched(name, dds_transport='environment'), {})):
+        for node in run.nodes.values():
+            assert {k: v for k, v in node.env().items() if k.startswith('FASTDDS')} == env, \
+                (node.name, node.env())
+    with pytest.raises(RuntimeError, match="'dds_transport' provided value 'shm' is not valid"):
+        launched(name, dds_transport='shm')
+    with pytest.raises(RuntimeError, match=re.escape('dds_transport:=shm: must be one of '
+                                                     'udpv4 | environment')):
+        launch_support.dds_environment('shm')
 
 
 def _wiring(launched):

@@ -21,9 +21,24 @@ pytestmark = pytest.mark.graph
 DEG = math.pi / 180.0
 
 
-@pytest.mark.parametrize('config', ['one_dof', 'one_dof_tracker'])
+def shared_memory_maps(pid: int) -> list:
+    """Return the Fast DDS shared-memory segments process ``pid`` has mapped."""
+    with open(f'/proc/{pid}/maps', encoding='utf-8') as f:
+        return sorted({line.split()[-1] for line in f if '/dev/shm/fastrtps' in line})
+
+
+@pytest.mark.parametrize('config, discovery', [('one_dof', 'LOCALHOST'),
+                                               ('one_dof_tracker', 'LOCALHOST'),
+                                               ('one_dof', 'SUBNET')])
 def test_sim_launch_holds_minus_30_deg_with_the_configured_sensor(
-        config, colcon_install, installed_env, tmp_path, monkeypatch, request):
+        config, discovery, colcon_install, installed_env, tmp_path, monkeypatch, request):
+    """
+    The launched graph holds -30 deg, on the sensor the config names.
+
+    With the subnet discovery range (the lab PC's default) the launch's default
+    ``dds_transport:=udpv4`` is in effect: no node maps a Fast DDS shared-memory segment.
+    (With ``LOCALHOST``, rmw_fastrtps adds shared memory itself.)
+    """
     if config == 'one_dof_tracker':
         request.getfixturevalue('atc3dg_standin')     # skips, with the reason, without cc
         # the launch builds the stand-in into $XDG_CACHE_HOME/agonist_ros: this test's own
@@ -33,7 +48,8 @@ def test_sim_launch_holds_minus_30_deg_with_the_configured_sensor(
                                config=config, can_group=group)
     wiring = pathlib.Path(run.nodes['valve_driver'].kwargs['parameters'][-1])
     domain = graph_domain()
-    env = dict(installed_env, ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp_path / 'ros_home'))
+    env = dict(installed_env, ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp_path / 'ros_home'),
+               ROS_AUTOMATIC_DISCOVERY_RANGE=discovery)
     obs = Observer(domain)
     procs = launch_emulation.Processes(run, colcon_install, env, tmp_path)
     try:
@@ -62,6 +78,9 @@ def test_sim_launch_holds_minus_30_deg_with_the_configured_sensor(
         text = procs.text()
         assert 'has no effect' not in text and 'Traceback' not in text, text
         assert procs.running(), procs.text(tail=3000)
+        if discovery == 'SUBNET':
+            maps = {name: shared_memory_maps(proc.pid) for name, (proc, _) in procs.procs.items()}
+            assert not any(maps.values()), f'shared memory mapped with udpv4: {maps}'
     finally:
         procs.stop()
         obs.close()

@@ -114,6 +114,34 @@ def tracker_wiring(config: str) -> Tuple[Dict[str, object], Dict[str, object], D
             {ENV_ADDRESS: f'127.0.0.1:{port}'})
 
 
+#: ``dds_transport:=`` values -> the environment every node of a launch gets
+DDS_TRANSPORTS = {'udpv4': {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}, 'environment': {}}
+#: what --show-args prints for ``dds_transport``
+DDS_TRANSPORT_HELP = (
+    "Fast DDS transports of the nodes: udpv4 (UDP only, no shared memory: a peer killed "
+    "with kill -9 cannot hold a node's publish for up to 1 s, docs/safety.md) | environment "
+    "(FASTDDS_BUILTIN_TRANSPORTS / the DDS profile of the shell, else Fast DDS's default). "
+    "With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST rmw_fastrtps adds shared memory anyway")
+
+
+def dds_environment(value: str) -> Dict[str, str]:
+    """
+    Return the environment of ``dds_transport:=`` for every node of the launch.
+
+    ``udpv4`` sets ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: Fast DDS leaves its shared-memory
+    transport out, whose port health check can hold ``rcl_publish`` (and with it, through the
+    GIL, the whole node) for up to its ``healthy_check_timeout_ms`` of 1 s after a peer dies
+    with ``kill -9`` (measured by ``bench/dds_pause.py``). It takes effect with the subnet
+    (default) or system-default discovery range; with ``LOCALHOST`` rmw_fastrtps configures
+    shared memory itself. ``environment`` adds nothing.
+    """
+    try:
+        return dict(DDS_TRANSPORTS[value])
+    except KeyError:
+        raise RuntimeError(f'dds_transport:={value}: must be one of '
+                           f'{" | ".join(DDS_TRANSPORTS)}') from None
+
+
 def launch_command(executable: str, name: str, ros_arguments: Sequence[str],
                    parameters: Sequence[str]) -> List[str]:
     """

@@ -42,6 +42,7 @@ import json
 import math
 import os
 import re
+import signal
 import socket
 import struct
 import threading
@@ -804,14 +805,40 @@ def _fallback_report(rig, t0, t_ff) -> str:
             + _driver_pause(rig, t0, t_ff))
 
 
+def _devices_vent(rig, t_fault, until_empty=True):
+    """Check the devices' own vent after the driver went silent at ``t_fault``; return when."""
+    if rig.layout == 'raw':
+        return _raw_boards_vent(rig, t_fault, until_empty)
+    return _canopen_modules_vent(rig, t_fault)
+
+
 def test_kill_9_of_the_controller_vents_within_command_timeout_and_recovers(rig):
+    """
+    The driver's watchdog vents within command_timeout + 50 ms of the controller's death.
+
+    If the driver's own process stopped instead (it sent no frame from before the vent was
+    due until its late vent: the middleware can hold it, docs/safety.md), the devices' own
+    fail-safe must have vented them within its bound (raw: device_timeout after the last
+    frame, canopen: consumer_timeout after the last PC heartbeat), and the test says so. A
+    driver that kept sending setpoints past the bound fails either way.
+    """
     t_kill = rig.procs.kill('ar_ac_controller')
     assert wait_for(lambda: first(rig.listener.since(t_kill), is_vent), 2.0), rig.procs.logs()
     t_vent, _ = first(rig.listener.since(t_kill), is_vent)
     rig.measure('vent_after_kill_controller_s', t_vent - t_kill)
-    assert t_vent - t_kill <= COMMAND_TIMEOUT + SLACK, (
-        f'vent after {t_vent - t_kill:.3f} s; ' + _driver_pause(rig, t_kill - 0.05, t_vent)
-        + '\n' + rig.procs.logs())
+    if t_vent - t_kill > COMMAND_TIMEOUT + SLACK:
+        due = t_kill + COMMAND_TIMEOUT + SLACK
+        before = [t for t, _ in rig.listener.since(t_kill - 0.05) if t < t_vent]
+        silent = not before or max(before) < due - (COMMAND_TIMEOUT + SLACK) / 2
+        assert silent, (
+            f'vent after {t_vent - t_kill:.3f} s, and the driver sent setpoints until '
+            f'{max(before) - t_kill:.3f} s after the kill; ' + _driver_pause(
+                rig, t_kill - 0.05, t_vent) + '\n' + rig.procs.logs())
+        t_devices = _devices_vent(rig, t_kill, until_empty=False)
+        rig.measure('devices_vent_in_a_driver_stop_s', t_devices - t_kill)
+        pause = _driver_pause(rig, t_kill - 0.05, t_vent)
+        print(f"the driver's process stopped after the kill ({pause}); the devices vented by "
+              f'themselves {t_devices - t_kill:.3f} s after the kill')
     time.sleep(0.5)
     revived = [(t - t_kill, v) for t, v in rig.listener.since(t_vent) if not is_vent(v)]
     assert not revived, f'pressure after the vent: {revived[:5]}\n' + rig.procs.logs()
@@ -821,6 +848,42 @@ def test_kill_9_of_the_controller_vents_within_command_timeout_and_recovers(rig)
                     20.0), 'commands of the restarted controller do not reach the valves'
     assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_restart), 20.0)
     rig.measure('recovery_after_controller_restart_s', time.monotonic() - t_restart)
+
+
+#: How long the driver's process is stopped (s): the longest middleware hold measured
+#: (bench/dds_pause.py), longer than either device-side bound.
+DRIVER_STOP = 1.0
+
+
+def test_a_stopped_driver_process_is_answered_by_the_devices_and_recovers(rig):
+    """
+    A stop of the driver's whole process (SIGSTOP for 1 s): the devices vent by themselves.
+
+    From the bus's side a stopped driver is a dead one: no setpoint, no PC heartbeat. The
+    devices vent within their bound (raw: device_timeout + 50 ms after the last frame;
+    canopen: consumer_timeout + 50 ms after the last PC heartbeat, EMCY 0x8130, then
+    pre-operational). When the driver runs again (SIGCONT) it brings them back by itself:
+    the valves are driven again and the joint returns to -30 deg, with no restart.
+    """
+    def loaded():   # a stall of the controller has the watchdog vent: stop after it
+        recent = since(rig.listener.commands, time.monotonic() - 0.2)
+        return len(recent) >= 10 and not any(is_vent(v) for _, v in recent)
+    assert wait_for(loaded, 10.0), 'the valves are not driven before the stop'
+    pid = rig.procs.pid('valve_driver')
+    os.kill(pid, signal.SIGSTOP)
+    t_stop = time.monotonic()
+    try:
+        t_vent = _devices_vent(rig, t_stop, until_empty=False)
+        time.sleep(max(0.0, t_stop + DRIVER_STOP - time.monotonic()))
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    t_cont = time.monotonic()
+    rig.measure('devices_vent_after_driver_stop_s', t_vent - t_stop)
+    assert wait_for(lambda: any(not is_vent(v) for _, v in rig.listener.since(t_cont)), 20.0), (
+        'the driver does not drive the valves again after its stop\n' + rig.procs.logs())
+    assert wait_for(lambda: rig.in_feedback() and rig.settled(after=t_cont), 30.0), \
+        'the joint does not return to its target after the stop\n' + rig.procs.logs()
+    rig.measure('recovery_after_driver_stop_s', time.monotonic() - t_cont)
 
 
 def test_kill_9_of_the_sensor_bridge_falls_back_to_feedforward_and_recovers(rig):
@@ -934,14 +997,14 @@ def test_kill_9_of_plant_sim_reports_the_feedback_loss(rig):
                                 for _, v in since(rig.obs.pressure_states, t_restart)), 20.0)
 
 
-def _raw_boards_vent(rig, t_kill):
+def _raw_boards_vent(rig, t_kill, until_empty=True):
     """
     Check the raw boards' own vent: their setpoints go to 0 within device_timeout + 50 ms.
 
     Of the last command frame on the wire (plant_sim's own log stamp of that moment against
     the frame's kernel stamp), and the wire shows it: their feedback (the measured muscle
-    pressure) then falls below the last setpoint with the valve's lag, and the muscles
-    empty. Returns when they vented (plant_sim's stamp).
+    pressure) then falls below the last setpoint with the valve's lag, and (``until_empty``)
+    the muscles empty. Returns when they vented (plant_sim's stamp).
     """
     # once the listener has read a feedback frame sent after the kill, it has read every
     # command frame before it (one socket's datagrams come in order)
@@ -949,7 +1012,9 @@ def _raw_boards_vent(rig, t_kill):
     t_last, setpoint = rig.listener.commands[-1]
     assert t_last < t_kill + 0.05
     loaded = [k for k, p in enumerate(setpoint) if p > 0.02]
-    assert loaded, f'no muscle was loaded at the kill: {setpoint}'
+    assert loaded, (f'no muscle was loaded at the kill: {setpoint}; the last frames (s after '
+                    f'the kill, MPa): '
+                    + ', '.join(f'{t - t_kill:+.3f} {v}' for t, v in rig.listener.commands[-8:]))
     pattern = re.compile(r'\[WARN\] \[(\d+\.\d+)\] \[plant_sim\]: regulators: no command frame '
                          r'for device_timeout')
 
@@ -983,8 +1048,10 @@ def _raw_boards_vent(rig, t_kill):
     rig.measure('feedback_falls_after_driver_death_s', t_fall - t_last)
     assert t_fall >= t_vent - 0.01, \
         f'the pressure fell {t_vent - t_fall:.3f} s before the logged vent'
-    assert wait_for(lambda: any(max(v) < 0.01 for _, v in rig.listener.feedback_since(t_fall)),
-                    3.0), 'the muscles do not empty'
+    if until_empty:
+        assert wait_for(lambda: any(max(v) < 0.01
+                                    for _, v in rig.listener.feedback_since(t_fall)),
+                        3.0), 'the muscles do not empty'
     return t_vent
 
 

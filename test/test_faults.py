@@ -779,7 +779,7 @@ def _driver_pause(rig, t0, t1) -> str:
     gap = max((b - a for a, b in zip(ts, ts[1:])), default=math.nan)
     return (f'{len(ts)} driver frames in the {t1 - t0:.3f} s, longest pause {gap:.3f} s '
             '(the driver sends at least every 1.5 periods = 15 ms: a longer pause is its '
-            'process waiting for a core)')
+            'process stopped, waiting for a core or held in the middleware, docs/safety.md)')
 
 
 def _fallback_report(rig, t0, t_ff) -> str:
@@ -805,10 +805,14 @@ def _fallback_report(rig, t0, t_ff) -> str:
             + _driver_pause(rig, t0, t_ff))
 
 
-def _devices_vent(rig, t_fault, until_empty=True):
-    """Check the devices' own vent after the driver went silent at ``t_fault``; return when."""
+def _devices_vent(rig, t_fault, until_empty=True, last=None):
+    """
+    Check the devices' own vent after the driver went silent at ``t_fault``; return when.
+
+    ``last``: the driver's last frame before its silence, when it sent more since.
+    """
     if rig.layout == 'raw':
-        return _raw_boards_vent(rig, t_fault, until_empty)
+        return _raw_boards_vent(rig, t_fault, until_empty, last)
     return _canopen_modules_vent(rig, t_fault)
 
 
@@ -816,25 +820,28 @@ def test_kill_9_of_the_controller_vents_within_command_timeout_and_recovers(rig)
     """
     The driver's watchdog vents within command_timeout + 50 ms of the controller's death.
 
-    If the driver's own process stopped instead (it sent no frame from before the vent was
-    due until its late vent: the middleware can hold it, docs/safety.md), the devices' own
-    fail-safe must have vented them within its bound (raw: device_timeout after the last
-    frame, canopen: consumer_timeout after the last PC heartbeat), and the test says so. A
-    driver that kept sending setpoints past the bound fails either way.
+    If the driver's own process stopped instead (no setpoint on the wire after the bound until
+    its late vent: the middleware can hold it, docs/safety.md), the devices' own fail-safe
+    must have vented them within its bound of the driver's last frame (raw: device_timeout,
+    canopen: consumer_timeout after the last PC heartbeat), and the test says so. A driver
+    that kept sending setpoints past the bound fails either way.
     """
     t_kill = rig.procs.kill('ar_ac_controller')
     assert wait_for(lambda: first(rig.listener.since(t_kill), is_vent), 2.0), rig.procs.logs()
     t_vent, _ = first(rig.listener.since(t_kill), is_vent)
     rig.measure('vent_after_kill_controller_s', t_vent - t_kill)
     if t_vent - t_kill > COMMAND_TIMEOUT + SLACK:
-        due = t_kill + COMMAND_TIMEOUT + SLACK
-        before = [t for t, _ in rig.listener.since(t_kill - 0.05) if t < t_vent]
-        silent = not before or max(before) < due - (COMMAND_TIMEOUT + SLACK) / 2
-        assert silent, (
-            f'vent after {t_vent - t_kill:.3f} s, and the driver sent setpoints until '
-            f'{max(before) - t_kill:.3f} s after the kill; ' + _driver_pause(
-                rig, t_kill - 0.05, t_vent) + '\n' + rig.procs.logs())
-        t_devices = _devices_vent(rig, t_kill, until_empty=False)
+        late = [(t, v) for t, v in rig.listener.since(t_kill + COMMAND_TIMEOUT + SLACK)
+                if t < t_vent]
+        assert not late, (
+            f'vent after {t_vent - t_kill:.3f} s, and the driver sent setpoints '
+            f'{late[0][0] - t_kill:.3f}-{late[-1][0] - t_kill:.3f} s after the kill: its '
+            'watchdog did not act; ' + _driver_pause(rig, t_kill - 0.05, t_vent) + '\n'
+            + rig.procs.logs())
+        before = [(t, v) for t, v in rig.listener.since(t_kill - 0.2) if t < t_vent]
+        assert before, 'no frame of the driver before the kill'
+        t_silent = before[-1][0]     # the driver's process stopped after its last frame
+        t_devices = _devices_vent(rig, t_silent, until_empty=False, last=before[-1])
         rig.measure('devices_vent_in_a_driver_stop_s', t_devices - t_kill)
         pause = _driver_pause(rig, t_kill - 0.05, t_vent)
         print(f"the driver's process stopped after the kill ({pause}); the devices vented by "
@@ -997,19 +1004,23 @@ def test_kill_9_of_plant_sim_reports_the_feedback_loss(rig):
                                 for _, v in since(rig.obs.pressure_states, t_restart)), 20.0)
 
 
-def _raw_boards_vent(rig, t_kill, until_empty=True):
+def _raw_boards_vent(rig, t_kill, until_empty=True, last=None):
     """
     Check the raw boards' own vent: their setpoints go to 0 within device_timeout + 50 ms.
 
-    Of the last command frame on the wire (plant_sim's own log stamp of that moment against
-    the frame's kernel stamp), and the wire shows it: their feedback (the measured muscle
-    pressure) then falls below the last setpoint with the valve's lag, and (``until_empty``)
-    the muscles empty. Returns when they vented (plant_sim's stamp).
+    Of the last command frame on the wire (``last``, a (time, setpoint) of the listener, when
+    the driver sent more after its silence; else the latest frame), by plant_sim's own log
+    stamp of that moment against the frame's kernel stamp, and the wire shows it: their
+    feedback (the measured muscle pressure) then falls below the last setpoint with the
+    valve's lag, and (``until_empty``) the muscles empty. Returns when they vented (plant_sim's
+    stamp).
     """
-    # once the listener has read a feedback frame sent after the kill, it has read every
-    # command frame before it (one socket's datagrams come in order)
-    assert wait_for(lambda: rig.listener.feedback_since(t_kill + 0.01), 3.0)
-    t_last, setpoint = rig.listener.commands[-1]
+    if last is None:
+        # once the listener has read a feedback frame sent after the kill, it has read every
+        # command frame before it (one socket's datagrams come in order)
+        assert wait_for(lambda: rig.listener.feedback_since(t_kill + 0.01), 3.0)
+        last = rig.listener.commands[-1]
+    t_last, setpoint = last
     assert t_last < t_kill + 0.05
     loaded = [k for k, p in enumerate(setpoint) if p > 0.02]
     assert loaded, (f'no muscle was loaded at the kill: {setpoint}; the last frames (s after '
@@ -1083,7 +1094,7 @@ def _canopen_modules_vent(rig, t_kill):
         f'the module vented {t_vent - t_kill:.3f} s after the kill (the PC heartbeat last '
         f'{t_kill - last_beat:.3f} s before it)\n' + rig.procs.logs())
     assert wait_for(lambda: listener.heartbeats_of(CO_NODE, t_vent + 0.001), 1.0)
-    state = listener.heartbeats_of(CO_NODE, t_vent + 0.001)[-1][1]
+    state = listener.heartbeats_of(CO_NODE, t_vent + 0.001)[0][1]
     assert state == NMT_PRE_OPERATIONAL, f'module heartbeat state 0x{state:02X} after the vent'
     return t_vent
 

@@ -118,10 +118,11 @@ def tracker_wiring(config: str) -> Tuple[Dict[str, object], Dict[str, object], D
 DDS_TRANSPORTS = {'udpv4': {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}, 'environment': {}}
 #: what --show-args prints for ``dds_transport``
 DDS_TRANSPORT_HELP = (
-    "Fast DDS transports of the nodes: udpv4 (UDP only, no shared memory: a peer killed "
-    "with kill -9 cannot hold a node's publish for up to 1 s, docs/safety.md) | environment "
-    "(FASTDDS_BUILTIN_TRANSPORTS / the DDS profile of the shell, else Fast DDS's default). "
-    "With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST rmw_fastrtps adds shared memory anyway")
+    'Fast DDS transports of the nodes: udpv4 (UDP only, no shared memory: a peer killed '
+    'with kill -9 cannot hold the publish of a node for up to 1 s, docs/safety.md) | '
+    'environment (FASTDDS_BUILTIN_TRANSPORTS / the DDS profile of the shell, else the Fast '
+    'DDS default). With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST rmw_fastrtps adds shared '
+    'memory anyway')
 
 
 def dds_environment(value: str) -> Dict[str, str]:

@@ -105,7 +105,9 @@ def test_dead_bus_reports_error_and_reconnect_recovers(rig):
     assert 'closed' in status.last_error and status.send_failures == 1
     assert valves.send([0.0] * 6) is False  # every send still tries while in ERROR
     assert valves.status().send_failures == 2
-    assert valves.maybe_reconnect(now=10.0) is True
+    # the reopen runs in the bus's worker thread: True once, on the first call after it
+    assert wait_until(lambda: valves.maybe_reconnect(now=10.0))
+    assert valves.maybe_reconnect(now=10.0) is False
     status = valves.status()
     assert status.health is BusHealth.OK and status.last_error == ''
     assert status.reconnects == 1
@@ -127,7 +129,7 @@ def test_a_receive_thread_failure_is_counted_and_leaves_the_send_path_alone(rig)
     assert math.isfinite(status.last_receive_error_time)
     assert valves.send([0.1] * 6) is False   # the send finds the dead bus itself
     assert valves.health is BusHealth.ERROR
-    assert valves.maybe_reconnect(now=0.0) is True
+    assert wait_until(lambda: valves.maybe_reconnect(now=0.0))
     assert valves.health is BusHealth.OK
     assert valves.send([0.05] * 6) is True
 
@@ -153,10 +155,12 @@ def test_reconnect_backoff_doubles_up_to_the_cap():
         assert valves.health is BusHealth.ERROR
         tried = []
         for now in np.arange(0.0, 8.01, 0.1):
-            before = len(attempts)
+            before = valves.status().reconnect_attempts
             assert valves.maybe_reconnect(float(now)) is False
-            if len(attempts) > before:
+            if valves.status().reconnect_attempts > before:
                 tried.append(round(float(now), 1))
+                # the attempt runs in the bus's worker thread: let it end before the next
+                assert wait_until(lambda: not valves.status().reconnecting)
         # immediately, then after 0.5, 1, 2, 2, 2 s (capped)
         assert tried == [0.0, 0.5, 1.5, 3.5, 5.5, 7.5]
         status = valves.status()
@@ -164,7 +168,8 @@ def test_reconnect_backoff_doubles_up_to_the_cap():
         assert 'no such device' in status.last_error
         fail['on'] = False
         assert valves.maybe_reconnect(7.6) is False  # still waiting for 9.5
-        assert valves.maybe_reconnect(9.5) is True
+        assert valves.maybe_reconnect(9.5) is False  # starts it
+        assert wait_until(lambda: valves.maybe_reconnect(9.5))
         assert valves.health is BusHealth.OK
         assert valves.maybe_reconnect(9.6) is False  # nothing to do when OK
     finally:

@@ -367,6 +367,12 @@ def test_diagnostics_say_inactive_and_down():
                                                        last_error='TX queue full',
                                                        next_retry=1.5), None)
     assert level == ERROR and 'CAN bus error: TX queue full; next retry in 0.50 s' in message
+    level, message, pairs = d.core.diagnostics(1.0, status(health=BusHealth.ERROR,
+                                                           last_error='TX queue full',
+                                                           next_retry=1.5, reconnecting=True),
+                                               None)
+    assert level == ERROR and message.startswith('CAN bus error: TX queue full; reconnecting')
+    assert dict(pairs)['reconnecting'] is True
 
 
 # -- configuration -----------------------------------------------------------------------

@@ -8,8 +8,8 @@ The output to the pressure regulators: the interface the valve driver uses, and 
 * :class:`CanBusOutput` is a ValveOutput on one python-can bus, the part the CAN layouts
   share: the bus opened with a receive filter and a :class:`can.Notifier` thread, receive
   errors counted, health (OK / ERROR + reason), a reopen with exponential backoff that the
-  caller drives by passing its clock's time (``maybe_reconnect(now)``), the status counters
-  and the latest feedback.
+  caller drives by passing its clock's time (``maybe_reconnect(now)``) and that runs in a
+  worker thread of the output, the status counters and the latest feedback.
 * :class:`ValveBus` is the raw layout (:mod:`agonist_ros.devices.can_codec`) on it:
   ``send()`` from the caller's thread, feedback decoded in the Notifier thread. The CANopen
   layout (:mod:`agonist_ros.devices.canopen_valves`) is the other.
@@ -32,6 +32,7 @@ Nothing here imports rclpy.
 
 import abc
 import collections
+import contextlib
 from dataclasses import dataclass, field
 import enum
 import math
@@ -83,6 +84,10 @@ class DeviceConfigError(ValveBusError):
     """
 
 
+class ReconnectAborted(ValveBusError):
+    """A reconnect attempt stopped between two of its steps (close, open, (de)activate)."""
+
+
 class BusHealth(enum.Enum):
     """Health of a :class:`ValveOutput`."""
 
@@ -121,6 +126,8 @@ class BusStatus:
     last_over_limit: Optional[Tuple[int, float]] = None
     reconnects: int = 0
     reconnect_attempts: int = 0
+    #: a reconnect attempt runs (in the output's worker thread); sends are refused meanwhile
+    reconnecting: bool = False
     #: sends that went out while the output was down (brought it back up)
     recoveries: int = 0
     next_retry: Optional[float] = None
@@ -147,7 +154,8 @@ class ValveOutput(abc.ABC):
     ``n_channels`` actuators, pressures in MPa. The driver calls :meth:`send` from its
     executor thread (commands, resends, the safe output) and :meth:`maybe_reconnect` once per
     period with its clock's time; :meth:`status` and :meth:`latest_feedback` may be called
-    from any thread.
+    from any thread. None of them waits for a reconnect attempt: the attempt runs in a
+    thread of the output's own, and :meth:`close` stops it.
     """
 
     #: number of actuators
@@ -167,7 +175,14 @@ class ValveOutput(abc.ABC):
 
     @abc.abstractmethod
     def close(self) -> None:
-        """Close the output (idempotent); health CLOSED."""
+        """
+        Close the output (idempotent); health CLOSED.
+
+        A reconnect attempt in flight is stopped first; the output states how long close
+        waits for it (:class:`CanBusOutput`: at most one device request's timeout and the
+        close of the attempt's receive thread). An attempt that ends later leaves no bus
+        open and the health CLOSED.
+        """
 
     @abc.abstractmethod
     def send(self, pressures: Sequence[float]) -> bool:
@@ -179,7 +194,8 @@ class ValveOutput(abc.ABC):
         :meth:`status`); a receive error never does. While down, a send either tries and,
         when it goes out, brings the output back up (the raw bus), or is refused until
         :meth:`maybe_reconnect` has restored the devices (canopen: modules that lost the
-        driver must be configured again).
+        driver must be configured again). While a reconnect attempt runs, a send returns
+        False at once, sending nothing (:attr:`BusStatus.reconnecting`).
         """
 
     @property
@@ -197,7 +213,13 @@ class ValveOutput(abc.ABC):
 
     @abc.abstractmethod
     def maybe_reconnect(self, now: float) -> bool:
-        """While down, reopen when the backoff has elapsed at ``now``; True on success."""
+        """
+        While down, start a reopen when the backoff has elapsed at ``now``; never waits for it.
+
+        Called once per period: it starts the attempt in a worker thread of the output when
+        one is due and none runs, and returns at once. It returns True once, on the first
+        call after an attempt brought the output back up (the caller logs it), else False.
+        """
 
     @property
     @abc.abstractmethod
@@ -236,6 +258,21 @@ class _ReceiveListener(can.Listener):
             self._wake.wait(self._owner.notifier_timeout)
 
 
+class _Attempt:
+    """One reconnect attempt of a :class:`CanBusOutput`: its thread and how it is stopped."""
+
+    def __init__(self, cause: str) -> None:
+        #: the fault that brought the output down (named in the attempt's error)
+        self.cause = cause
+        self.thread: Optional[threading.Thread] = None
+        #: set to stop the attempt at its next step (:meth:`CanBusOutput._check_abort`)
+        self.abort = threading.Event()
+        #: close() stopped it: it must leave the output closed
+        self.closing = False
+        #: it is bringing the output up (past its last check): a stop waits for it
+        self.committed = False
+
+
 class CanBusOutput(ValveOutput):
     """
     A :class:`ValveOutput` on one python-can bus: the part every CAN layout shares.
@@ -252,11 +289,22 @@ class CanBusOutput(ValveOutput):
     ``bus_kwargs``); the frames it sends through :meth:`_send_frame` are then recorded, so a
     frame on one of its own IDs is told from another sender's (:meth:`_on_own_id_frame`).
 
+    Reconnects, on every layout alike: :meth:`maybe_reconnect` starts each attempt (close the
+    bus, open it again, configure the devices) in a worker thread of the output and returns
+    at once; the attempt holds ``_io_lock``, and a send takes it only through :meth:`_io`,
+    which refuses at once while an attempt runs. :meth:`close` and :meth:`open` (a layout's
+    activate and deactivate too) stop an attempt in flight through :meth:`_stop_reconnect`:
+    the attempt checks between two device requests (:meth:`_check_abort`), so they wait at
+    most one request's timeout (the raw layout asks its devices nothing: only the bus's close
+    and open) plus the close of the attempt's receive thread (``notifier_timeout``); an
+    attempt that runs on past :meth:`_abort_bound` ends without bringing the output up.
+
     A layout supplies the IDs it receives (:meth:`_receive_ids`), how its receive thread
     starts on the open bus (:meth:`_start_receiving`), what it configures on the devices
-    before the output is up (:meth:`_configure_devices`) and after (:meth:`_started`), the
-    frames it decodes (:meth:`_on_frame`) and :meth:`send`. Its send path updates the counters
-    under ``_lock`` itself.
+    before the output is up (:meth:`_configure_devices`, calling :meth:`_check_abort`
+    between device requests) and after (:meth:`_started`), the frames it decodes
+    (:meth:`_on_frame`) and :meth:`send`. Its send path updates the counters under ``_lock``
+    itself.
     """
 
     #: the lock of state and counters (a layout that waits on it uses a Condition)
@@ -315,6 +363,10 @@ class CanBusOutput(ValveOutput):
         self._recoveries = 0
         self._next_retry: Optional[float] = None
         self._interval = self.backoff_initial
+        self._attempt: Optional[_Attempt] = None   # the reconnect attempt in flight
+        self._reopened = False          # an attempt brought the output up: not yet reported
+        #: (the last error a failed attempt wrote, the fault it names after "after:")
+        self._failed = ('', '')
         self._fb_pressures = np.full(n_channels, np.nan)
         self._fb_stamps = np.full(n_channels, np.nan)
         self._receive_filter = ''
@@ -340,7 +392,18 @@ class CanBusOutput(ValveOutput):
         return can.Notifier(bus, [listener], timeout=self.notifier_timeout)
 
     def _configure_devices(self, reconnect: bool) -> None:
-        """Configure the devices on the open bus (``reconnect``: from maybe_reconnect)."""
+        """
+        Configure the devices on the open bus (``reconnect``: from maybe_reconnect).
+
+        Call :meth:`_check_abort` before each request that may wait for a device.
+        """
+
+    def _closing(self) -> None:
+        """Act on the devices before the bus closes (``close``, the I/O lock held)."""
+
+    def _abort_bound(self) -> float:
+        """Return how long, at most, a stopped attempt takes to end (s)."""
+        return self.notifier_timeout * 5 + 1.0   # the stop of its receive thread
 
     def _started(self) -> None:
         """Act once the output is up (health OK) after an open or a reconnect."""
@@ -354,17 +417,35 @@ class CanBusOutput(ValveOutput):
         Open the bus and start receiving; raise :class:`ValveBusError` on failure.
 
         On failure the health is ERROR with the reason, so :meth:`maybe_reconnect` can retry.
+        A reconnect attempt in flight is stopped first.
         """
+        self._stop_reconnect()
         with self._io_lock:
+            with self._lock:
+                self._reopened, self._failed = False, ('', '')
             self._reopen(reconnect=False)
 
     def close(self) -> None:
-        """Stop the receive thread and shut the bus down (idempotent)."""
-        with self._io_lock:
-            self._teardown()
-            with self._lock:
-                self._health = BusHealth.CLOSED
-                self._next_retry = None
+        """
+        Stop the receive thread and shut the bus down (idempotent); health CLOSED.
+
+        A reconnect attempt in flight is stopped first and waited for (see the class
+        docstring); one that runs on past :meth:`_abort_bound` closes its own bus when it
+        ends.
+        """
+        if self._stop_reconnect(closing=True):
+            with self._io_lock:
+                self._closing()
+                self._teardown()
+                self._set_closed()
+        else:
+            self._set_closed()
+
+    def _set_closed(self) -> None:
+        with self._lock:
+            self._health = BusHealth.CLOSED
+            self._next_retry = None
+            self._reopened = False
 
     def __enter__(self) -> 'CanBusOutput':
         self.open()
@@ -382,8 +463,10 @@ class CanBusOutput(ValveOutput):
         self._teardown()
         try:
             self._start(reconnect)
+            self._check_abort(commit=True)
         except ValveBusError as exc:
-            self._set_error(str(exc))
+            if not isinstance(exc, ReconnectAborted):
+                self._set_error(str(exc))
             self._teardown()
             raise
         with self._lock:
@@ -501,34 +584,119 @@ class CanBusOutput(ValveOutput):
     # -- recovery ----------------------------------------------------------------------------
     def maybe_reconnect(self, now: float) -> bool:
         """
-        If in ERROR and the backoff has elapsed at time ``now``, reopen; True on success.
+        If in ERROR and the backoff has elapsed at time ``now``, start a reopen; never waits.
 
-        The first attempt after an error is immediate (unless the layout set a later retry);
-        after each failed attempt the next one waits ``backoff_initial``, then twice that, ...
-        up to ``backoff_max``. After a success the next attempt waits ``backoff_initial``
-        again (a flapping bus cannot spin).
+        The attempt runs in a worker thread of this output (see the class docstring); this
+        call returns at once. It returns True once, on the first call after an attempt
+        brought the output back up, else False. The first attempt after an error is
+        immediate (unless the layout set a later retry); after each failed attempt the next
+        one waits ``backoff_initial``, then twice that, ... up to ``backoff_max``, counted
+        from the ``now`` the attempt started at. After a success the next attempt waits
+        ``backoff_initial`` again (a flapping bus cannot spin). A failed attempt's error reads
+        ``<why it failed> (after: <the fault that brought the output down>)``.
         """
+        with self._lock:
+            if self._reopened:
+                self._reopened = False
+                return True
+            if (self._health is not BusHealth.ERROR or self._attempt is not None
+                    or (self._next_retry is not None and now < self._next_retry)):
+                return False
+            self._reconnect_attempts += 1
+            text, cause = self._failed
+            attempt = _Attempt(cause if self._last_error == text else self._last_error)
+            attempt.thread = threading.Thread(target=self._reconnect, args=(attempt, now),
+                                              name='can_reconnect', daemon=True)
+            self._attempt = attempt
+        attempt.thread.start()
+        return False
+
+    def _reconnect(self, attempt: _Attempt, now: float) -> None:
+        """Run one reconnect attempt (its worker thread), then record how it ended."""
+        error: Optional[ValveBusError] = None
         with self._io_lock:
-            with self._lock:
-                if self._health is not BusHealth.ERROR:
-                    return False
-                if self._next_retry is not None and now < self._next_retry:
-                    return False
-                self._reconnect_attempts += 1
-                reason = self._last_error
             try:
+                if self.health is not BusHealth.ERROR:   # closed, opened or recovered first
+                    raise ReconnectAborted('the output is up or closed already')
                 self._reopen(reconnect=True)
             except ValveBusError as exc:
-                with self._lock:
-                    self._last_error = f'{exc} (after: {reason})'
-                    self._next_retry = now + self._interval
-                    self._interval = min(self._interval * 2.0, self.backoff_max)
-                return False
-            with self._lock:
+                error = exc
+        self._end_attempt(attempt, now, error)
+
+    def _end_attempt(self, attempt: _Attempt, now: float,
+                     error: Optional[ValveBusError]) -> None:
+        with self._lock:
+            self._attempt = None
+            if attempt.closing:   # close() ran meanwhile: it stays closed
+                self._health, self._next_retry = BusHealth.CLOSED, None
+            elif isinstance(error, ReconnectAborted):
+                return            # stopped by open or (de)activate: the next call retries
+            elif error is not None:
+                self._last_error = f'{error} (after: {attempt.cause})'
+                self._failed = (self._last_error, attempt.cause)
+                self._next_retry = now + self._interval
+                self._interval = min(self._interval * 2.0, self.backoff_max)
+            else:
                 self._reconnects += 1
+                self._reopened = True
                 self._next_retry = now + self.backoff_initial
                 self._interval = self.backoff_initial
-            return True
+
+    def _check_abort(self, commit: bool = False) -> None:
+        """
+        In a reconnect attempt's worker: raise :class:`ReconnectAborted` once it was stopped.
+
+        ``commit``: the attempt is about to bring the output up; from here on it is not
+        stopped any more (a stop waits for it instead). Elsewhere this does nothing.
+        """
+        with self._lock:
+            attempt = self._attempt
+            if attempt is None or attempt.thread is not threading.current_thread():
+                return
+            if attempt.abort.is_set():
+                raise ReconnectAborted('reconnect attempt stopped (close, open or a change '
+                                       'of the lifecycle state)')
+            attempt.committed = commit
+
+    def _stop_reconnect(self, closing: bool = False) -> bool:
+        """
+        Stop the reconnect attempt in flight and wait for it, at most :meth:`_abort_bound`.
+
+        True once none runs, or it has already brought the output up (it ends in a moment):
+        the caller may take ``_io_lock``. False if it runs on: it then ends without bringing
+        the output up, and with ``closing`` leaves the health CLOSED.
+        """
+        with self._lock:
+            attempt = self._attempt
+            if attempt is None:
+                return True
+            attempt.abort.set()
+            attempt.closing = attempt.closing or closing
+        if attempt.thread is not threading.current_thread():
+            attempt.thread.join(self._abort_bound())
+        with self._lock:
+            return self._attempt is not attempt or attempt.committed
+
+    @contextlib.contextmanager
+    def _io(self):
+        """
+        Hold ``_io_lock`` for a send: yield True, or False at once while an attempt runs.
+
+        It waits only for a short holder (another send, the canopen monitor's vent), never
+        for a reconnect attempt.
+        """
+        while True:
+            with self._lock:
+                busy = self._attempt is not None
+            if busy:
+                yield False
+                return
+            if self._io_lock.acquire(timeout=0.005):
+                break
+        try:
+            yield True
+        finally:
+            self._io_lock.release()
 
     # -- state -------------------------------------------------------------------------------
     @property
@@ -558,8 +726,8 @@ class CanBusOutput(ValveOutput):
                 last_foreign_sender_time=self._foreign_sender_time,
                 feedback_over_limit=self._over_limit, last_over_limit=self._last_over_limit,
                 reconnects=self._reconnects, reconnect_attempts=self._reconnect_attempts,
-                recoveries=self._recoveries, next_retry=self._next_retry,
-                receive_filter=self._receive_filter)
+                reconnecting=self._attempt is not None, recoveries=self._recoveries,
+                next_retry=self._next_retry, receive_filter=self._receive_filter)
 
     def latest_feedback(self) -> Optional[FeedbackSnapshot]:
         """Latest reported pressures, or None if no feedback was ever received."""
@@ -648,15 +816,16 @@ class ValveBus(CanBusOutput):
 
         Raises ``ValueError`` for pressures the layout cannot encode (non-finite, outside
         ``[0, full_scale_mpa]``, wrong length): the safety gate must clamp first. Returns False
-        without sending while no bus is open (CLOSED, or an open that failed). Otherwise it
+        at once, without sending, while no bus is open (CLOSED, or an open that failed) and
+        while a reconnect attempt runs. Otherwise it
         sends, also while in ERROR (then with a zero timeout): python-can's ``CanError`` /
         ``CanOperationError`` / ``OSError`` return False with health ERROR (reason in
         :meth:`status`); a frame set that goes out while in ERROR returns the health to OK.
         """
         frames = self.codec.iter_commands(pressures)   # raises here if it cannot encode
-        with self._io_lock:
+        with self._io() as free:
             bus = self._bus
-            if bus is None:
+            if not free or bus is None:
                 return False
             down = self._health is not BusHealth.OK
             timeout = 0.0 if down else self.send_timeout

@@ -41,7 +41,8 @@ import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from agonist_ros.devices.can_bus import BusHealth, CanBusOutput, DeviceConfigError
+from agonist_ros.devices.can_bus import BusHealth, CanBusOutput, DeviceConfigError, \
+    ReconnectAborted
 from agonist_ros.devices.can_codec import KIND_DLC, KIND_ERROR_FRAME, KIND_FD, KIND_ID_TYPE, \
     KIND_REMOTE
 from agonist_ros.devices.canopen_layout import (
@@ -124,8 +125,15 @@ class CanopenValveBus(CanBusOutput):
     status and the feedback are :class:`~agonist_ros.devices.can_bus.CanBusOutput`'s. Each
     open configures every module by SDO: :meth:`open` asks a module that does not answer yet
     (it boots after the PC) again until the layout's ``boot_timeout``; each reconnect asks
-    once (one SDO timeout, the executor waits on it) and runs the whole configure sequence, so
-    a module that rebooted or lost its heartbeat comes back configured. Thread-safe.
+    once (one SDO timeout, ``sdo_timeout``) and runs the whole configure sequence, so a module
+    that rebooted or lost its heartbeat comes back configured. A reconnect runs in the
+    output's worker thread (``CanBusOutput``): :meth:`maybe_reconnect` returns at once and
+    :meth:`send` returns False at once while it runs, so no setpoint reaches a module before
+    it is configured again. :meth:`activate`, :meth:`deactivate`, :meth:`open` and
+    :meth:`close` stop an attempt in flight (checked before every SDO request) and wait for it
+    at most one SDO request's timeout plus the close of its receive thread
+    (``notifier_timeout``); past :meth:`_abort_bound` they set the state and return, and the
+    attempt ends without bringing the output up. Thread-safe.
     """
 
     #: the monitor thread waits on the state lock
@@ -172,27 +180,41 @@ class CanopenValveBus(CanBusOutput):
 
     # -- lifecycle ---------------------------------------------------------------------------
     def activate(self) -> None:
-        """NMT start every module and send the first heartbeat (then :meth:`send` does)."""
-        with self._io_lock:
-            self._active = True
-            if self._network is not None and self.health is BusHealth.OK:
-                self._start_modules()
+        """
+        NMT start every module and send the first heartbeat (then :meth:`send` does).
+
+        A reconnect attempt in flight is stopped first; the next one starts the modules.
+        """
+        self._active = True
+        if self._stop_reconnect():
+            with self._io_lock:
+                if self._network is not None and self.health is BusHealth.OK:
+                    self._start_modules()
 
     def deactivate(self) -> None:
-        """Vent, then NMT pre-operational; no heartbeat from here until :meth:`activate`."""
-        with self._io_lock:
-            self._vent_now()
-            self._active = False
-            self._nmt_all('PRE-OPERATIONAL')
+        """
+        Vent, then NMT pre-operational; no heartbeat from here until :meth:`activate`.
+
+        A reconnect attempt in flight is stopped first (no module is up to vent then).
+        """
+        self._active = False
+        if self._stop_reconnect():
+            with self._io_lock:
+                self._vent_now()
+                self._nmt_all('PRE-OPERATIONAL')
 
     def close(self) -> None:
-        """Vent, NMT stop, bus shut down (idempotent)."""
-        with self._io_lock:
-            if self._network is not None:
-                self._vent_now()
-                self._nmt_all('STOPPED')
-            self._active = False
-            super().close()
+        """Vent, NMT stop, bus shut down (idempotent); see the class docstring."""
+        self._active = False
+        super().close()
+
+    def _closing(self) -> None:
+        if self._network is not None:
+            self._vent_now()
+            self._nmt_all('STOPPED')
+
+    def _abort_bound(self) -> float:
+        return self.sdo_timeout + super()._abort_bound()
 
     def _receive_ids(self) -> List[int]:
         ids = []
@@ -239,6 +261,7 @@ class CanopenValveBus(CanBusOutput):
         deadline = time.monotonic() + boot_timeout
         for state in self._modules.values():
             while True:
+                self._check_abort()
                 try:
                     state.node.sdo.upload(0x1000, 0)   # device type: every module has it
                     break
@@ -259,6 +282,7 @@ class CanopenValveBus(CanBusOutput):
         for state in self._modules.values():
             node = state.node
             for write in state.plan.writes:
+                self._check_abort()
                 self._write_verified(node, write)
             state.rpdo_maps = [
                 (_map_pdo(node.rpdo[pdo.number], pdo, OBJ_ANALOG_OUTPUT_16), pdo.actuators)
@@ -281,7 +305,10 @@ class CanopenValveBus(CanBusOutput):
             obj = node.sdo[write.index]
             var = obj if isinstance(obj, canopen.sdo.SdoVariable) else obj[write.subindex]
             var.raw = write.value
+            self._check_abort()
             back = var.raw
+        except ReconnectAborted:
+            raise
         except SdoAbortedError as exc:
             raise CanopenConfigError(
                 f'{where}: SDO abort 0x{exc.code:08X} '
@@ -458,15 +485,15 @@ class CanopenValveBus(CanBusOutput):
         Put the setpoints (MPa per actuator) into every module's RPDOs; True if all went out.
 
         Raises ``ValueError`` for values the layout cannot encode (the gate clamps first).
-        False without sending while CLOSED or in ERROR, and False (health ERROR) when the bus
-        refuses a frame.
+        False at once, without sending, while CLOSED, in ERROR or reconnecting, and False
+        (health ERROR) when the bus refuses a frame.
         """
         if len(pressures) != self.n_channels:
             raise ValueError(f'expected {self.n_channels} pressures, got {len(pressures)}')
         counts = [self.layout.to_counts(float(p)) for p in pressures]
-        with self._io_lock:
+        with self._io() as free:
             with self._lock:
-                if self._health is not BusHealth.OK or self._bus is None:
+                if not free or self._health is not BusHealth.OK or self._bus is None:
                     return False
             if not self._send_counts(counts):
                 return False

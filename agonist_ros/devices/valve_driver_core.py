@@ -598,7 +598,8 @@ class ValveDriverCore:
         cfg, gate = self.config, self.gate
         problems: List[Tuple[str, str]] = []
         if status.health is BusHealth.ERROR or self._down:
-            retry = (f'; next retry in {max(status.next_retry - now, 0.0):.2f} s'
+            retry = ('; reconnecting' if status.reconnecting else
+                     f'; next retry in {max(status.next_retry - now, 0.0):.2f} s'
                      if status.next_retry is not None else '')
             problems.append((ERROR, f'CAN bus error: {status.last_error or self._down_reason}'
                              f'{retry}'))
@@ -637,6 +638,7 @@ class ValveDriverCore:
             ('frames_sent', status.frames_sent), ('send_failures', status.send_failures),
             ('recoveries', status.recoveries), ('reconnects', status.reconnects),
             ('reconnect_attempts', status.reconnect_attempts),
+            ('reconnecting', status.reconnecting),
             ('feedback_frames', status.feedback_frames),
             ('feedback_state', self._feedback_level if cfg.feedback else 'disabled'),
             ('feedback_age_s', fb_age), ('feedback_timeout', cfg.feedback_timeout),

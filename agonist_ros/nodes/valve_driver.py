@@ -40,7 +40,7 @@ from agonist_ros.core.params import ParamSpec
 from agonist_ros.core.ratings import RATED_PRESSURE
 from agonist_ros.devices import can_params
 from agonist_ros.devices.can_bus import (
-    BusHealth, DeviceConfigError, ValveBus, ValveBusError, ValveOutput)
+    DeviceConfigError, ValveBus, ValveBusError, ValveOutput)
 from agonist_ros.devices.valve_driver_core import (
     default_latch_path, DriverConfig, ERROR, LatchFile, LIVE, ValveDriverCore, WARN)
 from agonist_ros.nodes import common
@@ -399,7 +399,7 @@ class ValveDriverNode(Node):
         if core is None or output is None or self._pub_states is None:
             return
         values = core.on_tick(now, from_timer)
-        if output.health is BusHealth.ERROR and output.maybe_reconnect(now):
+        if output.maybe_reconnect(now):   # starts an attempt in its thread when one is due
             self.get_logger().info(f'CAN bus reopened on {output.describe()}')
         if values:
             self._send(now, values)

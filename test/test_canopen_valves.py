@@ -19,7 +19,7 @@ from agonist_ros.devices.canopen_valves import CanopenConfigError, CanopenValveB
 from agonist_ros.nodes.bringup import free_udp_port
 from agonist_ros.sim.canopen_device import CanopenRegulatorEmulator, EMCY_HEARTBEAT
 import can
-from node_harness import undecodable_datagram
+from node_harness import StallProbe, undecodable_datagram
 import numpy as np
 import pytest
 from waiting import wait_until
@@ -224,6 +224,126 @@ def test_a_silent_module_sets_error_and_vents_every_module(rig):
     assert wait_until(lambda: not bus.modules()[2]['emcy_active'], 2.0)   # EMCY reset
     assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.09, 2.0)
     feeder.stop()
+
+
+#: A bound on one call of ours that never sleeps nor waits for a device (s).
+CALL_BOUND = 0.05
+#: The SDO timeout of the reconnect tests: each attempt waits this long for a lost module.
+SLOW_SDO = 0.5
+
+
+def _timed(probe, call, *args):
+    """Return (result, s the call took, s this process stalled meanwhile)."""
+    t0 = time.monotonic()
+    result = call(*args)
+    t1 = time.monotonic()
+    return result, t1 - t0, probe.max_stall(t0, t1)
+
+
+def _slow_calls(timings, bound=CALL_BOUND):
+    """Return the (s, stall s) of the calls over ``bound`` that no stall of ours explains."""
+    return [(round(d, 3), round(s, 3)) for d, s in timings if d > bound and d - s > bound]
+
+
+def _lose_every_module(rig, **kwargs):
+    """Return (bus, listener) of an active bus whose modules are gone (the emulator closed)."""
+    bus, emu, listener = rig(sdo_timeout=SLOW_SDO, backoff_initial=0.2, backoff_max=0.4,
+                             **kwargs)
+    assert bus.send([0.1] * 10)
+    emu.close()                                  # the modules lose power
+    assert wait_until(lambda: bus.health is BusHealth.ERROR, 2.0)
+    assert 'heartbeat lost' in bus.status().last_error
+    return bus, listener
+
+
+def _drive(bus, probe, until, timeout, values):
+    """
+    Call ``maybe_reconnect`` and ``send`` every 10 ms, as the driver's loop does, ``until()``.
+
+    Returns (every maybe_reconnect result, (s, stall s) of every call, the sends' results,
+    whether a call saw an attempt running).
+    """
+    results, timings, sent, seen = [], [], [], False
+    deadline = time.monotonic() + timeout
+    while not until() and time.monotonic() < deadline:
+        result, d, stall = _timed(probe, bus.maybe_reconnect, time.time())
+        results.append(result)
+        timings.append((d, stall))
+        seen = seen or bus.status().reconnecting
+        ok, d, stall = _timed(probe, bus.send, values)
+        sent.append(ok)
+        timings.append((d, stall))
+        time.sleep(0.01)
+    return results, timings, sent, seen
+
+
+def test_a_reconnect_to_lost_modules_never_holds_the_caller(rig):
+    """
+    The modules are gone: each attempt waits SLOW_SDO for an SDO answer, in the bus's thread.
+
+    maybe_reconnect and send return at once all along (a call slower than CALL_BOUND while
+    this process stalled that long is the stall's); nothing is sent to the lost modules.
+    Once they are back, the bus comes back (True once) and setpoints flow again.
+    """
+    bus, listener = _lose_every_module(rig)
+    t_lost = time.time()
+    with StallProbe() as probe:
+        results, timings, sent, seen = _drive(
+            bus, probe, lambda: bus.status().reconnect_attempts >= 3, 10.0, [0.1] * 10)
+        assert not _slow_calls(timings), (len(timings), _slow_calls(timings))
+        assert bus.status().reconnect_attempts >= 3, bus.status()
+        assert seen and not any(results) and not any(sent), bus.status()
+        assert wait_until(lambda: bus.status().reconnect_attempts >= 3
+                          and not bus.status().reconnecting, 3.0)
+        error = bus.status().last_error
+        assert 'no SDO answer' in error and error.count('(after: ') == 1, error
+        assert 'heartbeat lost' in error.split('(after: ')[1], error
+        t_back = time.time()
+        again = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': bus.channel},
+                                         bus.layout, 10, clock=time.time)
+        try:
+            results, more, _, _ = _drive(bus, probe, lambda: bus.health is BusHealth.OK
+                                         and not bus.status().reconnecting, 10.0, [0.0] * 10)
+            results += [bus.maybe_reconnect(time.time()) for _ in range(3)]
+            assert results.count(True) == 1, bus.status()
+            assert not _slow_calls(more), _slow_calls(more)
+            pressed = [m for m in listener.ids(0x202) + listener.ids(0x203)
+                       if t_lost <= m.timestamp <= t_back and any(m.data)]
+            assert not pressed, pressed
+            assert bus.status().last_error == '' and bus.status().reconnects == 1
+            rig.feed(bus, [0.1] * 10)
+            assert again.wait_for(lambda: again.commanded()[0].min() > 0.09, 3.0)
+        finally:
+            again.close()
+
+
+@pytest.mark.parametrize('stop', ['close', 'deactivate'])
+def test_close_or_deactivate_stops_a_reconnect_attempt_in_flight(rig, stop):
+    """
+    Either returns within one SDO timeout plus the close of the attempt's receive thread.
+
+    close: the bus is CLOSED, none is open, and it stays so. deactivate: still ERROR, and the
+    next call tries again. A late return while this process stalled that long is the stall's.
+    """
+    bus, _ = _lose_every_module(rig)
+    assert wait_until(lambda: (bus.maybe_reconnect(time.time()), bus.status().reconnecting)[1],
+                      2.0, period=0.01)
+    attempts = bus.status().reconnect_attempts
+    time.sleep(0.1)                              # the attempt waits for the module's answer
+    with StallProbe() as probe:
+        _, took, stall = _timed(probe, getattr(bus, stop))
+    bound = SLOW_SDO + bus.notifier_timeout + 0.25   # the SDO wait, the receive thread, slack
+    assert took <= bound or took - stall <= bound, (took, stall)
+    assert not bus.status().reconnecting
+    if stop == 'close':
+        time.sleep(SLOW_SDO)
+        assert bus.health is BusHealth.CLOSED and bus.bus is None
+        assert bus.maybe_reconnect(time.time() + 10.0) is False
+        assert not bus.status().reconnecting
+    else:
+        assert bus.health is BusHealth.ERROR
+        assert wait_until(lambda: (bus.maybe_reconnect(time.time()),
+                                   bus.status().reconnect_attempts > attempts)[1], 2.0)
 
 
 def test_an_sdo_abort_at_configure_names_module_index_subindex_and_code(rig):

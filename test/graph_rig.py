@@ -598,6 +598,17 @@ class Processes:
         """Return the pid of process ``name``."""
         return self.procs[name][0].pid
 
+    def runqueue_wait(self, name) -> float:
+        """
+        Return how long the main thread (the executor) of ``name`` has waited for a CPU, s.
+
+        The second field of Linux's ``schedstat`` of the thread (ns runnable, not running): a
+        pause of the node that it covers is the machine's load, not the node's own waiting.
+        """
+        pid = self.pid(name)
+        with open(f'/proc/{pid}/task/{pid}/schedstat', encoding='ascii') as f:
+            return int(f.read().split()[1]) * 1e-9
+
     def exited(self) -> Dict[str, int]:
         """Return {name: exit status} of the processes that ended without being killed."""
         return {name: proc.poll() for name, (proc, _) in self.procs.items()

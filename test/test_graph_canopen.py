@@ -19,7 +19,7 @@ import canopen
 from diagnostic_msgs.msg import DiagnosticStatus
 from graph_rig import (clock_offset, graph_domain, Observer, Processes, settled_error, since,
                        wait_for)
-from node_harness import values_of
+from node_harness import StallProbe, values_of
 import pytest
 
 pytestmark = pytest.mark.graph
@@ -206,3 +206,91 @@ def test_an_sdo_abort_at_configure_ends_the_driver_with_one_line(co_graph, tmp_p
     assert not _operational(observer), 'a module went operational after a failed configure'
     assert not observer.of(0x200 + MODULE), 'setpoints reached a module'
     assert not observer.of(PC_HEARTBEAT), 'the driver produced a heartbeat'
+
+
+#: While the module is lost: how long the test calls ~/stop, and the bounds it checks.
+LOST_WINDOW = 5.0          # s of calls, over the driver's first reconnect attempts
+STOP_ANSWER_BOUND = 0.15   # s from a ~/stop request to its answer (an attempt: 0.3 s)
+DIAGNOSTICS_PERIOD = 1.0   # s, valve_driver's /diagnostics timer
+DIAGNOSTICS_SLACK = 0.25   # s a report of the driver may come late (its own stamps)
+
+
+def _stop_calls_while_lost(procs, obs, window):
+    """
+    Call ~/stop back to back for ``window`` s.
+
+    Returns (request time, answer s, s this process stalled, s the driver's executor waited
+    for a CPU meanwhile) per call, and (time, the driver's run-queue wait so far) samples.
+    """
+    calls, samples = [], []
+    t_end = time.monotonic() + window
+    with StallProbe() as probe:
+        while time.monotonic() < t_end:
+            samples.append((time.monotonic(), procs.runqueue_wait('valve_driver')))
+            t0, response = obs.trigger(obs.stop_cli, timeout=5.0)
+            t1 = time.monotonic()
+            samples.append((t1, procs.runqueue_wait('valve_driver')))
+            assert 'CAN bus is down' in response.message, response.message
+            calls.append((t0, t1 - t0, probe.max_stall(t0, t1), samples[-1][1] - samples[-2][1]))
+            time.sleep(0.02)
+    return calls, samples
+
+
+def _waited(samples, t0, t1):
+    """Return the driver's run-queue wait over [t0, t1], from the samples around it."""
+    before = [w for t, w in samples if t <= t0] or [samples[0][1]]
+    after = [w for t, w in samples if t >= t1] or [samples[-1][1]]
+    return after[0] - before[-1]
+
+
+def _stop_report(calls, t0):
+    """Split the ~/stop calls over the bound into the driver's and the machine's; a summary."""
+    def row(t, d, s, w):
+        return round(t - t0, 3), round(d, 3), round(s, 3), round(w, 3)
+    over = [c for c in calls if c[1] > STOP_ANSWER_BOUND]
+    slow = [row(*c) for c in over if c[1] - c[2] - c[3] > STOP_ANSWER_BOUND]
+    excused = [row(*c) for c in over if c[1] - c[2] - c[3] <= STOP_ANSWER_BOUND]
+    answers = sorted(d for _, d, _, _ in calls)
+    return slow, (
+        f'{len(calls)} ~/stop calls, answered in {answers[0]:.3f}-{answers[-1]:.3f} s (median '
+        f'{answers[len(answers) // 2]:.3f}); over {STOP_ANSWER_BOUND} s as (s after the '
+        f'start, answer s, s this process stalled, s the driver waited for a CPU): the '
+        f"driver's {slow}, the machine's {excused}")
+
+
+def test_stop_and_diagnostics_answer_while_the_driver_reconnects_to_a_lost_module(co_graph):
+    """
+    plant_sim dies (kill -9): the module is lost, and the driver reconnects in the background.
+
+    Its reconnect attempts (each waits for the module's SDO answer) run off the executor:
+    ``~/stop`` is answered within :data:`STOP_ANSWER_BOUND` and ``/diagnostics`` come every
+    period (the driver's own stamps) all along. A late answer or report is the machine's,
+    not the driver's, when this process stalled (``StallProbe``) or the driver's executor
+    waited for a CPU (``Processes.runqueue_wait``) long enough to explain it.
+    """
+    procs, observer, obs = co_graph
+    procs.start('plant_sim', extra={'plant_sim': CANOPEN})
+    procs.start('valve_driver', extra={'valve_driver': CANOPEN})
+    assert wait_for(lambda: _operational(observer), 25.0), procs.logs()
+    assert wait_for(lambda: any(s.name.endswith('valve_driver') for _, s in obs.diags), 10.0)
+    t_kill = procs.kill('plant_sim')
+
+    def lost():
+        return any(s.level == DiagnosticStatus.ERROR and f'module {MODULE} heartbeat lost'
+                   in s.message for _, s, _ in obs.statuses('valve_driver', t_kill))
+    assert wait_for(lost, 3.0), procs.logs()
+    t0 = time.monotonic()
+    calls, samples = _stop_calls_while_lost(procs, obs, LOST_WINDOW)
+    t1 = time.monotonic()
+    slow, report = _stop_report(calls, t0)
+    print(report)
+    assert not slow, report + '\n' + procs.logs()
+    stamps = sorted({tn for _, _, tn in obs.statuses('valve_driver', t0 - DIAGNOSTICS_PERIOD)})
+    gaps = [(b - a, _waited(samples, a, b)) for a, b in zip(stamps, stamps[1:])]
+    late = [(round(g, 3), round(w, 3)) for g, w in gaps
+            if g - w > DIAGNOSTICS_PERIOD + DIAGNOSTICS_SLACK]
+    print(f'/diagnostics of the driver: {len(stamps)} reports, longest gap '
+          f'{max(g for g, _ in gaps):.3f} s')
+    assert stamps[-1] >= t1 - DIAGNOSTICS_PERIOD - DIAGNOSTICS_SLACK, 'the reports stopped'
+    assert not late, (f'gaps between /diagnostics reports of the driver (its own stamps) as '
+                      f'(s, s its executor waited for a CPU): {late}')

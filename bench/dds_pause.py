@@ -195,7 +195,8 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog=__doc__.split('\n\n', 1)[1])
     parser.add_argument('--cycles', type=int, default=30, help='end-and-restart cycles per '
-                        'mode (default 30; about 3.5 s each)')
+                        'mode (default 30; 4-12 s each on a 2-core machine: the peers '
+                        'start, run --up s, end)')
     parser.add_argument('--peers', type=int, default=3, help='peers ended per cycle '
                         '(default 3)')
     parser.add_argument('--up', type=float, default=3.0, help='seconds the peers run per '

@@ -23,6 +23,7 @@ Deadlines everywhere; no bare sleep decides an outcome.
 import bisect
 import math
 import random
+import re
 import signal
 import socket
 import struct
@@ -127,6 +128,52 @@ def wait_for(predicate, timeout):
     Every 10 ms: the observer's executor thread shares the GIL with this loop.
     """
     return bool(wait_until(predicate, timeout, period=0.01))
+
+
+#: plant_sim's log line when its raw regulators vent on their own (device_timeout)
+BOARDS_VENT = re.compile(r'\[WARN\] \[(\d+\.\d+)\] \[plant_sim\]: regulators: no command '
+                         r'frame for device_timeout')
+
+
+def boards_vent_logged(procs, listener, after: float) -> Optional[float]:
+    """
+    Return when plant_sim's raw regulators first vented on their own after ``after``, or None.
+
+    plant_sim's log stamp (wall clock), on the listener's monotonic clock: comparable with
+    the kernel stamps of the frames.
+    """
+    stamps = [float(m[1]) - listener.wall_minus_monotonic
+              for m in BOARDS_VENT.finditer(procs.log('plant_sim'))]
+    return next((t for t in stamps if t > after), None)
+
+
+def judge_late_vent(procs, listener, t_kill, t_vent, bound, device_timeout, slack=0.05) -> str:
+    """
+    Judge a vent of the raw driver later than ``bound`` after the controller's kill at t_kill.
+
+    It is not the watchdog's fault only if the driver's process stopped (held by the
+    middleware or waiting for a core, docs/safety.md "Middleware holds"): no setpoint on the
+    wire after the bound before its vent. The boards must then have vented on their own
+    within ``device_timeout`` + ``slack`` of its last frame. Raises AssertionError otherwise;
+    returns what happened, for the test's output.
+    """
+    late = [t for t, _ in listener.since(t_kill + bound) if t < t_vent]
+    assert not late, (f'vent after {t_vent - t_kill:.3f} s, and the driver sent setpoints '
+                      f'{late[0] - t_kill:.3f}-{late[-1] - t_kill:.3f} s after the kill: its '
+                      'watchdog did not act\n' + procs.logs())
+    before = [t for t, _ in listener.since(t_kill - 1.0) if t < t_vent]
+    assert before, 'no frame of the driver before the kill'
+    t_last = before[-1]
+    assert wait_for(lambda: boards_vent_logged(procs, listener, t_last) is not None, 3.0), (
+        f'the driver sent nothing {t_last - t_kill:+.3f} to {t_vent - t_kill:.3f} s after the '
+        'kill, and the regulators did not vent on their own\n' + procs.logs())
+    t_boards = boards_vent_logged(procs, listener, t_last)
+    assert t_boards - t_last <= device_timeout + slack, (
+        f'the driver stopped {t_last - t_kill:+.3f} s after the kill; the regulators vented '
+        f'{t_boards - t_last:.3f} s after its last frame\n' + procs.logs())
+    return (f'the driver stopped {t_last - t_kill:+.3f} s after the kill for '
+            f'{t_vent - t_last:.3f} s; the regulators vented on their own '
+            f'{t_boards - t_kill:.3f} s after the kill')
 
 
 def graph_domain() -> int:

@@ -41,7 +41,6 @@ import collections
 import json
 import math
 import os
-import re
 import signal
 import socket
 import struct
@@ -50,10 +49,11 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
 import domains
-from graph_rig import (BEST_EFFORT, BusInjector, BusListener, CanopenBusListener, CO_NODE,
-                       CO_PC_HEARTBEAT, CO_RPDO1, CO_TPDO1, COMMAND_BASE_ID, COUNTS_MAX,
-                       EMCY_HEARTBEAT, FEEDBACK_BASE_ID, FULL_SCALE_MPA, Junk, NMT_BOOT,
-                       NMT_PRE_OPERATIONAL, Observer, Processes, since, wait_for)
+from graph_rig import (BEST_EFFORT, boards_vent_logged, BusInjector, BusListener,
+                       CanopenBusListener, CO_NODE, CO_PC_HEARTBEAT, CO_RPDO1, CO_TPDO1,
+                       COMMAND_BASE_ID, COUNTS_MAX, EMCY_HEARTBEAT, FEEDBACK_BASE_ID,
+                       FULL_SCALE_MPA, Junk, NMT_BOOT, NMT_PRE_OPERATIONAL, Observer, Processes,
+                       since, wait_for)
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 import pytest
@@ -1026,13 +1026,9 @@ def _raw_boards_vent(rig, t_kill, until_empty=True, last=None):
     assert loaded, (f'no muscle was loaded at the kill: {setpoint}; the last frames (s after '
                     f'the kill, MPa): '
                     + ', '.join(f'{t - t_kill:+.3f} {v}' for t, v in rig.listener.commands[-8:]))
-    pattern = re.compile(r'\[WARN\] \[(\d+\.\d+)\] \[plant_sim\]: regulators: no command frame '
-                         r'for device_timeout')
 
     def vent_logged():
-        stamps = [float(m[1]) - rig.listener.wall_minus_monotonic
-                  for m in pattern.finditer(rig.procs.log('plant_sim'))]
-        return next((t for t in stamps if t > t_last), None)
+        return boards_vent_logged(rig.procs, rig.listener, t_last)
 
     # Before the vent a fed-back pressure only moves towards the last setpoint (first-order
     # lag), so it never falls below both that setpoint and where it was at the last frame.

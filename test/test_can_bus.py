@@ -370,6 +370,43 @@ def test_a_foreign_sender_on_the_command_ids_is_counted(udp, interface):
         assert status.health is BusHealth.OK
 
 
+class LateLoopbackBus(VirtualBus):
+    """A virtual bus that loops its own frames back 50 ms late, as a loaded socket may."""
+
+    LATE = 0.05
+
+    def send(self, msg, timeout=None):
+        """Send to the channel; deliver a copy to this bus itself ``LATE`` s later."""
+        super().send(msg, timeout)
+        copy = can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                           is_extended_id=msg.is_extended_id, timestamp=time.time(),
+                           channel=self.channel_info)
+        timer = threading.Timer(self.LATE, self.queue.put, (copy,))
+        timer.daemon = True
+        timer.start()
+
+
+def test_a_foreign_frame_identical_to_one_in_flight_is_counted_once():
+    """
+    Another sender repeats one of our frames while ours are still looping back: one count.
+
+    Ours: a frame set at 0.1 MPa, then one at 0.05 MPa; before either comes back, another
+    sender puts the 0.05 MPa frame on the bus. Each of our frames is matched by its own
+    loopback; only the one frame too many is foreign.
+    """
+    channel = _channel()
+    with ValveBus(RawLayout(), 4, 'virtual', channel, loopback=True,
+                  bus_factory=LateLoopbackBus) as valves, \
+            can.Bus(interface='virtual', channel=channel) as intruder:
+        assert valves.send([0.1] * 4) and valves.send([0.05] * 4)
+        copy = RawCodec(RawLayout(), 4).iter_commands([0.05] * 4)
+        intruder.send(next(iter(copy)))
+        time.sleep(5 * LateLoopbackBus.LATE)
+        status = valves.status()
+        assert status.foreign_sender_frames == 1, status
+        assert status.last_foreign_sender_id == 0x200
+
+
 def test_feedback_above_the_limit_is_counted():
     channel = _channel()
     with RegulatorEmulator({'interface': 'virtual', 'channel': channel}, RawLayout(), 4) as emu, \

@@ -52,6 +52,9 @@ RECEIVE_ERROR_RATE_LIMIT = 500.0
 #: Frames sent whose loopback is still awaited (udp_multicast): far more than a socket's
 #: receive buffer holds, so a frame of ours is never taken for a foreign one.
 SENT_RECORD = 4096
+#: A frame of ours still awaited this long (s) after a later one of ours came back is lost:
+#: one socket delivers in order, so it cannot come any more.
+LOOPBACK_LOST_AFTER = 1.0
 #: Interfaces that always deliver a bus's own frames back to it (python-can 4.6: the
 #: udp_multicast socket joins its group with IP_MULTICAST_LOOP on).
 LOOPBACK_INTERFACES = frozenset({'udp_multicast'})
@@ -534,26 +537,35 @@ class CanBusOutput(ValveOutput):
             bus.send(msg, timeout=timeout)
             return
         with self._lock:
-            self._sent.append(msg)
+            self._sent.append((time.monotonic(), msg))
         try:
             bus.send(msg, timeout=timeout)
         except BaseException:
             with self._lock:
-                if self._sent and self._sent[-1] is msg:
+                if self._sent and self._sent[-1][1] is msg:
                     self._sent.pop()
             raise
 
     def _on_own_id_frame(self, msg: can.Message) -> None:
-        """Take a frame on one of this output's own IDs: ours looped back, or another sender's."""
+        """
+        Take a frame on one of this output's own IDs: ours looped back, or another sender's.
+
+        It is ours if it matches a frame of ours still awaited (the oldest such: the socket
+        delivers in order); only that record is taken, so a foreign frame identical to one of
+        ours in flight (another heartbeat producer) leaves the others to their own loopbacks
+        and is counted, once, when the last of the identical ones finds no record. Frames of
+        ours sent ``LOOPBACK_LOST_AFTER`` before one that came back are lost on the way.
+        """
         with self._lock:
             sent = self._sent
             if self.loopback and sent:
-                if _same_frame(sent[0], msg):   # the usual case: in the order sent
+                if _same_frame(sent[0][1], msg):   # the usual case: in the order sent
                     sent.popleft()
                     return
-                for i, mine in enumerate(sent):
+                for i, (stamp, mine) in enumerate(sent):
                     if _same_frame(mine, msg):
-                        for _ in range(i + 1):   # the ones before it were lost on the way
+                        del sent[i]
+                        while sent and sent[0][0] < stamp - LOOPBACK_LOST_AFTER:
                             sent.popleft()
                         return
             self._foreign_sender += 1

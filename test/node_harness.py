@@ -49,9 +49,19 @@ class Graph:
         self.executor.add_node(node)
         return node
 
+    #: how long a client may wait for its server to be matched (s): discovery, not the
+    #: behaviour under test; Fast DDS's shared-memory health checks can hold it for seconds
+    #: after other tests' processes died (docs/safety.md, "Middleware holds")
+    DISCOVERY_TIMEOUT = 10.0
+
     def call(self, client, request, timeout=3.0):
-        """Call a service with a timeout; returns the response (AssertionError if none)."""
-        assert client.wait_for_service(timeout_sec=timeout), f'{client.srv_name} not found'
+        """
+        Call a service; return the response (AssertionError if none within ``timeout`` s).
+
+        The server is waited for up to ``DISCOVERY_TIMEOUT`` first (or ``timeout``, if longer).
+        """
+        assert client.wait_for_service(timeout_sec=max(timeout, self.DISCOVERY_TIMEOUT)), \
+            f'{client.srv_name} not found'
         future = client.call_async(request)
         assert wait_until(future.done, timeout), f'{client.srv_name}: no answer in {timeout} s'
         return future.result()

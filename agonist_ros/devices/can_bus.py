@@ -695,12 +695,12 @@ class CanBusOutput(ValveOutput):
         Hold ``_io_lock`` for a send: yield True, or False at once while an attempt runs.
 
         It waits only for a short holder (another send, the canopen monitor's vent), never
-        for a reconnect attempt.
+        for a reconnect attempt. ``_attempt`` is read without ``_lock`` (one attribute read;
+        it is set by :meth:`maybe_reconnect` in the sending thread itself), so a send does not
+        contend with the receive thread for ``_lock`` before its frames go out.
         """
         while True:
-            with self._lock:
-                busy = self._attempt is not None
-            if busy:
+            if self._attempt is not None:
                 yield False
                 return
             if self._io_lock.acquire(timeout=0.005):

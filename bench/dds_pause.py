@@ -24,6 +24,7 @@ peer and starts it again at once, as the fault suite does. Modes, all in this ru
 """
 
 import argparse
+import bisect
 import json
 import os
 import signal
@@ -166,8 +167,9 @@ def run_mode(mode: str, cycles: int, peers: int, up: float, domain: int) -> dict
     stops = [e['stop'] for e in events if 'stop' in e]
     matched = [max((e['matched'] for e in events if 'matched' in e and t - 0.5 <= e['t'] <= t),
                    default=0) for t in ends]
-    hit = {min(range(len(ends)), key=lambda i: abs(e['t'] - ends[i]) if e['t'] >= ends[i]
-               else 1e9) for e in events if 'publish' in e or 'stop' in e}
+    # the cycle of an event: the last end before it (before the first end: the first cycle)
+    hit = {max(0, bisect.bisect_right(ends, e['t']) - 1)
+           for e in events if 'publish' in e or 'stop' in e}
     return {'mode': mode, 'cycles': cycles, 'peers': peers, 'ends': cycles * peers,
             'slow_publishes': len(publishes), 'max_publish_s': max(publishes, default=0.0),
             'stops': len(stops), 'max_stop_s': max(stops, default=0.0),

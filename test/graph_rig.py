@@ -147,23 +147,33 @@ def boards_vent_logged(procs, listener, after: float) -> Optional[float]:
     return next((t for t in stamps if t > after), None)
 
 
-def judge_late_vent(procs, listener, t_kill, t_vent, bound, device_timeout, slack=0.05) -> str:
+def driver_silence(procs, listener, t_kill, t_vent, bound):
     """
-    Judge a vent of the raw driver later than ``bound`` after the controller's kill at t_kill.
+    Return the driver's last frame (time, setpoints) before its late vent at ``t_vent``.
 
-    It is not the watchdog's fault only if the driver's process stopped (held by the
-    middleware or waiting for a core, docs/safety.md "Middleware holds"): no setpoint on the
-    wire after the bound before its vent. The boards must then have vented on their own
-    within ``device_timeout`` + ``slack`` of its last frame. Raises AssertionError otherwise;
-    returns what happened, for the test's output.
+    A vent later than ``bound`` after the controller's kill at ``t_kill`` is not the
+    watchdog's fault only if the driver's process stopped (held by the middleware or waiting
+    for a core, docs/safety.md "Middleware holds"): no setpoint on the wire after the bound
+    before its vent. AssertionError otherwise.
     """
     late = [t for t, _ in listener.since(t_kill + bound) if t < t_vent]
     assert not late, (f'vent after {t_vent - t_kill:.3f} s, and the driver sent setpoints '
                       f'{late[0] - t_kill:.3f}-{late[-1] - t_kill:.3f} s after the kill: its '
                       'watchdog did not act\n' + procs.logs())
-    before = [t for t, _ in listener.since(t_kill - 1.0) if t < t_vent]
+    before = [(t, v) for t, v in listener.since(t_kill - 1.0) if t < t_vent]
     assert before, 'no frame of the driver before the kill'
-    t_last = before[-1]
+    return before[-1]
+
+
+def judge_late_vent(procs, listener, t_kill, t_vent, bound, device_timeout, slack=0.05) -> str:
+    """
+    Judge a vent of the raw driver later than ``bound`` after the controller's kill at t_kill.
+
+    Only as a stop of the driver's process (:func:`driver_silence`), and the boards must
+    then have vented on their own within ``device_timeout`` + ``slack`` of its last frame.
+    Raises AssertionError otherwise; returns what happened, for the test's output.
+    """
+    t_last, _ = driver_silence(procs, listener, t_kill, t_vent, bound)
     assert wait_for(lambda: boards_vent_logged(procs, listener, t_last) is not None, 3.0), (
         f'the driver sent nothing {t_last - t_kill:+.3f} to {t_vent - t_kill:.3f} s after the '
         'kill, and the regulators did not vent on their own\n' + procs.logs())

@@ -51,9 +51,9 @@ from diagnostic_msgs.msg import DiagnosticStatus
 import domains
 from graph_rig import (BEST_EFFORT, boards_vent_logged, BusInjector, BusListener,
                        CanopenBusListener, CO_NODE, CO_PC_HEARTBEAT, CO_RPDO1, CO_TPDO1,
-                       COMMAND_BASE_ID, COUNTS_MAX, EMCY_HEARTBEAT, FEEDBACK_BASE_ID,
-                       FULL_SCALE_MPA, Junk, NMT_BOOT, NMT_PRE_OPERATIONAL, Observer, Processes,
-                       since, wait_for)
+                       COMMAND_BASE_ID, COUNTS_MAX, driver_silence, EMCY_HEARTBEAT,
+                       FEEDBACK_BASE_ID, FULL_SCALE_MPA, Junk, NMT_BOOT, NMT_PRE_OPERATIONAL,
+                       Observer, Processes, since, wait_for)
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 import pytest
@@ -831,17 +831,8 @@ def test_kill_9_of_the_controller_vents_within_command_timeout_and_recovers(rig)
     t_vent, _ = first(rig.listener.since(t_kill), is_vent)
     rig.measure('vent_after_kill_controller_s', t_vent - t_kill)
     if t_vent - t_kill > COMMAND_TIMEOUT + SLACK:
-        late = [(t, v) for t, v in rig.listener.since(t_kill + COMMAND_TIMEOUT + SLACK)
-                if t < t_vent]
-        assert not late, (
-            f'vent after {t_vent - t_kill:.3f} s, and the driver sent setpoints '
-            f'{late[0][0] - t_kill:.3f}-{late[-1][0] - t_kill:.3f} s after the kill: its '
-            'watchdog did not act; ' + _driver_pause(rig, t_kill - 0.05, t_vent) + '\n'
-            + rig.procs.logs())
-        before = [(t, v) for t, v in rig.listener.since(t_kill - 0.2) if t < t_vent]
-        assert before, 'no frame of the driver before the kill'
-        t_silent = before[-1][0]     # the driver's process stopped after its last frame
-        t_devices = _devices_vent(rig, t_silent, until_empty=False, last=before[-1])
+        last = driver_silence(rig.procs, rig.listener, t_kill, t_vent, COMMAND_TIMEOUT + SLACK)
+        t_devices = _devices_vent(rig, last[0], until_empty=False, last=last)
         rig.measure('devices_vent_in_a_driver_stop_s', t_devices - t_kill)
         pause = _driver_pause(rig, t_kill - 0.05, t_vent)
         print(f"the driver's process stopped after the kill ({pause}); the devices vented by "

@@ -219,12 +219,17 @@ def test_bad_measurements_counted_in_diagnostics(one_dof):
 
 
 def test_stale_measurements_fall_back_to_feedforward_and_warn(one_dof):
+    feedforward = [0.1, 0.05]
     assert one_dof.set_params(mode='feedback')[0].successful
-    one_dof.measure(hinge=-20 * DEG)
-    fresh = one_dof.next_command()
+    n = len(one_dof.commands)
+
+    def feedback_acts():
+        # measured 10 deg off the target: the PID moves Ar away from the feedforward value
+        one_dof.measure(hinge=-20 * DEG)
+        return any(c != pytest.approx(feedforward) for c in one_dof.commands[n:])
+    assert wait_until(feedback_acts, 3.0, period=0.01), 'fresh measurements did not act'
     # no more measurements: after stale_timeout (0.1 s) the timer runs feedforward (eq. 5)
-    assert one_dof.wait(lambda: one_dof.commands[-1] == pytest.approx([0.1, 0.05]))
-    assert fresh != pytest.approx([0.1, 0.05])
+    assert one_dof.wait(lambda: one_dof.commands[-1] == pytest.approx(feedforward))
     assert one_dof.wait(lambda: any(s.level == DiagnosticStatus.WARN and 'stale' in s.message
                                     for s in one_dof.diags), timeout=3.0)
 

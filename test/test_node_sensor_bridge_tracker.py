@@ -132,10 +132,11 @@ def test_a_failing_tracker_is_a_warning_with_the_reason_and_a_count(rig, control
     r.feed(-0.2, 0.1)
     assert wait_until(lambda: r.states, 2.0)
     r.link.send_control(**control)
-    n = len(r.states)
+    # the samples fed from now on carry their own angle: a state with it is a refused read
+    # published (samples read before the fault may still be on their way to the recorder)
 
     def warned():
-        r.feed(-0.2, 0.05)
+        r.feed(-0.3, 0.05)
         return [s for s in r.diag() if s.level == DiagnosticStatus.WARN and words in s.message]
     warn = wait_until(warned, 5.0, period=0.0)
     assert warn, [s.message for s in r.diag()]
@@ -143,10 +144,13 @@ def test_a_failing_tracker_is_a_warning_with_the_reason_and_a_count(rig, control
     assert int(v[f'refused.{kind}']) >= 1 and words in v['last_error']
     if kind in ('not_attached', 'saturated'):
         assert kind in v['sensor.1.status']
-    assert len(r.states) == n, 'a refused read was published'
+    time.sleep(0.2)
+    refused = [s.position[0] for s in r.states if s.position[0] == pytest.approx(-0.3, abs=1e-6)]
+    assert not refused, f'{len(refused)} refused reads were published'
     r.link.send_control()
     r.feed(-0.25, 0.1)
-    assert wait_until(lambda: len(r.states) > n, 2.0)
+    assert wait_until(lambda: any(s.position[0] == pytest.approx(-0.25, abs=1e-6)
+                                  for s in r.states), 2.0)
 
 
 def test_a_calibration_that_does_not_fit_the_mounting_is_a_warning(rig):

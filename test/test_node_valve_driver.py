@@ -159,18 +159,25 @@ def test_valid_command_reaches_the_bus_with_the_right_values(rig):
 
 
 def test_a_command_is_sent_at_once_not_at_the_next_tick(rig):
-    r = rig(**{'rate_hz': 1.0, 'command_timeout': 5.0})   # the timer alone: 1 s late
+    """
+    With rate_hz 1 a sender that waits for its tick puts a command on the bus 0-1 s late.
+
+    Sent on arrival, the median of 10 commands is milliseconds; the bound of 0.1 s leaves
+    room for a loaded machine and still fails a tick-driven sender (its median under 0.1 s
+    needs 6 of 10 uniform delays in the first tenth of the period: p < 2e-4).
+    (What the delay is on a quiet machine is the latency bench's business, bench/latency.py.)
+    """
+    r = rig(**{'rate_hz': 1.0, 'command_timeout': 5.0})
     delays = []
     for i in range(10):
         value = 0.01 * (i + 1)
         t0 = time.monotonic()
         r.send([value] * N)
-        assert r.wait_for([value] * N, timeout=0.5)
+        assert r.wait_for([value] * N, timeout=2.0)
         t = next(t for t, k, v in r.recorder.snapshot(t0) if abs(v[0] - value) <= COUNT)
         delays.append(t - t0)
     delays.sort()
-    assert delays[len(delays) // 2] < 0.01, delays   # median publish -> frame
-    assert delays[-1] < 0.1, delays
+    assert delays[len(delays) // 2] < 0.1, delays   # median publish -> frame
 
 
 def test_resends_only_when_commands_do_not_feed_the_regulators(rig):

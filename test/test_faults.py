@@ -591,7 +591,10 @@ def test_a_future_stamped_measurement_does_not_revive_feedback(rig):
         pub.publish(msg)
         rig.counts['measurements_injected'] += 1
         time.sleep(1.0)
-        moved = [(t - t_pub, v) for t, v in rig.listener.since(t_pub) if not rig.is_feedforward(v)]
+        # (a vent is the driver's watchdog when the controller's process waited for a core
+        # longer than command_timeout; the controller itself never commands 0 MPa here)
+        moved = [(t - t_pub, v) for t, v in rig.listener.since(t_pub)
+                 if not (rig.is_feedforward(v) or is_vent(v))]
         assert not moved, ('the controller left feedforward on a measurement stamped 30 s in '
                            f'the future (s after it, MPa): {moved[:5]}')
         # the controller's next 1 Hz report after the message

@@ -256,12 +256,13 @@ def test_a_measurement_stamped_in_the_future_cannot_keep_a_dead_sensor_fresh(one
     # ... dead. One message stamped 30 s ahead (sent three times: best effort QoS)
     for _ in range(3):
         one_dof.measure(ahead=30.0, hinge=0.0)
-    n = len(one_dof.commands)               # stale_timeout (0.1 s) later: 20 timer cycles
-    assert one_dof.wait(lambda: len(one_dof.commands) >= n + 40, timeout=5.0)
-    # feedforward of -30 deg at Ac 0.15: Ar = 1/3, Pf = 0.1, Pe = 0.05, and it stays there
+    # feedforward of -30 deg at Ac 0.15: Ar = 1/3, Pf = 0.1, Pe = 0.05 (stale_timeout, 0.1 s,
+    # after the last fresh measurement), and it stays there
+    feedforward = [0.1, 0.05]
+    assert one_dof.wait(lambda: one_dof.commands[-1] == pytest.approx(feedforward, abs=1e-9),
+                        timeout=5.0), one_dof.commands[-1]
     n = len(one_dof.commands)
     assert one_dof.wait(lambda: len(one_dof.commands) >= n + 200, timeout=5.0)
-    feedforward = [0.1, 0.05]
     assert all(c == pytest.approx(feedforward, abs=1e-9) for c in one_dof.commands[n:]), \
         f'flexor up to {max(c[0] for c in one_dof.commands[n:]):.4f} MPa'
     status = one_dof.report(lambda s, v: v.get('future_stamps', '0') != '0'

@@ -73,10 +73,10 @@ class Feeder(threading.Thread):
 @pytest.fixture
 def rig():
     """Two modules (IDs 2, 3) driving 10 actuators, the driver, a listener; all closed after."""
-    channel = f'canopen-{uuid.uuid4().hex}'
     made = []
 
     def make(n=10, layout=None, start=True, **kwargs):
+        channel = f'canopen-{uuid.uuid4().hex}'            # each rig on its own bus
         layout = layout or CanopenLayout(node_ids=(2, 3))
         emu = CanopenRegulatorEmulator({'interface': 'virtual', 'channel': channel}, layout, n,
                                        clock=time.time)
@@ -151,11 +151,32 @@ def test_analogue_inputs_come_back_by_tpdo_as_feedback(rig):
 
 
 def test_the_modules_vent_by_themselves_when_the_driver_stops_sending(rig):
-    bus, emu, listener = rig()
-    feeder = rig.feed(bus, [0.15] * 10)
-    assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.14, 2.0)
-    time.sleep(0.2)                  # heartbeats with the setpoints keep the modules running
-    assert not emu.vent_events()
+    """
+    The PC's heartbeat rides on the sends: when they stop, the modules vent.
+
+    While the sends run the modules hold; when they stop the modules vent one consumer
+    heartbeat time (0.1 s) after the last heartbeat.
+
+    A vent while the sends run is right only after a heartbeat gap of 0.1 s (this process
+    waited for a core that long); the run then starts again on fresh modules, up to 3 times.
+    """
+    for _ in range(3):
+        bus, emu, listener = rig()
+        feeder = rig.feed(bus, [0.15] * 10)
+        assert emu.wait_for(lambda: emu.commanded()[0].min() > 0.14, 2.0)
+        time.sleep(0.2)              # heartbeats with the setpoints keep the modules running
+        early = emu.vent_events()
+        if not early:
+            break
+        feeder.stop()
+        beats = [m.timestamp for m in listener.ids(0x77F)]
+        for t, node in early:
+            last = max(b for b in beats if b <= t)
+            assert t - last >= 0.1 - 0.002, \
+                f'node {node} vented {t - last:.3f} s after a heartbeat while the sends ran'
+    else:
+        pytest.fail('the heartbeat stalled over 0.1 s in each of 3 runs (this process waited '
+                    'for a core)')
     beats = [m.timestamp for m in listener.ids(0x77F)]
     gaps = [b - a for a, b in zip(beats, beats[1:])]
     assert gaps and min(gaps) >= 0.02 - 0.001   # at most one per heartbeat_period
@@ -562,7 +583,8 @@ def test_undecodable_datagrams_leave_both_sides_receiving(udp):
         bus.deactivate()
         assert emu.wait_for(lambda: emu.nmt_state(2) == 'PRE-OPERATIONAL', 2.0)
         bus.activate()
-        assert emu.wait_for(lambda: emu.nmt_state(2) == 'OPERATIONAL', 2.0)
+        assert emu.wait_for(lambda: emu.nmt_state(2) == 'OPERATIONAL', 2.0), \
+            (bus.status(), emu.stats())
         assert emu.read_object(2, 0x1017, 0) == 20
         status = bus.status()
         assert status.health is BusHealth.OK and status.receive_errors >= 100, status

@@ -103,6 +103,10 @@ class CanopenRegulatorEmulator:
                 self.wiring[actuator] = (plan.node_id, sub)
         self._clock = clock
         self._lock = threading.Condition()
+        # A device handles one event after the other: an NMT command and a consumer heartbeat
+        # timeout are applied under this lock (taken before _lock), so a start that arrives
+        # while a timeout is being handled comes after it, as in a module's firmware.
+        self._events_lock = threading.RLock()
         self._stop = threading.Event()
         self._frames = 0
         self._ignored = 0
@@ -122,10 +126,11 @@ class CanopenRegulatorEmulator:
         for node_id in layout.node_ids:
             node = canopen.LocalNode(node_id, self._ods[node_id])
             self.network.add_node(node)
+            self.network.unsubscribe(0, node.nmt.on_command)   # _on_nmt calls it, serialised
             module = _Module(node)
             node.add_write_callback(self._write_callback(module))
             self._modules[node_id] = module
-        self.network.subscribe(0, self._on_nmt)    # after the nodes' own NMT handlers
+        self.network.subscribe(0, self._on_nmt)    # the nodes' NMT handlers, then ours
         # receive errors (a datagram on the udp_multicast group that is not a frame) are
         # counted; canopen's own listener handles none, so one would end the receive thread,
         # and ReadingNetwork keeps a handled one from failing every later send
@@ -176,6 +181,12 @@ class CanopenRegulatorEmulator:
         self._lock.notify_all()
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        with self._events_lock:
+            for module in self._modules.values():
+                module.node.nmt.on_command(can_id, data, timestamp)
+            self._after_nmt()
+
+    def _after_nmt(self) -> None:
         for module in self._modules.values():
             state = module.node.nmt.state
             if state == OPERATIONAL and not module.pdo_maps_read:
@@ -232,21 +243,23 @@ class CanopenRegulatorEmulator:
     def _watch(self) -> None:
         while not self._stop.is_set():
             lost = []
-            with self._lock:
-                now = self._clock()
-                deadline = None
-                for node_id, module in self._modules.items():
-                    for _, watch in module.consumers.values():
-                        for producer, silent in watch.check(now):
-                            lost.append((node_id, producer, silent))
-                        due = watch.next_deadline()
-                        if due is not None and (deadline is None or due < deadline):
-                            deadline = due
-                if not lost:
-                    wait = 0.5 if deadline is None else max(0.0, deadline - now)
+            with self._events_lock:
+                with self._lock:
+                    now = self._clock()
+                    deadline = None
+                    for node_id, module in self._modules.items():
+                        for _, watch in module.consumers.values():
+                            for producer, silent in watch.check(now):
+                                lost.append((node_id, producer, silent))
+                            due = watch.next_deadline()
+                            if due is not None and (deadline is None or due < deadline):
+                                deadline = due
+                for node_id, producer, silent in lost:
+                    self._communication_error(self._modules[node_id], producer, silent)
+            if not lost:
+                with self._lock:
+                    wait = 0.5 if deadline is None else max(0.0, deadline - self._clock())
                     self._lock.wait(min(wait, 0.5))
-            for node_id, producer, silent in lost:
-                self._communication_error(self._modules[node_id], producer, silent)
 
     def _communication_error(self, module: _Module, producer: int, silent: float) -> None:
         node = module.node

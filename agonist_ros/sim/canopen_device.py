@@ -13,7 +13,9 @@ producer; this module adds what a real module does on top of its object dictiona
   PC) on, a silence of the consumer time is a communication error: every output whose error
   mode ``0x6443`` is 1 takes its error value ``0x6444`` (vent), an EMCY ``0x8130`` (heartbeat
   error) goes out and the NMT state follows the error behaviour ``0x1029:1``. So the modules
-  vent by themselves when the valve driver dies;
+  vent by themselves when the valve driver dies. A timeout and an NMT command are handled
+  one after the other, as a module's firmware does: an NMT start that arrives while a
+  timeout is handled comes after it (the module ends OPERATIONAL, EMCY ``0x0000`` follows);
 * analogue inputs ``0x6401`` (the regulators' measured pressure) by TPDO in OPERATIONAL;
 * a receive error (a datagram on the ``udp_multicast`` group that is not a frame) is counted
   (``receive_errors`` of :meth:`~CanopenRegulatorEmulator.stats`) and the modules read and

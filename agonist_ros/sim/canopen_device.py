@@ -248,19 +248,22 @@ class CanopenRegulatorEmulator:
             with self._events_lock:
                 with self._lock:
                     now = self._clock()
-                    deadline = None
                     for node_id, module in self._modules.items():
                         for _, watch in module.consumers.values():
                             for producer, silent in watch.check(now):
                                 lost.append((node_id, producer, silent))
-                            due = watch.next_deadline()
-                            if due is not None and (deadline is None or due < deadline):
-                                deadline = due
                 for node_id, producer, silent in lost:
                     self._communication_error(self._modules[node_id], producer, silent)
-            if not lost:
-                with self._lock:
-                    wait = 0.5 if deadline is None else max(0.0, deadline - self._clock())
+            if lost:
+                continue
+            with self._lock:
+                # the next deadline as the watches stand now (a heartbeat or a new watch since
+                # the check above is in it), so no wake-up between the two is missed
+                dues = [due for module in self._modules.values()
+                        for _, watch in module.consumers.values()
+                        for due in (watch.next_deadline(),) if due is not None]
+                wait = 0.5 if not dues else max(0.0, min(dues) - self._clock())
+                if not self._stop.is_set():
                     self._lock.wait(min(wait, 0.5))
 
     def _communication_error(self, module: _Module, producer: int, silent: float) -> None:

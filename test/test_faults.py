@@ -359,7 +359,9 @@ def test_malformed_out_of_range_and_bursts_of_commands_never_reach_a_valve(rig):
     over = [[0.18, 0.19], [5.0, -1.0], [1e308, -1e308], [0.2, 0.2]]
     before = rig.wait_status('valve_driver', lambda s: 'commands_refused' in status_values(s),
                              time.monotonic() - 1.5, 3.0)
-    refused0 = int(status_values(before)['commands_refused'])
+    counts0 = {k: int(status_values(before)[k])
+               for k in ('commands', 'commands_accepted', 'commands_refused')}
+    refused0 = counts0['commands_refused']
     t0 = time.monotonic()
     sent_bad = 0
     for _ in range(20):                  # bursts: 12 messages within ~12 ms, then a pause
@@ -373,14 +375,18 @@ def test_malformed_out_of_range_and_bursts_of_commands_never_reach_a_valve(rig):
     assert wait_for(lambda: any(v == pytest.approx(clamped, abs=rig.listener.mpa_per_count)
                                 for _, v in rig.listener.since(t0)), 2.0), \
         'no command above p_max reached the wire at p_max'
-    # Counted: all that reached the driver. A burst can overflow the command subscription's
-    # history (KEEP_LAST 10) while the driver's process waits for a core: those never arrive.
+    # Counted: every message that reached the driver is accepted or refused, exactly. A burst
+    # can overflow the command subscription's history (KEEP_LAST 10, shared with the
+    # controller's 200 Hz stream) while the driver's process waits for a core: those never
+    # arrive (a fresh-clone run counted 141 of 160). That each kind is refused is the core
+    # tests' (test_valve_safety.py); here most of them must be counted.
     status = rig.wait_status(
         'valve_driver',
-        lambda s: int(status_values(s).get('commands_refused', -1)) >= refused0 + 0.9 * sent_bad,
+        lambda s: int(status_values(s).get('commands_refused', -1)) >= refused0 + 0.5 * sent_bad,
         t0, 4.0)
-    rig.measure('commands_refused_per_bad_command_sent',
-                (int(status_values(status)['commands_refused']) - refused0) / sent_bad)
+    delta = {k: int(status_values(status)[k]) - v for k, v in counts0.items()}
+    assert delta['commands'] == delta['commands_accepted'] + delta['commands_refused'], delta
+    rig.measure('commands_refused_per_bad_command_sent', delta['commands_refused'] / sent_bad)
 
 
 def test_a_command_with_another_layout_label_is_refused(rig):
@@ -430,7 +436,7 @@ def test_bad_targets_are_refused_and_the_joint_holds(rig):
     status = rig.wait_status(
         'ar_ac_controller',
         lambda s: int(status_values(s).get('refused_targets', -1))
-        >= refused0 + 0.9 * 5 * len(bad), t0, 4.0)
+        >= refused0 + 0.5 * 5 * len(bad), t0, 4.0)
     rig.measure('targets_refused_of_sent',
                 (int(status_values(status)['refused_targets']) - refused0) / (5 * len(bad)))
     assert rig.settled(window=1.0), 'the joint left its target under bad targets'

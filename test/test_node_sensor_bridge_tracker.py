@@ -178,8 +178,18 @@ def test_frozen_records_are_counted_and_turn_stale(rig):
     r.feed(-0.3, 0.3)
     err = wait_until(lambda: [s for s in r.diag()[n:] if s.level == DiagnosticStatus.ERROR], 3.0)
     assert err and 'stale' in err[0].message
-    assert values_of(err[-1])['refused.frozen'] == '1'
+    # counted once per episode: at least this one (a pause of this test's feeder before the
+    # freeze can count one more), and no more while the records stay frozen
+    count = int(values_of(err[-1])['refused.frozen'])
+    assert count >= 1
     assert 'records frozen' in values_of(err[-1])['last_error']
+    m = len(r.diag())
+
+    def next_error():
+        r.feed(-0.3, 0.05)
+        return [s for s in r.diag()[m:] if s.level == DiagnosticStatus.ERROR]
+    later = wait_until(next_error, 3.0, period=0.0)
+    assert later and int(values_of(later[-1])['refused.frozen']) == count
 
 
 def test_deactivate_closes_the_tracker_and_activate_opens_it_again(rig):
